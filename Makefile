@@ -1,0 +1,42 @@
+# Set-up and entry points. `make test` and `make run` create/reuse .venv themselves.
+SHELL := /bin/bash
+VENV ?= .venv
+EXTRAS ?= dev,lerobot,gym
+PY := $(VENV)/bin/python
+PYTEST_ARGS ?=
+
+# Python 3.12: python3.12 on PATH, else the newest 3.12 that pyenv knows.
+PYTHON312 := $(shell if python3.12 -c 'import sys' >/dev/null 2>&1; then command -v python3.12; else v=$$(pyenv versions --bare 2>/dev/null | grep -E '^3\.12(\.[0-9]+)?$$' | tail -n 1); [ -n "$$v" ] && PYENV_VERSION=$$v pyenv which python 2>/dev/null; fi)
+
+.PHONY: venv test test-fast run bench lint clean-venv
+
+$(VENV)/.installed: pyproject.toml constraints.txt
+	@if [ -z "$(PYTHON312)" ]; then echo "error: Python 3.12 not found (install python3.12 or 'pyenv install 3.12')" >&2; exit 1; fi
+	@[ -x "$(PY)" ] || "$(PYTHON312)" -m venv "$(VENV)"
+	$(PY) -m pip install -q --upgrade pip wheel
+	$(PY) -m pip install -c constraints.txt -e ".[$(EXTRAS)]"
+	$(PY) -m pip check
+	@touch $@
+
+venv: $(VENV)/.installed
+
+# The test command of the README. Fails on pytest exit 5 (no tests collected).
+test: venv
+	@set -o pipefail; $(PY) -m pytest $(PYTEST_ARGS); rc=$$?; \
+	if [ $$rc -eq 5 ]; then echo "error: pytest collected no tests" >&2; fi; exit $$rc
+
+test-fast: venv
+	$(PY) -m pytest -m "not slow" $(PYTEST_ARGS)
+
+# The main job of the README.
+run: venv
+	$(PY) -m torchrl_crit.toy.density --output-dir runs/toy_density
+
+bench: venv
+	$(PY) benchmarks/scoring.py
+
+lint: venv
+	$(PY) -m ruff check torchrl_crit lerobot_ext tests benchmarks
+
+clean-venv:
+	rm -rf $(VENV)

@@ -1,0 +1,147 @@
+"""Failure-rate estimators: unbiasedness, CI coverage, efficiency, paired analysis."""
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from torchrl_crit import failure_rate, mixture_proposal, paired_outcomes, sample_proposal
+
+K = 1000
+N_PER_REP = 2000
+N_REPS = 1000
+
+
+def _synthetic_problem():
+    """K states, uniform P; 10 critical states fail w.p. 0.1, the rest never: mu = 1e-3."""
+    g = torch.Generator().manual_seed(42)
+    fail_prob = torch.zeros(K, dtype=torch.float64)
+    critical = torch.randperm(K, generator=g)[:10]
+    fail_prob[critical] = 0.1
+    mu = float(fail_prob.mean())
+    # an imperfect criticality model: critical states ~0.3, the rest small noise
+    scores = 0.01 * torch.rand(K, generator=g)
+    scores[critical] += 0.2 + 0.2 * torch.rand(10, generator=g)
+    q = mixture_proposal(scores, epsilon=0.1)
+    return fail_prob, mu, q
+
+
+@pytest.fixture(scope="module")
+def replications():
+    fail_prob, mu, q = _synthetic_problem()
+    g = torch.Generator().manual_seed(7)
+    draw = sample_proposal(q, generator=g, num_samples=N_REPS * N_PER_REP)
+    index = draw.index.reshape(N_REPS, N_PER_REP)
+    log_w = draw.log_step_weight.reshape(N_REPS, N_PER_REP)
+    failed = torch.bernoulli(fail_prob[index], generator=g)
+    estimates = [
+        failure_rate(failed[r], log_w[r], seed=r) for r in range(N_REPS)
+    ]
+    return mu, q, estimates
+
+
+def test_problem_has_known_small_mu():
+    _, mu, _ = _synthetic_problem()
+    assert mu == pytest.approx(1e-3)
+
+
+def test_is_estimator_unbiased_within_3_sigma(replications):
+    mu, _, estimates = replications
+    rates = np.array([e.rate for e in estimates])
+    sigma = rates.std(ddof=1) / math.sqrt(len(rates))
+    assert abs(rates.mean() - mu) < 3 * sigma, (rates.mean(), mu, sigma)
+
+
+def test_is_ci_coverage_near_nominal(replications):
+    mu, _, estimates = replications
+    covered = np.mean([e.low <= mu <= e.high for e in estimates])
+    assert 0.93 <= covered <= 0.97, covered
+
+
+def test_is_needs_10x_fewer_samples_than_monte_carlo(replications):
+    mu, _, estimates = replications
+    rates = np.array([e.rate for e in estimates])
+    per_sample_var_is = rates.var(ddof=1) * N_PER_REP
+    per_sample_var_mc = mu * (1 - mu)
+    ratio = per_sample_var_mc / per_sample_var_is  # samples MC needs per IS sample, same CI width
+    assert ratio >= 10, ratio
+    # the same from the estimators' own CI widths
+    n_is = np.median([e.rollouts_for_relative_half_width(0.2) for e in estimates])
+    n_mc = 1.96**2 * (1 - mu) / (0.2**2 * mu)  # normal-approx MC sample size for 20% half-width
+    assert n_mc / n_is >= 10, (n_mc, n_is)
+
+
+def test_monte_carlo_uses_exact_binomial_interval():
+    from scipy import stats
+
+    failed = torch.zeros(1000)
+    failed[:3] = 1
+    est = failure_rate(failed)
+    ci = stats.binomtest(3, 1000).proportion_ci(method="exact")
+    assert est.method == "monte_carlo" and est.rate == 0.003 and est.ess == 1000
+    assert (est.low, est.high) == pytest.approx((ci.low, ci.high))
+    zero = failure_rate(torch.zeros(100))
+    assert zero.low == 0.0 and zero.high > 0.0  # 0 failures still gives an upper bound
+
+
+def test_monte_carlo_coverage():
+    rng = np.random.default_rng(0)
+    mu = 0.02
+    covered = [
+        (lambda e: e.low <= mu <= e.high)(failure_rate(rng.random(500) < mu)) for _ in range(500)
+    ]
+    assert np.mean(covered) >= 0.94  # Clopper-Pearson is conservative
+
+
+def test_is_estimate_concrete_and_ess():
+    failed = torch.tensor([1, 0, 1, 0])
+    log_w = torch.log(torch.tensor([0.5, 2.0, 0.25, 1.0], dtype=torch.float64))
+    est = failure_rate(failed, log_w)
+    assert est.rate == pytest.approx((0.5 + 0.25) / 4)
+    assert est.ess == pytest.approx((3.75**2) / (0.25 + 4 + 0.0625 + 1))
+    assert est.n_failures == 2 and est.method == "importance_sampling"
+
+
+def test_bootstrap_is_seeded():
+    failed = torch.bernoulli(torch.full((500,), 0.1), generator=torch.Generator().manual_seed(0))
+    log_w = torch.randn(500, generator=torch.Generator().manual_seed(1), dtype=torch.float64)
+    a, b = failure_rate(failed, log_w, seed=3), failure_rate(failed, log_w, seed=3)
+    assert (a.low, a.high) == (b.low, b.high)
+
+
+def test_bootstrap_matches_index_resampling():
+    """The multinomial-count bootstrap has the distribution of plain index resampling."""
+    rng = np.random.default_rng(5)
+    values = np.where(rng.random(300) < 0.1, rng.exponential(size=300), 0.0)
+    est = failure_rate(values > 0, np.log(np.where(values > 0, values, 1.0)), n_boot=20000)
+    boot = values[rng.integers(0, 300, size=(20000, 300))].mean(1)
+    low, high = np.quantile(boot, [0.025, 0.975])
+    assert est.low == pytest.approx(low, rel=0.05) and est.high == pytest.approx(high, rel=0.05)
+
+
+@pytest.mark.parametrize(
+    "args,kwargs,match",
+    [
+        (([],), {}, "at least one"),
+        (([0, 2, 1],), {}, "0/1"),
+        (([0, 1], [0.0]), {}, "one per episode"),
+        (([0, 1], [0.0, float("nan")]), {}, "finite"),
+        (([0, 1],), {"confidence": 1.5}, "confidence"),
+    ],
+)
+def test_bad_input(args, kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        failure_rate(*args, **kwargs)
+
+
+def test_paired_outcomes_counts_and_mcnemar():
+    a = torch.tensor([1, 1, 1, 1, 1, 1, 0, 0, 0, 1])
+    b = torch.tensor([0, 0, 0, 0, 0, 1, 0, 1, 0, 1])
+    cmp = paired_outcomes(a, b)
+    assert (cmp.fail_to_success, cmp.success_to_fail, cmp.both_failed, cmp.both_succeeded) == (5, 1, 2, 2)
+    # exact McNemar: two-sided binomial p of 5 successes in 6 at 1/2 = 14/64
+    assert cmp.p_value == pytest.approx(14 / 64)
+    assert paired_outcomes(a, a).p_value == 1.0
+    with pytest.raises(ValueError, match="equal length"):
+        paired_outcomes(a, b[:3])

@@ -1,0 +1,46 @@
+"""The verified stack: fail loudly when torch and torchrl do not match."""
+
+import importlib
+
+import torch
+
+
+def test_torchrl_cpp_extension_loads():
+    # A torch/torchrl mismatch makes this import fail, and PrioritizedSampler then breaks
+    # only when first used: fail here, loudly, instead.
+    module = importlib.import_module("torchrl._torchrl")
+    assert hasattr(module, "SumSegmentTreeFp32")
+
+
+def test_prioritized_sampler_samples():
+    from tensordict import TensorDict
+    from torchrl.data import LazyTensorStorage, PrioritizedSampler, TensorDictReplayBuffer
+
+    rb = TensorDictReplayBuffer(
+        storage=LazyTensorStorage(16), sampler=PrioritizedSampler(16, alpha=1.0, beta=0.0),
+        batch_size=4, priority_key="p",
+    )
+    rb.extend(TensorDict({"x": torch.arange(16.0), "p": torch.ones(16)}, batch_size=[16]))
+    assert rb.sample()["x"].shape == (4,)
+
+
+def test_versions_in_tested_ranges():
+    import tensordict
+    import torchrl
+
+    assert torch.__version__.startswith("2.11"), torch.__version__
+    assert torchrl.__version__.startswith("0.13"), torchrl.__version__
+    assert tensordict.__version__.startswith("0.13"), tensordict.__version__
+
+
+def test_core_imports_no_simulator_or_lerobot():
+    import subprocess
+    import sys
+
+    code = (
+        "import sys, torchrl_crit.core;"
+        "bad = [m for m in ('mujoco', 'lerobot', 'mani_skill', 'libero', 'gymnasium', 'torchrl.envs')"
+        " if m in sys.modules]; print(bad); sys.exit(1 if bad else 0)"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert out.returncode == 0, out.stdout + out.stderr

@@ -1,0 +1,113 @@
+"""The environment-free core of torchrl-crit: pure torch + tensordict, no simulator, no LeRobot.
+
+proposal (q and draws), weights (log W), criticality (models, presets, scoring), labels,
+fit (training), estimate (failure rates), routing (threshold sweep), io (atomic writes).
+"""
+
+from torchrl_crit.core import keys
+from torchrl_crit.core.criticality import (
+    PRESETS,
+    CandidateScorer,
+    CriticalityMLP,
+    CriticalityModule,
+    CriticalityPreset,
+    ResidualCriticalityMLP,
+    build_criticality_model,
+    get_preset,
+    make_criticality_model,
+    score_candidates_naive,
+)
+from torchrl_crit.core.estimate import (
+    FailureRateEstimate,
+    PairedComparison,
+    failure_rate,
+    paired_outcomes,
+)
+from torchrl_crit.core.fit import (
+    FitConfig,
+    FitResult,
+    criticality_metrics,
+    expected_calibration_error,
+    fit_criticality,
+    load_criticality,
+    predict_proba,
+    save_criticality,
+)
+from torchrl_crit.core.labels import (
+    LabeledSteps,
+    LastKLabeling,
+    label_episode_outcome,
+    label_initial_states,
+    label_last_k,
+    right_pad,
+)
+from torchrl_crit.core.proposal import (
+    KAPPAS,
+    ProposalConfig,
+    ProposalDraw,
+    draw_from_proposal,
+    guard_active,
+    mixture_proposal,
+    sample_proposal,
+    validate_natural,
+)
+from torchrl_crit.core.routing import (
+    DEFAULT_THRESHOLDS,
+    RoutingSweep,
+    route,
+    sweep_routing_threshold,
+)
+from torchrl_crit.core.weights import (
+    accumulate_log_weight,
+    effective_sample_size,
+    episode_log_weights,
+    normalized_weights,
+)
+
+__all__ = [
+    "DEFAULT_THRESHOLDS",
+    "KAPPAS",
+    "PRESETS",
+    "CandidateScorer",
+    "CriticalityMLP",
+    "CriticalityModule",
+    "CriticalityPreset",
+    "FailureRateEstimate",
+    "FitConfig",
+    "FitResult",
+    "LabeledSteps",
+    "LastKLabeling",
+    "PairedComparison",
+    "ProposalConfig",
+    "ProposalDraw",
+    "ResidualCriticalityMLP",
+    "RoutingSweep",
+    "accumulate_log_weight",
+    "build_criticality_model",
+    "criticality_metrics",
+    "draw_from_proposal",
+    "effective_sample_size",
+    "episode_log_weights",
+    "expected_calibration_error",
+    "failure_rate",
+    "fit_criticality",
+    "get_preset",
+    "guard_active",
+    "keys",
+    "label_episode_outcome",
+    "label_initial_states",
+    "label_last_k",
+    "load_criticality",
+    "make_criticality_model",
+    "mixture_proposal",
+    "normalized_weights",
+    "paired_outcomes",
+    "predict_proba",
+    "right_pad",
+    "route",
+    "sample_proposal",
+    "save_criticality",
+    "score_candidates_naive",
+    "sweep_routing_threshold",
+    "validate_natural",
+]

@@ -1,0 +1,131 @@
+"""Scoring every candidate perturbation for a batch of states, with a factored first layer.
+
+For an input ``x = [s, p]`` the first layer splits as ``W x + b = (W_s s + b) + W_p p``. The
+state part is computed once per state (``[B, H]``) and the candidate part once per candidate
+set (``[K, H]``, cached); their broadcast sum ``[B, K, H]`` feeds the rest of the network as one
+``[B*K, H]`` matrix. This saves the ``B*K*(D_s + D_p)*H`` multiply-adds of the naive
+concatenation and the ``[B, K, D_s + D_p]`` input copy, and gives the same logits.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+__all__ = ["CandidateScorer", "score_candidates_naive"]
+
+
+def score_candidates_naive(
+    model: nn.Module, states: torch.Tensor, candidates: torch.Tensor
+) -> torch.Tensor:
+    """Failure logits of every ``[state, candidate]`` pair by explicit concatenation.
+
+    Args:
+        model: a criticality network on ``[state, perturbation]`` inputs.
+        states: ``[B, D_s]``.
+        candidates: ``[K, D_p]``.
+
+    Returns:
+        Logits ``[B, K]``.
+    """
+    batch, num_candidates = states.shape[0], candidates.shape[0]
+    pairs = torch.cat(
+        [
+            states.unsqueeze(1).expand(batch, num_candidates, states.shape[-1]),
+            candidates.unsqueeze(0).expand(batch, num_candidates, candidates.shape[-1]),
+        ],
+        dim=-1,
+    )
+    return model(pairs.reshape(batch * num_candidates, -1)).reshape(batch, num_candidates)
+
+
+class CandidateScorer(nn.Module):
+    r"""Criticality of every candidate perturbation for each state in a batch.
+
+    .. math::
+
+        C(s, p_k) = \sigma\big(g(W_s s + b + W_p p_k)\big), \quad k = 1..K
+
+    Args:
+        model: a torchrl_crit criticality network whose input is ``[state, perturbation]``.
+        candidates: the candidate set ``[K, D_p]`` (e.g. an 11^3 force grid).
+        factored: use the factored first layer (default); ``False`` concatenates.
+        max_rows: largest ``B*K`` evaluated in one call (bounds memory; larger batches are
+            scored in chunks of states).
+
+    Examples:
+        >>> from torchrl_crit import make_criticality_model
+        >>> scorer = CandidateScorer(make_criticality_model("go2"), torch.rand(10_000, 4))
+        >>> scorer(torch.zeros(2, 52)).shape
+        torch.Size([2, 10000])
+    """
+
+    def __init__(
+        self,
+        model: nn.Module,
+        candidates: torch.Tensor,
+        *,
+        factored: bool = True,
+        max_rows: int = 1 << 17,
+    ) -> None:
+        super().__init__()
+        candidates = torch.as_tensor(candidates, dtype=torch.float32)
+        if candidates.ndim != 2 or candidates.shape[0] == 0:
+            raise ValueError(f"candidates must be [K, D_p] with K > 0, got {tuple(candidates.shape)}")
+        in_features = getattr(model, "in_features", None)
+        if in_features is not None and candidates.shape[1] >= in_features:
+            raise ValueError(
+                f"candidates have {candidates.shape[1]} features but the model takes "
+                f"{in_features} in total: the input must be [state, perturbation]"
+            )
+        self.model = model
+        self.register_buffer("candidates", candidates)
+        self.factored = bool(factored) and getattr(model, "first_linear", None) is not None
+        self.max_rows = int(max_rows)
+        self._cache_key: tuple | None = None
+        self._candidate_projection: torch.Tensor | None = None
+
+    @property
+    def num_candidates(self) -> int:
+        return int(self.candidates.shape[0])
+
+    @property
+    def state_dim(self) -> int:
+        return int(self.model.in_features - self.candidates.shape[1])
+
+    def _projection(self) -> torch.Tensor:
+        weight = self.model.first_linear.weight
+        key = (weight.data_ptr(), weight._version, self.candidates.data_ptr())
+        if self._cache_key != key or self._candidate_projection is None:
+            w_p = weight[:, self.state_dim :]
+            self._candidate_projection = (self.candidates @ w_p.T).detach()
+            self._cache_key = key
+        return self._candidate_projection
+
+    def logits(self, states: torch.Tensor) -> torch.Tensor:
+        """Failure logits ``[B, K]`` for states ``[B, D_s]`` (or ``[D_s]`` -> ``[K]``)."""
+        squeeze = states.ndim == 1
+        states = states.reshape(-1, states.shape[-1]) if not squeeze else states.unsqueeze(0)
+        if states.shape[-1] != self.state_dim:
+            raise ValueError(
+                f"states have {states.shape[-1]} features, expected state_dim = {self.state_dim}"
+            )
+        states = states.to(self.candidates.dtype)
+        rows_per_chunk = max(1, self.max_rows // self.num_candidates)
+        out = [self._logits(chunk) for chunk in states.split(rows_per_chunk)]
+        logits = torch.cat(out)
+        return logits.squeeze(0) if squeeze else logits
+
+    def _logits(self, states: torch.Tensor) -> torch.Tensor:
+        if not self.factored:
+            return score_candidates_naive(self.model, states, self.candidates)
+        first = self.model.first_linear
+        state_part = torch.addmm(first.bias, states, first.weight[:, : self.state_dim].T)  # W_s s + b
+        pre = state_part.unsqueeze(1) + self._projection().unsqueeze(0)  # [B, K, H] = (W_s s + b) + W_p p
+        batch, num_candidates, hidden = pre.shape
+        return self.model.trunk(pre.reshape(batch * num_candidates, hidden)).reshape(batch, num_candidates)
+
+    def forward(self, states: torch.Tensor) -> torch.Tensor:
+        """Failure probabilities ``C(s, p_k)``, shape ``[B, K]``."""
+        with torch.no_grad():
+            return torch.sigmoid(self.logits(states))

@@ -1,0 +1,220 @@
+r"""Failure-rate estimators: importance-sampled with a bootstrap CI, or plain Monte Carlo.
+
+Episodes drawn from the proposal ``q`` with log weights ``log W_i`` give the unbiased estimate
+
+.. math::
+
+    \hat\mu_{IS} = \frac{1}{N} \sum_i W_i \, 1_f(s_i), \qquad
+    E_q[\hat\mu_{IS}] = \mu \text{ whenever } q > 0 \text{ where } P > 0,
+
+with a percentile bootstrap confidence interval. Without weights the estimate is the failure
+share with an exact (Clopper-Pearson) binomial interval. Paired outcomes of two policies on the
+same seeds are compared with McNemar's exact test.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass
+from typing import Any, Literal
+
+import numpy as np
+import torch
+from scipy import stats
+
+from torchrl_crit.core.weights import effective_sample_size
+
+__all__ = ["FailureRateEstimate", "PairedComparison", "failure_rate", "paired_outcomes"]
+
+
+@dataclass(frozen=True)
+class FailureRateEstimate:
+    """A failure-rate estimate with its confidence interval.
+
+    Attributes:
+        rate: the point estimate ``mu_hat``.
+        low: lower end of the confidence interval.
+        high: upper end of the confidence interval.
+        n: number of episodes.
+        ess: Kish effective sample size of the weights (``n`` for Monte Carlo).
+        n_failures: number of failed episodes.
+        std_error: standard error of ``rate``.
+        confidence: confidence level of ``[low, high]``.
+        method: ``"importance_sampling"`` or ``"monte_carlo"``.
+    """
+
+    rate: float
+    low: float
+    high: float
+    n: int
+    ess: float
+    n_failures: int
+    std_error: float
+    confidence: float
+    method: Literal["importance_sampling", "monte_carlo"]
+
+    @property
+    def half_width(self) -> float:
+        """Half the width of the confidence interval."""
+        return 0.5 * (self.high - self.low)
+
+    def rollouts_for_relative_half_width(self, target: float = 0.2) -> float:
+        r"""Episodes needed for a CI half-width of ``target * rate`` (width shrinks as 1/sqrt(n)).
+
+        .. math::
+
+            n^* = n \,(h / (\text{target} \cdot \hat\mu))^2
+
+        Returns ``inf`` when the estimate is zero.
+        """
+        if self.rate <= 0:
+            return math.inf
+        return self.n * (self.half_width / (target * self.rate)) ** 2
+
+    def as_dict(self) -> dict[str, Any]:
+        """Plain-data view (for JSON records)."""
+        return asdict(self)
+
+
+def _bootstrap_weighted_mean(
+    values: np.ndarray, *, n_boot: int, confidence: float, rng: np.random.Generator
+) -> tuple[float, float]:
+    """Percentile bootstrap CI of ``mean(values)`` for values that are mostly zero.
+
+    Resampling ``n`` of ``n`` values with replacement only matters through how often each
+    nonzero value is drawn: the counts of the ``m`` nonzero values and of "any zero" are
+    ``Multinomial(n, [1/n]*m + [(n-m)/n])``. Drawing those counts is the same bootstrap as
+    resampling indices, at ``O(n_boot * m)`` instead of ``O(n_boot * n)`` cost and memory.
+    """
+    n = values.size
+    nonzero = values[values != 0]
+    m = nonzero.size
+    if m == 0:
+        return 0.0, 0.0
+    pvals = np.append(np.full(m, 1.0 / n), (n - m) / n)
+    counts = rng.multinomial(n, pvals, size=n_boot)[:, :m]
+    boot = counts @ nonzero / n
+    alpha = 1.0 - confidence
+    low, high = np.quantile(boot, [alpha / 2, 1 - alpha / 2])
+    return float(low), float(high)
+
+
+def failure_rate(
+    failed: Any,
+    log_weight: Any = None,
+    *,
+    confidence: float = 0.95,
+    n_boot: int = 2000,
+    seed: int = 0,
+) -> FailureRateEstimate:
+    """Estimate the failure rate ``mu = E_P[1_f]`` from episode outcomes.
+
+    With ``log_weight`` (``log W_i`` of episodes drawn from ``q``) it returns
+    ``mu_IS = mean(W_i 1_f(s_i))`` with a percentile bootstrap CI; without, the failure share
+    with the exact Clopper-Pearson interval.
+
+    Args:
+        failed: per-episode outcomes (1/True = failure), shape ``[N]``.
+        log_weight: per-episode ``log W``, shape ``[N]``, or ``None`` for Monte Carlo.
+        confidence: confidence level of the interval.
+        n_boot: bootstrap resamples (importance sampling only).
+        seed: seed of the bootstrap.
+
+    Returns:
+        A :class:`FailureRateEstimate`.
+
+    Raises:
+        ValueError: on an empty input, outcomes outside ``{0, 1}``, non-finite log weights,
+            mismatched lengths, or ``confidence`` outside ``(0, 1)``.
+
+    Examples:
+        >>> est = failure_rate(torch.tensor([0, 0, 0, 1]))
+        >>> round(est.rate, 3), est.method
+        (0.25, 'monte_carlo')
+    """
+    if not 0.0 < confidence < 1.0:
+        raise ValueError(f"confidence must lie in (0, 1), got {confidence}")
+    failed_np = np.asarray(torch.as_tensor(failed).cpu(), dtype=np.float64).reshape(-1)
+    n = failed_np.size
+    if n == 0:
+        raise ValueError("failure_rate needs at least one episode outcome")
+    if not np.isin(failed_np, (0.0, 1.0)).all():
+        raise ValueError("failed must hold 0/1 (or bool) outcomes per episode")
+    n_failures = int(failed_np.sum())
+    if log_weight is None:
+        rate = n_failures / n
+        ci = stats.binomtest(n_failures, n).proportion_ci(confidence_level=confidence, method="exact")
+        return FailureRateEstimate(
+            rate=rate, low=float(ci.low), high=float(ci.high), n=n, ess=float(n),
+            n_failures=n_failures, std_error=math.sqrt(rate * (1 - rate) / n),
+            confidence=confidence, method="monte_carlo",
+        )
+    log_w = np.asarray(torch.as_tensor(log_weight, dtype=torch.float64).cpu()).reshape(-1)
+    if log_w.shape != failed_np.shape:
+        raise ValueError(f"log_weight has {log_w.size} entries but failed has {n}: one per episode")
+    if not np.isfinite(log_w).all():
+        raise ValueError("log_weight must be finite (a -inf/NaN weight means q was 0 or broken)")
+    values = np.exp(log_w) * failed_np  # W_i 1_f(s_i)
+    rate = float(values.mean())
+    low, high = _bootstrap_weighted_mean(
+        values, n_boot=n_boot, confidence=confidence, rng=np.random.default_rng(seed)
+    )
+    std_error = float(values.std(ddof=1) / math.sqrt(n)) if n > 1 else math.inf
+    return FailureRateEstimate(
+        rate=rate, low=low, high=high, n=n, ess=effective_sample_size(torch.from_numpy(log_w)),
+        n_failures=n_failures, std_error=std_error, confidence=confidence,
+        method="importance_sampling",
+    )
+
+
+@dataclass(frozen=True)
+class PairedComparison:
+    """Outcome transitions between policy A and policy B on the same seeds.
+
+    Attributes:
+        n: number of paired episodes.
+        fail_to_success: A failed, B succeeded.
+        success_to_fail: A succeeded, B failed.
+        both_failed: both failed.
+        both_succeeded: both succeeded.
+        p_value: McNemar's exact two-sided p-value on the discordant pairs.
+    """
+
+    n: int
+    fail_to_success: int
+    success_to_fail: int
+    both_failed: int
+    both_succeeded: int
+    p_value: float
+
+    def as_dict(self) -> dict[str, Any]:
+        """Plain-data view (for JSON records)."""
+        return asdict(self)
+
+
+def paired_outcomes(failed_a: Any, failed_b: Any) -> PairedComparison:
+    r"""Count F->S and S->F transitions from policy A to policy B; McNemar's exact test.
+
+    .. math::
+
+        p = \text{BinomTest}(b;\ b + c,\ 1/2), \quad b = \#F{\to}S,\ c = \#S{\to}F
+
+    Args:
+        failed_a: outcomes of A per shared seed, shape ``[N]``.
+        failed_b: outcomes of B on the same seeds, shape ``[N]``.
+
+    Returns:
+        A :class:`PairedComparison`.
+    """
+    a = np.asarray(torch.as_tensor(failed_a).cpu()).astype(bool).reshape(-1)
+    b = np.asarray(torch.as_tensor(failed_b).cpu()).astype(bool).reshape(-1)
+    if a.shape != b.shape or a.size == 0:
+        raise ValueError(
+            f"paired outcomes need two non-empty arrays of equal length (got {a.size} and {b.size})"
+        )
+    f2s, s2f = int((a & ~b).sum()), int((~a & b).sum())
+    p_value = 1.0 if f2s + s2f == 0 else float(stats.binomtest(f2s, f2s + s2f, 0.5).pvalue)
+    return PairedComparison(
+        n=int(a.size), fail_to_success=f2s, success_to_fail=s2f, both_failed=int((a & b).sum()),
+        both_succeeded=int((~a & ~b).sum()), p_value=p_value,
+    )

@@ -1,0 +1,355 @@
+r"""The epsilon-mixture proposal over a finite candidate set, and drawing from it.
+
+The proposal of METHOD.md (Stage 2) mixes a criticality-shaped distribution with the
+natural distribution ``P`` so that every candidate keeps probability at least ``eps * P``:
+
+.. math::
+
+    q(s) = (1 - \epsilon) \frac{\kappa(C(s))}{\sum_{s'} \kappa(C(s'))} + \epsilon P(s),
+    \qquad \kappa(C) \in \{C, \exp(\beta C)\}.
+
+A draw returns the chosen index beside its log step weight ``log P(s) - log q(s)``; the
+episode weight ``W = prod_t w_t`` is carried as ``log W`` (products over hundreds of steps
+underflow) and the cumulative-weight guard switches the rest of an episode to ``P`` once
+``W`` falls below a threshold.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Literal, NamedTuple
+
+import torch
+
+__all__ = [
+    "KAPPAS",
+    "ProposalConfig",
+    "ProposalDraw",
+    "draw_from_proposal",
+    "guard_active",
+    "mixture_proposal",
+    "sample_proposal",
+    "validate_natural",
+]
+
+#: Names of the criticality shaping functions ``kappa``.
+KAPPAS = ("identity", "exp")
+
+
+def _check_epsilon(epsilon: float) -> None:
+    if not (isinstance(epsilon, (int, float)) and 0.0 < float(epsilon) <= 1.0):
+        raise ValueError(
+            f"epsilon must lie in (0, 1] (got {epsilon!r}): eps = 0 leaves candidates with "
+            "zero proposal probability and breaks unbiasedness; use eps = 1 for uniform."
+        )
+
+
+def _check_scores(scores: torch.Tensor) -> None:
+    if not isinstance(scores, torch.Tensor):
+        raise ValueError(f"scores must be a torch.Tensor of shape [..., K], got {type(scores)}")
+    if scores.ndim == 0:
+        raise ValueError("scores must have at least one dimension [..., K]; got a scalar")
+    if scores.shape[-1] == 0:
+        raise ValueError("scores has K = 0 candidates: the candidate set must not be empty")
+    if not torch.is_floating_point(scores):
+        raise ValueError(f"scores must be a floating tensor, got dtype {scores.dtype}")
+    if torch.isnan(scores).any():
+        raise ValueError("scores contain NaN: check the criticality model's inputs")
+    if (scores < 0).any():
+        raise ValueError(
+            "scores must be non-negative criticality values C(s) in [0, 1]; got a minimum of "
+            f"{scores.min().item():.4g} (pass probabilities, not logits)"
+        )
+    if torch.isinf(scores).any():
+        raise ValueError("scores contain inf: pass probabilities C(s), not unbounded values")
+
+
+def validate_natural(natural: torch.Tensor | None, num_candidates: int) -> torch.Tensor | None:
+    """Check that ``natural`` is a probability vector over ``num_candidates`` candidates.
+
+    Args:
+        natural: probabilities ``P`` over the last dim (shape ``[..., K]``), or ``None``.
+        num_candidates: the number of candidates ``K``.
+
+    Returns:
+        ``natural`` as float64, or ``None`` when it was ``None`` (uniform).
+
+    Raises:
+        ValueError: if the shape, sign or normalisation of ``natural`` is wrong.
+    """
+    if natural is None:
+        return None
+    natural = torch.as_tensor(natural, dtype=torch.float64)
+    if natural.ndim == 0 or natural.shape[-1] != num_candidates:
+        raise ValueError(
+            f"natural has shape {tuple(natural.shape)} but the scores have K = {num_candidates} "
+            "candidates: natural must be a probability vector over the last dim (shape [..., K])"
+        )
+    if torch.isnan(natural).any() or (natural < 0).any():
+        raise ValueError("natural must hold non-negative probabilities (found a negative or NaN)")
+    total = natural.sum(-1)
+    if not torch.allclose(total, torch.ones_like(total), atol=1e-6, rtol=0):
+        raise ValueError(
+            f"natural must sum to 1 over the last dim (sums range over [{total.min().item():.6g}, "
+            f"{total.max().item():.6g}]): normalise it with natural / natural.sum(-1, keepdim=True)"
+        )
+    return natural
+
+
+def mixture_proposal(
+    scores: torch.Tensor,
+    *,
+    epsilon: float,
+    kappa: Literal["identity", "exp"] = "identity",
+    beta: float = 1.0,
+    natural: torch.Tensor | None = None,
+    gate_threshold: float | None = None,
+) -> torch.Tensor:
+    r"""Epsilon-mixture proposal ``q`` over the last dim of ``scores``.
+
+    .. math::
+
+        q = (1-\epsilon)\,\kappa(C)/\textstyle\sum_K \kappa(C) + \epsilon P
+
+    With ``gate_threshold`` set (ManiSkill: 0.5), rows whose ``max C <= gate_threshold`` get
+    ``q = P`` (the paper's wrapper samples uniformly unless some candidate is critical). Rows
+    whose ``kappa`` sums to zero (all-zero scores with ``kappa="identity"``) also get ``q = P``.
+
+    Args:
+        scores: criticality ``C(s)`` in ``[0, 1]``, shape ``[..., K]``.
+        epsilon: mixture weight of ``P``, in ``(0, 1]``; ``1`` gives ``q = P``.
+        kappa: ``"identity"`` (``kappa(C) = C``, Go2) or ``"exp"`` (``exp(beta C)``, ManiSkill).
+        beta: temperature of ``kappa="exp"`` (ManiSkill: 3.0).
+        natural: natural distribution ``P`` over the last dim (default uniform ``1/K``).
+        gate_threshold: if given, use ``P`` on rows where ``max C <= gate_threshold``.
+
+    Returns:
+        ``q`` as a float64 tensor of the shape of ``scores``; every entry is ``>= eps * P``.
+
+    Raises:
+        ValueError: on ``epsilon`` outside ``(0, 1]``, negative/NaN/inf scores, ``K = 0``, an
+            unknown ``kappa``, or a ``natural`` of the wrong shape or not summing to 1.
+
+    Examples:
+        >>> q = mixture_proposal(torch.tensor([0.0, 0.5, 1.0, 0.5]), epsilon=0.2)
+        >>> q
+        tensor([0.0500, 0.2500, 0.4500, 0.2500], dtype=torch.float64)
+    """
+    _check_epsilon(epsilon)
+    _check_scores(scores)
+    if kappa not in KAPPAS:
+        raise ValueError(f"kappa must be one of {KAPPAS}, got {kappa!r}")
+    num_candidates = scores.shape[-1]
+    natural = validate_natural(natural, num_candidates)
+    scores64 = scores.to(torch.float64)
+    if natural is None:
+        natural_q = torch.full_like(scores64, 1.0 / num_candidates)
+    else:
+        natural_q = natural.to(scores64.device).expand_as(scores64)
+    if kappa == "exp":
+        shaped = torch.softmax(beta * scores64, dim=-1)  # exp(beta C) / sum exp(beta C), stable
+        use_natural = torch.zeros(scores64.shape[:-1], dtype=torch.bool, device=scores64.device)
+    else:
+        total = scores64.sum(-1, keepdim=True)
+        use_natural = total.squeeze(-1) <= 0
+        shaped = scores64 / torch.where(total > 0, total, torch.ones_like(total))
+    if gate_threshold is not None:
+        use_natural = use_natural | (scores64.amax(-1) <= gate_threshold)
+    q = (1.0 - epsilon) * shaped + epsilon * natural_q
+    return torch.where(use_natural.unsqueeze(-1), natural_q, q)
+
+
+class ProposalDraw(NamedTuple):
+    """One draw per row: the candidate index and ``log w = log P - log q`` of the draw."""
+
+    index: torch.Tensor
+    log_step_weight: torch.Tensor
+
+
+def sample_proposal(
+    q: torch.Tensor,
+    *,
+    natural: torch.Tensor | None = None,
+    generator: torch.Generator | None = None,
+    num_samples: int | None = None,
+) -> ProposalDraw:
+    r"""Draw one candidate per row of ``q`` and return it with its log step weight.
+
+    .. math::
+
+        i \sim q, \qquad \log w = \log P(i) - \log q(i)
+
+    Args:
+        q: proposal probabilities, shape ``[..., K]`` (e.g. from :func:`mixture_proposal`).
+        natural: natural distribution ``P`` (default uniform ``1/K``).
+        generator: a seeded :class:`torch.Generator` for reproducible draws.
+        num_samples: if given, draw this many i.i.d. candidates per row (outputs gain a
+            trailing dim of that size) instead of one.
+
+    Returns:
+        :class:`ProposalDraw` with ``index`` (int64, shape ``[...]``, or ``[..., num_samples]``)
+        and ``log_step_weight`` (float64, same shape).
+
+    Examples:
+        >>> g = torch.Generator().manual_seed(0)
+        >>> draw = sample_proposal(torch.tensor([[0.0, 1.0]]), generator=g)
+        >>> draw.index, draw.log_step_weight
+        (tensor([1]), tensor([-0.6931], dtype=torch.float64))
+    """
+    if q.ndim == 0 or q.shape[-1] == 0:
+        raise ValueError(f"q must have shape [..., K] with K > 0, got {tuple(q.shape)}")
+    num_candidates = q.shape[-1]
+    natural = validate_natural(natural, num_candidates)
+    q64 = q.to(torch.float64)
+    flat_q = q64.reshape(-1, num_candidates)
+    draws = 1 if num_samples is None else int(num_samples)
+    index = torch.multinomial(flat_q, draws, replacement=True, generator=generator)
+    index = index.reshape(*q.shape[:-1], draws)  # [..., draws]
+    log_q = torch.gather(q64, -1, index).log()
+    if natural is None:
+        log_p = torch.full_like(log_q, -math.log(num_candidates))
+    else:
+        natural = natural.to(q.device).expand(q.shape)
+        log_p = torch.gather(natural, -1, index).log()
+    log_step_weight = log_p - log_q  # log w = log P(i) - log q(i)
+    if num_samples is None:
+        return ProposalDraw(index.squeeze(-1), log_step_weight.squeeze(-1))
+    return ProposalDraw(index, log_step_weight)
+
+
+def guard_active(episode_log_weight: torch.Tensor, guard_threshold: float | None) -> torch.Tensor:
+    """Whether the cumulative-weight guard has switched an episode to ``P``.
+
+    The guard trips once ``W < threshold``, i.e. ``log W < log(threshold)``; after it every
+    draw is from ``P`` so ``w = 1`` and ``log W`` stays put: the guard is sticky by construction.
+
+    Args:
+        episode_log_weight: running ``log W`` per episode, shape ``[...]``.
+        guard_threshold: ``W`` threshold (paper: ``1e-2``), or ``None`` for no guard.
+
+    Returns:
+        A bool tensor of the shape of ``episode_log_weight``.
+    """
+    if guard_threshold is None:
+        return torch.zeros_like(episode_log_weight, dtype=torch.bool)
+    return episode_log_weight < math.log(guard_threshold)
+
+
+@dataclass
+class ProposalConfig:
+    """Settings of the criticality-guided proposal; defaults reproduce the Go2 setting.
+
+    Args:
+        epsilon: mixture weight of ``P`` in ``(0, 1]`` (Go2 and ManiSkill: 0.01; 1 = uniform).
+        kappa: ``"identity"`` (Go2) or ``"exp"`` (ManiSkill).
+        beta: temperature of ``kappa="exp"`` (ManiSkill: 3.0).
+        gate_threshold: use ``P`` when ``max C <= gate_threshold`` (ManiSkill: 0.5; Go2: none).
+        guard_threshold: cumulative-weight guard on ``W`` (ManiSkill: 1e-2; Go2: none).
+
+    Examples:
+        >>> ProposalConfig.maniskill()
+        ProposalConfig(epsilon=0.01, kappa='exp', beta=3.0, gate_threshold=0.5, guard_threshold=0.01)
+    """
+
+    epsilon: float = 0.01
+    kappa: Literal["identity", "exp"] = "identity"
+    beta: float = 1.0
+    gate_threshold: float | None = None
+    guard_threshold: float | None = None
+
+    def __post_init__(self) -> None:
+        _check_epsilon(self.epsilon)
+        if self.kappa not in KAPPAS:
+            raise ValueError(f"kappa must be one of {KAPPAS}, got {self.kappa!r}")
+        if self.kappa == "identity" and self.beta != 1.0:
+            raise ValueError("beta only applies to kappa='exp'; leave beta=1.0 with 'identity'")
+        if self.guard_threshold is not None and not 0.0 < self.guard_threshold <= 1.0:
+            raise ValueError(f"guard_threshold must lie in (0, 1], got {self.guard_threshold}")
+
+    @classmethod
+    def go2(cls) -> ProposalConfig:
+        """The Go2 setting: ``kappa(C) = C``, ``eps = 0.01``."""
+        return cls(epsilon=0.01, kappa="identity")
+
+    @classmethod
+    def maniskill(cls) -> ProposalConfig:
+        """The ManiSkill wrapper: softmax(3 C), eps 0.01, gate 0.5, guard 1e-2."""
+        return cls(epsilon=0.01, kappa="exp", beta=3.0, gate_threshold=0.5, guard_threshold=1e-2)
+
+    @classmethod
+    def uniform(cls) -> ProposalConfig:
+        """``eps = 1``: ``q = P``, for unbiased evaluation and the random-control arm."""
+        return cls(epsilon=1.0)
+
+    def proposal(
+        self,
+        scores: torch.Tensor,
+        *,
+        natural: torch.Tensor | None = None,
+        episode_log_weight: torch.Tensor | None = None,
+    ) -> torch.Tensor:
+        """``q`` for ``scores`` (see :func:`mixture_proposal`), ``P`` where the guard is active.
+
+        Args:
+            scores: criticality ``C(s)``, shape ``[..., K]``.
+            natural: ``P`` over the last dim (default uniform).
+            episode_log_weight: running ``log W`` per row (shape ``[...]``) for the guard.
+
+        Returns:
+            ``q`` (float64, shape of ``scores``).
+        """
+        q = mixture_proposal(
+            scores,
+            epsilon=self.epsilon,
+            kappa=self.kappa,
+            beta=self.beta,
+            natural=natural,
+            gate_threshold=self.gate_threshold,
+        )
+        if episode_log_weight is None or self.guard_threshold is None:
+            return q
+        tripped = guard_active(episode_log_weight.to(q.device), self.guard_threshold)
+        if tripped.shape != q.shape[:-1]:
+            raise ValueError(
+                f"episode_log_weight has shape {tuple(tripped.shape)}, expected the scores' "
+                f"leading shape {tuple(q.shape[:-1])}"
+            )
+        natural_q = (
+            torch.full_like(q, 1.0 / q.shape[-1])
+            if natural is None
+            else validate_natural(natural, q.shape[-1]).to(q.device).expand_as(q)
+        )
+        return torch.where(tripped.unsqueeze(-1), natural_q, q)
+
+
+def draw_from_proposal(
+    scores: torch.Tensor,
+    config: ProposalConfig,
+    *,
+    natural: torch.Tensor | None = None,
+    episode_log_weight: torch.Tensor | None = None,
+    generator: torch.Generator | None = None,
+) -> tuple[ProposalDraw, torch.Tensor]:
+    r"""Build ``q`` from ``scores``, draw one candidate per row and update ``log W``.
+
+    .. math::
+
+        \log W_t = \log W_{t-1} + \log P(i_t) - \log q_t(i_t)
+
+    Args:
+        scores: criticality ``C(s)``, shape ``[..., K]``.
+        config: the proposal settings.
+        natural: ``P`` (default uniform).
+        episode_log_weight: running ``log W`` per row before this step (default zeros).
+        generator: seeded generator for the draw.
+
+    Returns:
+        ``(draw, new_episode_log_weight)``.
+    """
+    if episode_log_weight is None:
+        episode_log_weight = torch.zeros(scores.shape[:-1], dtype=torch.float64)
+    episode_log_weight = episode_log_weight.to(torch.float64)
+    q = config.proposal(scores, natural=natural, episode_log_weight=episode_log_weight)
+    draw = sample_proposal(q, natural=natural, generator=generator)
+    return draw, episode_log_weight.to(draw.log_step_weight.device) + draw.log_step_weight

@@ -1,0 +1,107 @@
+"""Importance weights kept in log space: accumulation, per-episode sums, normalisation, ESS.
+
+A step weight is ``w_t = P(s_t) / q(s_t)`` and an episode weight ``W = prod_t w_t``; with
+``w ~ 1e-3`` a 100-step product is ``1e-300`` and the next one underflows, so every function
+here takes and returns ``log w`` / ``log W``.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+
+__all__ = [
+    "accumulate_log_weight",
+    "effective_sample_size",
+    "episode_log_weights",
+    "normalized_weights",
+]
+
+
+def accumulate_log_weight(
+    episode_log_weight: torch.Tensor,
+    log_step_weight: torch.Tensor,
+    *,
+    is_init: torch.Tensor | None = None,
+) -> torch.Tensor:
+    r"""Running episode log weight after one step, restarted where an episode begins.
+
+    .. math::
+
+        \log W_t = [\text{not init}] \log W_{t-1} + \log w_t
+
+    Args:
+        episode_log_weight: ``log W_{t-1}`` per env, shape ``[...]``.
+        log_step_weight: ``log w_t`` per env, shape ``[...]``.
+        is_init: bool mask of envs whose episode starts at this step (their sum restarts).
+
+    Returns:
+        ``log W_t`` (float64).
+    """
+    previous = episode_log_weight.to(torch.float64)
+    if is_init is not None:
+        previous = torch.where(is_init.reshape(previous.shape), torch.zeros_like(previous), previous)
+    return previous + log_step_weight.to(torch.float64)
+
+
+def episode_log_weights(
+    log_step_weight: torch.Tensor, episode_index: torch.Tensor, num_episodes: int | None = None
+) -> torch.Tensor:
+    """Sum the log step weights of each episode: ``log W_e = sum_{t in e} log w_t``.
+
+    Args:
+        log_step_weight: ``log w`` of every stored step, shape ``[N]``.
+        episode_index: integer episode id of every step in ``[0, num_episodes)``, shape ``[N]``.
+        num_episodes: number of episodes (default ``episode_index.max() + 1``).
+
+    Returns:
+        ``log W`` per episode, float64, shape ``[num_episodes]``.
+
+    Examples:
+        >>> episode_log_weights(torch.tensor([-1.0, -2.0, 0.5]), torch.tensor([0, 0, 1]))
+        tensor([-3.0000,  0.5000], dtype=torch.float64)
+    """
+    if log_step_weight.shape != episode_index.shape or log_step_weight.ndim != 1:
+        raise ValueError(
+            f"log_step_weight {tuple(log_step_weight.shape)} and episode_index "
+            f"{tuple(episode_index.shape)} must be 1-D of the same length"
+        )
+    if num_episodes is None:
+        num_episodes = int(episode_index.max().item()) + 1 if episode_index.numel() else 0
+    out = torch.zeros(num_episodes, dtype=torch.float64, device=log_step_weight.device)
+    return out.index_add_(0, episode_index.long(), log_step_weight.to(torch.float64))
+
+
+def normalized_weights(log_weight: torch.Tensor) -> torch.Tensor:
+    """Self-normalised weights ``W_i / sum_j W_j``, computed as a softmax over ``log W``.
+
+    Args:
+        log_weight: ``log W`` of each sample, shape ``[N]``.
+
+    Returns:
+        Weights summing to 1 (float64); stable for ``log W`` values that differ by thousands.
+    """
+    return torch.softmax(log_weight.to(torch.float64), dim=-1)
+
+
+def effective_sample_size(log_weight: torch.Tensor) -> float:
+    r"""Kish effective sample size of importance weights given in log space.
+
+    .. math::
+
+        \mathrm{ESS} = (\sum_i W_i)^2 / \sum_i W_i^2
+        = \exp(2\,\mathrm{lse}(\log W) - \mathrm{lse}(2 \log W))
+
+    Args:
+        log_weight: ``log W`` of each sample, shape ``[N]``.
+
+    Returns:
+        ESS in ``[1, N]`` (``N`` for equal weights); ``0.0`` for an empty input.
+    """
+    log_weight = log_weight.to(torch.float64).reshape(-1)
+    if log_weight.numel() == 0:
+        return 0.0
+    lse = torch.logsumexp(log_weight, 0)
+    lse2 = torch.logsumexp(2 * log_weight, 0)
+    return float(math.exp(2 * lse.item() - lse2.item()))
