@@ -86,6 +86,10 @@ def test_factored_scoring_equals_naive_concatenation(name):
     torch.testing.assert_close(
         factored.logits(states), score_candidates_naive(model, states, candidates), rtol=1e-4, atol=1e-5
     )
+    with torch.no_grad():  # inference: plain MLPs run the buffered plan
+        torch.testing.assert_close(factored.logits(states), naive.logits(states), rtol=1e-4, atol=1e-5)
+        torch.testing.assert_close(factored(states), naive(states), rtol=1e-4, atol=1e-5)
+    assert factored._buffered
     # and both equal the model applied to each explicit pair
     pair = torch.cat([states[1], candidates[17]])
     assert factored.logits(states)[1, 17].item() == pytest.approx(model(pair[None]).item(), abs=1e-5)
@@ -104,6 +108,26 @@ def test_scorer_chunks_and_tracks_weight_updates():
     torch.testing.assert_close(
         scorer.logits(states), score_candidates_naive(model, states, candidates), rtol=1e-4, atol=1e-5
     )
+
+
+@pytest.mark.parametrize("head,activation", [("logit", "gelu"), ("two_class", "tanh"), ("logit", "silu")])
+@pytest.mark.parametrize("residual,depth", [(False, 0), (True, 1), (True, 2)])
+def test_buffered_inference_matches_module(head, activation, residual, depth):
+    torch.manual_seed(0)
+    if residual:
+        model = ResidualCriticalityMLP(9, width=16, num_blocks=2, block_depth=depth, head=head,
+                                       activation=activation, dropout=0.2).eval()
+    else:
+        model = CriticalityMLP(9, (16, 8), head=head, activation=activation, dropout=0.2).eval()
+    scorer = CandidateScorer(model, torch.rand(33, 3))
+    states = torch.randn(4, 6)
+    with torch.no_grad():
+        buffered = scorer.logits(states)
+        again = scorer.logits(states)  # reused workspace gives the same answer
+    assert scorer._buffered
+    torch.testing.assert_close(buffered, score_candidates_naive(model, states, scorer.candidates),
+                               rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(again, buffered)
 
 
 def test_scorer_falls_back_when_first_layer_is_normalised():

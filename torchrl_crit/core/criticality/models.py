@@ -12,6 +12,7 @@ Every network is ``trunk(first_linear(x))``: the split lets
 from __future__ import annotations
 
 import abc
+from collections.abc import Callable
 from typing import Any, Literal
 
 import torch
@@ -22,6 +23,31 @@ __all__ = ["ACTIVATIONS", "CriticalityMLP", "ResidualCriticalityMLP", "build_cri
 #: Activation names accepted by the networks.
 ACTIVATIONS = {"relu": nn.ReLU, "gelu": nn.GELU, "tanh": nn.Tanh, "silu": nn.SiLU}
 HEADS = ("two_class", "logit")
+
+#: In-place versions of the activations, for :meth:`buffered_trunk`.
+_INPLACE_ACTIVATIONS: dict[type, Callable[[torch.Tensor], torch.Tensor]] = {
+    nn.ReLU: torch.relu_,
+    nn.Tanh: torch.tanh_,
+    nn.GELU: torch.ops.aten.gelu_,
+    nn.SiLU: lambda x: nn.functional.silu(x, inplace=True),
+}
+
+#: ``buffer(rows, width, slot) -> Tensor``: a workspace reused across calls.
+BufferFn = Callable[[int, int, int], torch.Tensor]
+
+
+def _inplace(activation: nn.Module) -> Callable[[torch.Tensor], torch.Tensor]:
+    return _INPLACE_ACTIVATIONS[type(activation)]
+
+
+def _linear_into(linear: nn.Linear, x: torch.Tensor, out: torch.Tensor) -> torch.Tensor:
+    return torch.addmm(linear.bias, x, linear.weight.T, out=out)
+
+
+def _head_into_logit(head: nn.Linear, x: torch.Tensor, kind: str) -> torch.Tensor:
+    if kind == "two_class":  # l1 - l0 = x (w1 - w0) + (b1 - b0)
+        return torch.addmv(head.bias[1] - head.bias[0], x, head.weight[1] - head.weight[0])
+    return torch.addmv(head.bias[0], x, head.weight[0])
 
 
 def _activation(name: str) -> nn.Module:
@@ -52,9 +78,24 @@ class _CriticalityNet(nn.Module, abc.ABC):
     def in_features(self) -> int:
         return int(self.config["in_features"])
 
+    #: Whether :meth:`buffered_trunk` is available (eval-mode inference in reused buffers).
+    supports_buffered_inference: bool = False
+
     @abc.abstractmethod
     def trunk(self, pre_activation: torch.Tensor) -> torch.Tensor:
         """Everything after the first linear layer; returns the failure logit."""
+
+    def buffered_trunk(self, x: torch.Tensor, buffer: BufferFn) -> torch.Tensor:
+        """:meth:`trunk` in eval mode without autograd, writing into reused buffers.
+
+        Args:
+            x: first-layer output ``[rows, width]``, owned by the caller's slot 0 (overwritten).
+            buffer: ``buffer(rows, width, slot)`` returning a workspace tensor.
+
+        Returns:
+            Failure logits ``[rows]`` (a fresh tensor).
+        """
+        return self.trunk(x)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """Failure logit ``l`` of inputs ``x`` (shape ``[..., in_features]`` -> ``[...]``)."""
@@ -119,6 +160,18 @@ class CriticalityMLP(_CriticalityNet):
         self.hidden_layers = nn.Sequential(*layers)
         self.head = _head(hidden[-1], head)
         self.first_linear = None if input_layernorm else self.input_linear
+        self.supports_buffered_inference = not input_layernorm and activation in ACTIVATIONS
+
+    def buffered_trunk(self, x: torch.Tensor, buffer: BufferFn) -> torch.Tensor:
+        """:meth:`trunk` in reused buffers: ``addmm(out=...)`` and in-place activations."""
+        slot = 0
+        for layer in self.hidden_layers:
+            if isinstance(layer, nn.Linear):
+                slot = 1 - slot
+                x = _linear_into(layer, x, buffer(x.shape[0], layer.out_features, slot))
+            elif not isinstance(layer, nn.Dropout):  # dropout is the identity in eval mode
+                _inplace(layer)(x)
+        return _head_into_logit(self.head, x, self.head_kind)
 
     def trunk(self, pre_activation: torch.Tensor) -> torch.Tensor:
         """Failure logit from the first layer's output (or from raw input with LayerNorm)."""
@@ -193,6 +246,33 @@ class ResidualCriticalityMLP(_CriticalityNet):
         )
         self.final_norm = nn.LayerNorm(width)
         self.head = _head(width, head)
+        self.supports_buffered_inference = True
+
+    def buffered_trunk(self, x: torch.Tensor, buffer: BufferFn) -> torch.Tensor:
+        """:meth:`trunk` in reused buffers; the residual stream ``x`` is updated in place."""
+        rows, width = x.shape
+        normed, branch, inner = buffer(rows, width, 1), buffer(rows, width, 2), buffer(rows, width, 3)
+        mean, rstd = buffer(rows, 1, 4), buffer(rows, 1, 5)
+
+        def layer_norm(norm: nn.LayerNorm, source: torch.Tensor) -> torch.Tensor:
+            torch.ops.aten.native_layer_norm.out(
+                source, norm.normalized_shape, norm.weight, norm.bias, norm.eps,
+                out0=normed, out1=mean, out2=rstd,
+            )
+            return normed
+
+        for block in self.blocks:
+            layers = [m for m in block.body if not isinstance(m, nn.Dropout)]
+            h = layer_norm(layers[0], x)
+            linears = [m for m in layers[1:] if isinstance(m, nn.Linear)]
+            h = _linear_into(linears[0], h, branch)
+            if len(linears) == 2:
+                _inplace(layers[2])(h)
+                h = _linear_into(linears[1], h, inner)
+            else:
+                _inplace(block.act)(h)
+            x.add_(h)  # x + f(LN(x))
+        return _head_into_logit(self.head, layer_norm(self.final_norm, x), self.head_kind)
 
     def trunk(self, pre_activation: torch.Tensor) -> torch.Tensor:
         """Failure logit from the input projection's output."""

@@ -5,6 +5,10 @@ state part is computed once per state (``[B, H]``) and the candidate part once p
 set (``[K, H]``, cached); their broadcast sum ``[B, K, H]`` feeds the rest of the network as one
 ``[B*K, H]`` matrix. This saves the ``B*K*(D_s + D_p)*H`` multiply-adds of the naive
 concatenation and the ``[B, K, D_s + D_p]`` input copy, and gives the same logits.
+
+In eval mode without autograd the factored path also runs the rest of the network in reused
+workspace buffers (``addmm(out=...)`` and in-place activations): a fresh ``[B*K, H]`` tensor per
+layer costs page faults on first touch that are comparable to the GEMM itself on a CPU.
 """
 
 from __future__ import annotations
@@ -84,6 +88,8 @@ class CandidateScorer(nn.Module):
         self.max_rows = int(max_rows)
         self._cache_key: tuple | None = None
         self._candidate_projection: torch.Tensor | None = None
+        self._buffered = self.factored and getattr(model, "supports_buffered_inference", False)
+        self._workspace: dict[tuple[int, int, int], torch.Tensor] = {}
 
     @property
     def num_candidates(self) -> int:
@@ -121,9 +127,22 @@ class CandidateScorer(nn.Module):
             return score_candidates_naive(self.model, states, self.candidates)
         first = self.model.first_linear
         state_part = torch.addmm(first.bias, states, first.weight[:, : self.state_dim].T)  # W_s s + b
+        batch, num_candidates, hidden = states.shape[0], self.num_candidates, first.out_features
+        if self._buffered and not torch.is_grad_enabled() and not self.model.training:
+            x = self._buffer(batch * num_candidates, hidden, 0)
+            torch.add(state_part.unsqueeze(1), self._projection().unsqueeze(0),
+                      out=x.view(batch, num_candidates, hidden))  # (W_s s + b) + W_p p
+            return self.model.buffered_trunk(x, self._buffer).reshape(batch, num_candidates)
         pre = state_part.unsqueeze(1) + self._projection().unsqueeze(0)  # [B, K, H] = (W_s s + b) + W_p p
-        batch, num_candidates, hidden = pre.shape
         return self.model.trunk(pre.reshape(batch * num_candidates, hidden)).reshape(batch, num_candidates)
+
+    def _buffer(self, rows: int, width: int, slot: int) -> torch.Tensor:
+        """A workspace tensor ``[rows, width]`` kept across calls (``slot`` tells users apart)."""
+        key = (rows, width, slot)
+        if key not in self._workspace:
+            self._workspace[key] = torch.empty(rows, width, dtype=self.candidates.dtype,
+                                               device=self.candidates.device)
+        return self._workspace[key]
 
     def forward(self, states: torch.Tensor) -> torch.Tensor:
         """Failure probabilities ``C(s, p_k)``, shape ``[B, K]``."""
