@@ -30,7 +30,7 @@ test-fast: venv
 
 # The main job of the README.
 run: venv
-	$(PY) -m torchrl_crit.toy.density --output-dir runs/toy_density
+	$(VENV)/bin/crit-toy-density --config recipes/toy_density/paper.yaml --output-dir runs/toy_density
 
 bench: venv
 	$(PY) benchmarks/scoring.py

@@ -1,0 +1,1 @@
+"""Controlled toy experiments that explain the method (the information-density experiment)."""
