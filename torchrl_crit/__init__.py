@@ -1,11 +1,36 @@
 """torchrl-crit: criticality-guided importance sampling for finetuning robot policies.
 
-The public API is re-exported here; ``torchrl_crit.core`` needs only torch and tensordict.
+The environment-free core (``torchrl_crit.core``: torch + tensordict only) is imported eagerly;
+the TorchRL adapters (transforms, sampler, loss, routed policy, appliers) load on first use so
+that ``import torchrl_crit`` stays light.
 """
+
+import importlib
 
 from torchrl_crit.core import *  # noqa: F403
 from torchrl_crit.core import __all__ as _core_all
 
 __version__ = "0.1.0"
 
-__all__ = [*_core_all, "__version__"]
+#: Public name -> module of the lazily imported TorchRL adapters.
+_LAZY = {
+    "ApplyPerturbation": "torchrl_crit.transforms",
+    "CriticalPerturbation": "torchrl_crit.transforms",
+    "EpisodeWeightSampler": "torchrl_crit.samplers",
+    "assign_episode_log_weight": "torchrl_crit.samplers",
+    "AWACBCLoss": "torchrl_crit.objectives",
+    "monte_carlo_return": "torchrl_crit.objectives",
+    "RoutedPolicy": "torchrl_crit.modules",
+    "ActionNoise": "torchrl_crit.appliers",
+    "MujocoBodyForce": "torchrl_crit.appliers",
+    "PerturbationApplier": "torchrl_crit.appliers",
+}
+
+
+def __getattr__(name: str):
+    if name in _LAZY:
+        return getattr(importlib.import_module(_LAZY[name]), name)
+    raise AttributeError(f"module 'torchrl_crit' has no attribute {name!r}")
+
+
+__all__ = [*_core_all, *_LAZY, "__version__"]

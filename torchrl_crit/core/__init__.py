@@ -57,6 +57,7 @@ from torchrl_crit.core.routing import (
     route,
     sweep_routing_threshold,
 )
+from torchrl_crit.core.space import PerturbationSpace, cartesian_grid
 from torchrl_crit.core.weights import (
     accumulate_log_weight,
     effective_sample_size,
@@ -78,12 +79,14 @@ __all__ = [
     "LabeledSteps",
     "LastKLabeling",
     "PairedComparison",
+    "PerturbationSpace",
     "ProposalConfig",
     "ProposalDraw",
     "ResidualCriticalityMLP",
     "RoutingSweep",
     "accumulate_log_weight",
     "build_criticality_model",
+    "cartesian_grid",
     "criticality_metrics",
     "draw_from_proposal",
     "effective_sample_size",

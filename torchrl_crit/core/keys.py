@@ -26,6 +26,8 @@ EPISODE_LOG_WEIGHT = "episode_log_weight"
 FAILED = "failed"
 #: Binary training label of a criticality sample.
 LABEL = "label"
+#: Whether the finetuned policy acted (written by the routed policy).
+ROUTED_TO_FINETUNED = "routed_to_finetuned"
 
 __all__ = [
     "CRITICALITY",
@@ -38,4 +40,5 @@ __all__ = [
     "MAX_CRITICALITY",
     "PERTURBATION",
     "PERTURBATION_INDEX",
+    "ROUTED_TO_FINETUNED",
 ]

@@ -1,0 +1,232 @@
+"""CriticalPerturbation / ApplyPerturbation: TorchRL's transform contract plus statistics."""
+
+import math
+
+import numpy as np
+import pytest
+import torch
+from scipy import stats
+from tensordict import TensorDict
+from torchrl.envs import Compose, GymEnv, ParallelEnv, SerialEnv, TransformedEnv
+from torchrl.envs.utils import check_env_specs
+
+from torchrl_crit import (
+    ActionNoise,
+    ApplyPerturbation,
+    CandidateScorer,
+    CriticalityMLP,
+    CriticalPerturbation,
+    MujocoBodyForce,
+    PerturbationSpace,
+    ProposalConfig,
+    keys,
+    mixture_proposal,
+)
+
+pytest.importorskip("mujoco")
+
+OBS = 11  # Hopper-v5 observation size
+SPACE = PerturbationSpace.grid(3, dims=3)  # 27 force directions
+
+
+def _model(seed=0):
+    torch.manual_seed(seed)
+    return CriticalityMLP(OBS + 3, (16,)).eval()
+
+
+def _inner(scale=30.0):
+    return TransformedEnv(GymEnv("Hopper-v5"), ApplyPerturbation(MujocoBodyForce("torso", scale=scale), SPACE))
+
+
+def _crit(model=None, **kwargs):
+    return CriticalPerturbation(SPACE, model if model is not None else _model(), seed=0, **kwargs)
+
+
+def _full(**kwargs):
+    env = _inner()
+    env.append_transform(_crit(**kwargs))
+    return env
+
+
+# -- TorchRL's transform contract -------------------------------------------------------------
+def test_single_trans_env_check():
+    check_env_specs(_full())
+
+
+def test_serial_trans_env_check():
+    check_env_specs(SerialEnv(2, _full))
+
+
+@pytest.mark.slow
+def test_parallel_trans_env_check():
+    env = ParallelEnv(2, _full, mp_start_method="fork")
+    try:
+        check_env_specs(env)
+    finally:
+        env.close()
+
+
+def test_trans_serial_env_check():
+    env = TransformedEnv(SerialEnv(2, _inner), _crit())
+    check_env_specs(env)
+    td = env.rollout(10, break_when_any_done=False)
+    assert td["perturbation"].shape == (2, 10, 3)
+
+
+@pytest.mark.slow
+def test_trans_parallel_env_check():
+    env = TransformedEnv(ParallelEnv(2, _inner, mp_start_method="fork"), _crit())
+    try:
+        check_env_specs(env)
+        td = env.rollout(10, break_when_any_done=False)
+        assert td["perturbation"].shape == (2, 10, 3)
+    finally:
+        env.close()
+
+
+def test_transform_no_env():
+    t = _crit()
+    td = t(TensorDict({"observation": torch.randn(7, OBS)}, [7]))
+    assert td[keys.PERTURBATION].shape == (7, 3) and td[keys.PERTURBATION_INDEX].dtype == torch.long
+    assert (td[keys.MAX_CRITICALITY] >= td[keys.CRITICALITY]).all()
+    torch.testing.assert_close(td[keys.EPISODE_LOG_WEIGHT], td[keys.LOG_STEP_WEIGHT])
+    assert torch.equal(td[keys.PERTURBATION], SPACE.candidates[td[keys.PERTURBATION_INDEX]])
+
+
+def test_transform_compose():
+    t = Compose(_crit())
+    td = t(TensorDict({"observation": torch.randn(3, OBS)}, [3]))
+    assert keys.EPISODE_LOG_WEIGHT in td.keys()
+
+
+def test_out_keys_overridable():
+    names = ["p", "i", "c", "m", "lw", "lW"]
+    env = _inner()
+    env.append_transform(_crit(out_keys=names))
+    check_env_specs(env)
+    assert set(names) <= set(env.observation_spec.keys())
+
+
+# -- behaviour ---------------------------------------------------------------------------------
+def test_rollout_log_weights_are_exact_and_accumulate():
+    model = _model()
+    env = _full(model=model)
+    td = env.rollout(200, break_when_any_done=False)
+    scorer = CandidateScorer(model, SPACE.candidates)
+    # re-score each state exactly as the transform did (one state per call)
+    scores = torch.cat([scorer(td["observation"][t : t + 1].float()) for t in range(len(td))]).double()
+    q = mixture_proposal(scores, epsilon=0.01)
+    index = td[keys.PERTURBATION_INDEX]
+    live = index >= 0
+    expected = math.log(1 / 27) - q.gather(-1, index.clamp_min(0)[:, None]).squeeze(-1).log()
+    torch.testing.assert_close(td[keys.LOG_STEP_WEIGHT][live], expected[live], rtol=1e-10, atol=1e-12)
+    # the running log W restarts at every episode start and sums the step weights
+    starts = torch.ones(len(td), dtype=torch.bool)
+    starts[1:] = td["next", "done"][:-1].reshape(-1)
+    running = torch.zeros((), dtype=torch.float64)
+    for t in range(len(td)):
+        running = td[keys.LOG_STEP_WEIGHT][t] if starts[t] else running + td[keys.LOG_STEP_WEIGHT][t]
+        assert td[keys.EPISODE_LOG_WEIGHT][t].item() == pytest.approx(running.item(), abs=1e-9)
+    # no draw is made for a terminal state: the episode's log W is final in "next"
+    done = td["next", "done"].reshape(-1)
+    assert done.any()
+    assert (td["next", keys.PERTURBATION_INDEX][done] == -1).all()
+    torch.testing.assert_close(td["next", keys.EPISODE_LOG_WEIGHT][done], td[keys.EPISODE_LOG_WEIGHT][done])
+
+
+def test_uniform_mode_weights_are_one_and_mode_switches_in_place():
+    env = _full()
+    td = env.rollout(30, break_when_any_done=False)
+    assert td[keys.LOG_STEP_WEIGHT].abs().max() > 0
+    env.transform[-1].mode = "uniform"
+    td = env.rollout(30, break_when_any_done=False)
+    assert td[keys.LOG_STEP_WEIGHT].abs().max() < 1e-12
+    with pytest.raises(ValueError, match="mode"):
+        env.transform[-1].mode = "random"
+
+
+def test_uniform_mode_frequencies_match_natural_chi_square():
+    natural = torch.softmax(torch.linspace(-1, 1, 27, dtype=torch.float64), 0)
+    space = PerturbationSpace(SPACE.candidates, natural=natural)
+    t = CriticalPerturbation(space, _model(), mode="uniform", seed=1)
+    n = 60_000
+    td = t(TensorDict({"observation": torch.randn(n, OBS)}, [n]))
+    counts = torch.bincount(td[keys.PERTURBATION_INDEX], minlength=27).numpy()
+    assert stats.chisquare(counts, natural.numpy() * n).pvalue > 0.001
+    torch.testing.assert_close(td[keys.LOG_STEP_WEIGHT], torch.zeros(n, dtype=torch.float64))
+
+
+def test_guided_mode_frequencies_match_q_chi_square():
+    model = _model(3)
+    with torch.no_grad():
+        model.first_linear.weight[:, :OBS] = 0.0  # criticality independent of the state: q is constant
+    t = CriticalPerturbation(SPACE, model, proposal=ProposalConfig(epsilon=0.2), seed=2)
+    n = 60_000
+    td = t(TensorDict({"observation": torch.randn(n, OBS)}, [n]))
+    q = mixture_proposal(CandidateScorer(model, SPACE.candidates)(torch.zeros(1, OBS)).double(), epsilon=0.2)[0]
+    counts = torch.bincount(td[keys.PERTURBATION_INDEX], minlength=27).numpy()
+    assert stats.chisquare(counts, q.numpy() * n).pvalue > 0.001
+    expected = (torch.log(torch.tensor(1 / 27, dtype=torch.float64)) - q.log())[td[keys.PERTURBATION_INDEX]]
+    torch.testing.assert_close(td[keys.LOG_STEP_WEIGHT], expected)
+
+
+def test_guard_falls_back_to_natural_in_env():
+    model = _model(4)
+    with torch.no_grad():
+        model.head.bias[1] += 8.0  # every candidate very critical: gate open, weights << 1
+    t = CriticalPerturbation(SPACE, model, proposal=ProposalConfig.maniskill(), seed=0)
+    td = TensorDict({"observation": torch.randn(4, OBS),
+                     keys.EPISODE_LOG_WEIGHT: torch.full((4,), math.log(1e-3), dtype=torch.float64)}, [4])
+    out = t(td)
+    torch.testing.assert_close(out[keys.LOG_STEP_WEIGHT], torch.zeros(4, dtype=torch.float64))
+
+
+def test_force_pushes_the_torso_in_the_commanded_direction():
+    def forward_velocity(direction):
+        env = _inner(scale=200.0)
+        env.set_seed(0)
+        td = env.reset()
+        td["perturbation"] = torch.tensor([direction, 0.0, 0.0])
+        xs = []
+        for _ in range(5):
+            td["action"] = torch.zeros(3)
+            td = env.step(td)["next"].clone()
+            td["perturbation"] = torch.tensor([direction, 0.0, 0.0])
+            xs.append(env.base_env._env.unwrapped.data.qpos[0])
+        return xs[-1]
+
+    x_plus, x_zero, x_minus = forward_velocity(1.0), forward_velocity(0.0), forward_velocity(-1.0)
+    assert x_plus > x_zero + 0.01 and x_minus < x_zero - 0.01
+
+
+def test_action_noise_applier():
+    space = PerturbationSpace.grid(3, dims=3)
+    env = TransformedEnv(GymEnv("Hopper-v5"), ApplyPerturbation(ActionNoise(0.5), space))
+    td = env.reset()
+    td["action"] = torch.zeros(3)
+    td["perturbation"] = torch.tensor([1.0, -1.0, 0.0])
+    tin = env.transform.inv(td)
+    torch.testing.assert_close(tin["action"], torch.tensor([0.5, -0.5, 0.0]))
+
+
+def test_collector_and_multiprocess_collector():
+    from torchrl.collectors import Collector, MultiSyncCollector
+
+    collector = Collector(_full, policy=None, frames_per_batch=64, total_frames=128)
+    for batch in collector:
+        assert batch[keys.EPISODE_LOG_WEIGHT].dtype == torch.float64
+        assert (batch[keys.PERTURBATION_INDEX] >= 0).all()
+    collector.shutdown()
+    multi = MultiSyncCollector([_full, _full], policy=None, frames_per_batch=64, total_frames=64)
+    batches = list(multi)
+    multi.shutdown()
+    assert batches[0]["perturbation"].shape[-1] == 3 and batches[0].numel() == 64
+
+
+def test_bad_construction():
+    with pytest.raises(ValueError, match="candidates"):
+        CriticalPerturbation(SPACE, CandidateScorer(_model(), torch.rand(5, 3)))
+    with pytest.raises(ValueError, match="out_keys"):
+        CriticalPerturbation(SPACE, _model(), out_keys=["a"])
+    with pytest.raises(TypeError, match="applier"):
+        ApplyPerturbation(object(), SPACE)

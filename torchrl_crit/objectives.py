@@ -1,0 +1,193 @@
+r"""The paper's offline finetuning objective: AWAC advantage weights, a BC anchor, a value loss.
+
+.. math::
+
+    \mathcal{L}(\theta) = -\mathbb{E}_q\big[(\lambda_{aw}\,\omega(A) + \lambda_{bc})
+        \log \pi_\theta(a \mid s)\big] + \lambda_v\,\mathbb{E}_q\big[(V(s) - R)^2\big]
+        + \lambda_{aux} \mathcal{L}_{aux},
+    \qquad \omega(A)_i = N \frac{\exp(A_i / \beta)}{\sum_j \exp(A_j / \beta)}
+
+with ``A = R - V(s)`` (value detached) and ``R`` the return. ``omega`` is the AWAC weight
+normalised over the batch; the factor ``N`` makes its batch mean 1, so ``lambda_aw`` and
+``lambda_bc`` weigh the two terms on the same scale and ``beta -> inf`` gives
+``-(lambda_aw + lambda_bc) E[log pi]``, plain BC. Transitions are drawn by episode weight
+(:class:`~torchrl_crit.samplers.EpisodeWeightSampler`); the loss itself is unweighted.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from tensordict.nn import TensorDictModule
+from tensordict.utils import NestedKey
+from torchrl.objectives import LossModule
+from torchrl.objectives.value.functional import reward2go
+
+__all__ = ["AWACBCLoss", "monte_carlo_return"]
+
+
+def monte_carlo_return(
+    rollout: TensorDictBase,
+    *,
+    gamma: float,
+    reward_key: NestedKey = ("next", "reward"),
+    done_key: NestedKey = ("next", "done"),
+    out_key: NestedKey = "value_target",
+) -> TensorDictBase:
+    """Write the discounted return-to-go ``R_t = sum_k gamma^k r_{t+k}`` (TorchRL's ``reward2go``).
+
+    Args:
+        rollout: ``[..., T]`` transitions with time along the last batch dim.
+        gamma: discount factor.
+        reward_key: per-step reward (``[..., T, 1]``).
+        done_key: per-step episode end (``[..., T, 1]``).
+        out_key: where ``R`` is written (``[..., T, 1]``).
+
+    Returns:
+        ``rollout`` with ``out_key`` set.
+    """
+    reward = rollout.get(reward_key)
+    done = rollout.get(done_key).clone()
+    done[..., -1, :] = True  # close every trajectory at the end of the batch
+    rollout.set(out_key, reward2go(reward, done, gamma, time_dim=-2).reshape(reward.shape))
+    return rollout
+
+
+class AWACBCLoss(LossModule):
+    """AWAC + BC + value loss of the paper, with an optional auxiliary term.
+
+    Args:
+        actor_network: a TorchRL ``ProbabilisticActor`` (e.g. TanhNormal) with ``get_dist``.
+        value_network: a ``TensorDictModule`` writing the state value (key ``value``).
+
+    Keyword Args:
+        lambda_aw: weight of the advantage-weighted term.
+        lambda_bc: weight of the behaviour-cloning anchor (the trust region).
+        lambda_v: weight of the value loss.
+        lambda_aux: weight of the auxiliary term.
+        beta: AWAC temperature; larger is closer to plain BC.
+        aux_loss: ``fn(tensordict) -> (loss, metadata)`` for a domain term (e.g. crash hinge).
+        max_weight: optional cap on ``omega`` (after normalisation).
+
+    Examples:
+        >>> from torch import nn
+        >>> from tensordict.nn import NormalParamExtractor
+        >>> from torchrl.modules import ProbabilisticActor, TanhNormal
+        >>> net = TensorDictModule(nn.Sequential(nn.Linear(3, 4), NormalParamExtractor()),
+        ...                        in_keys=["observation"], out_keys=["loc", "scale"])
+        >>> actor = ProbabilisticActor(net, in_keys=["loc", "scale"], distribution_class=TanhNormal)
+        >>> value = TensorDictModule(nn.Linear(3, 1), in_keys=["observation"], out_keys=["state_value"])
+        >>> loss = AWACBCLoss(actor, value, beta=1.0)
+        >>> td = TensorDict({"observation": torch.randn(5, 3), "action": torch.rand(5, 2) * 1.8 - 0.9,
+        ...                  "value_target": torch.randn(5, 1)}, [5])
+        >>> sorted(k for k in loss(td).keys() if k.startswith("loss_"))
+        ['loss_aux', 'loss_policy', 'loss_value']
+    """
+
+    @dataclass
+    class _AcceptedKeys:
+        """Tensordict keys the loss reads; change them with ``loss.set_keys(...)``.
+
+        Attributes:
+            action: the action taken. Defaults to ``"action"``.
+            value: the state value written by the value network. Defaults to ``"state_value"``.
+            value_target: the return ``R``. Defaults to ``"value_target"``.
+        """
+
+        action: NestedKey = "action"
+        value: NestedKey = "state_value"
+        value_target: NestedKey = "value_target"
+
+    default_keys = _AcceptedKeys
+    tensor_keys: _AcceptedKeys
+
+    def __init__(
+        self,
+        actor_network: TensorDictModule,
+        value_network: TensorDictModule,
+        *,
+        lambda_aw: float = 1.0,
+        lambda_bc: float = 1.0,
+        lambda_v: float = 1.0,
+        lambda_aux: float = 0.0,
+        beta: float = 1.0,
+        aux_loss: Callable[[TensorDictBase], tuple[torch.Tensor, dict]] | None = None,
+        max_weight: float | None = None,
+    ) -> None:
+        super().__init__()
+        if beta <= 0:
+            raise ValueError(f"beta must be > 0, got {beta}")
+        if min(lambda_aw, lambda_bc, lambda_v, lambda_aux) < 0:
+            raise ValueError("lambda_aw, lambda_bc, lambda_v and lambda_aux must be >= 0")
+        if lambda_aux > 0 and aux_loss is None:
+            raise ValueError("lambda_aux > 0 needs an aux_loss function")
+        self.actor_network = actor_network
+        self.value_network = value_network
+        self.lambda_aw, self.lambda_bc, self.lambda_v, self.lambda_aux = lambda_aw, lambda_bc, lambda_v, lambda_aux
+        self.beta = beta
+        self.aux_loss = aux_loss
+        self.max_weight = max_weight
+
+    def _forward_value_estimator_keys(self, **kwargs) -> None:
+        """The loss uses stored returns, not a value estimator: nothing to forward."""
+
+    @property
+    def in_keys(self) -> list[NestedKey]:
+        keys = [self.tensor_keys.action, self.tensor_keys.value_target]
+        keys += [k for k in self.actor_network.in_keys if k not in keys]
+        keys += [k for k in self.value_network.in_keys if k not in keys]
+        return keys
+
+    # -- named sub-losses, each (loss, metadata) -------------------------------------------
+    def advantage_weights(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, dict]:
+        """``omega = N softmax(A / beta)`` with ``A = R - V(s)`` (no gradient)."""
+        with torch.no_grad():
+            value = self.value_network(tensordict.copy()).get(self.tensor_keys.value).reshape(-1)
+            target = tensordict.get(self.tensor_keys.value_target).reshape(-1).to(value.dtype)
+            advantage = target - value
+            weights = advantage.numel() * torch.softmax(advantage / self.beta, 0)  # N exp(A/b)/sum exp(A/b)
+            if self.max_weight is not None:
+                weights = weights.clamp_max(self.max_weight)
+        meta = {"advantage": advantage.mean(), "weight_max": weights.max(), "weight_min": weights.min()}
+        return weights, meta
+
+    def policy_loss(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, dict]:
+        """``-mean((lambda_aw * omega + lambda_bc) * log pi(a|s))``."""
+        weights, meta = self.advantage_weights(tensordict)
+        dist = self.actor_network.get_dist(tensordict.copy())
+        log_prob = dist.log_prob(tensordict.get(self.tensor_keys.action))
+        log_prob = log_prob.reshape(-1)
+        if not torch.isfinite(log_prob).all():
+            raise ValueError(
+                "log pi(a|s) is not finite: actions on the boundary of a TanhNormal's support "
+                "(|a| = 1) have zero density; clip stored actions slightly inside the bounds"
+            )
+        loss = -((self.lambda_aw * weights + self.lambda_bc) * log_prob).mean()
+        return loss, {**meta, "log_prob": log_prob.detach().mean()}
+
+    def value_loss(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, dict]:
+        """``lambda_v * mean((V(s) - R)^2)``."""
+        value = self.value_network(tensordict.copy()).get(self.tensor_keys.value).reshape(-1)
+        target = tensordict.get(self.tensor_keys.value_target).reshape(-1).to(value.dtype)
+        error = (value - target).pow(2).mean()
+        return self.lambda_v * error, {"value_mse": error.detach()}
+
+    def auxiliary_loss(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, dict]:
+        """``lambda_aux * L_aux`` from the ``aux_loss`` function (0 without one)."""
+        if self.aux_loss is None:
+            return torch.zeros(()), {}
+        loss, meta = self.aux_loss(tensordict)
+        return self.lambda_aux * loss, meta
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDict:
+        """All terms as ``loss_policy``, ``loss_value``, ``loss_aux`` plus metadata entries."""
+        loss_policy, meta_policy = self.policy_loss(tensordict)
+        loss_value, meta_value = self.value_loss(tensordict)
+        loss_aux, meta_aux = self.auxiliary_loss(tensordict)
+        out = {"loss_policy": loss_policy, "loss_value": loss_value, "loss_aux": loss_aux}
+        for name, value in {**meta_policy, **meta_value, **meta_aux}.items():
+            out[name] = torch.as_tensor(value).detach()
+        return TensorDict(out, batch_size=[])
