@@ -53,11 +53,11 @@ def unwrap_mujoco(env: Any) -> Any:
 
 
 class MujocoBodyForce:
-    """External force (or torque) ``scale * p`` on one MuJoCo body, in the world frame.
+    r"""External force (or torque) ``scale * p`` on one MuJoCo body, in the world frame.
 
     .. math::
 
-        \\texttt{xfrc\\_applied[body, 0:3]} = \\text{scale} \\cdot p \\quad (\\text{N})
+        \texttt{xfrc\_applied[body, 0:3]} = \text{scale} \cdot p \quad (\text{N})
 
     Args:
         body: name of the body the force acts on (e.g. ``"torso"``).

@@ -159,11 +159,13 @@ class AWACBCLoss(LossModule):
         weights, meta = self.advantage_weights(tensordict)
         dist = self.actor_network.get_dist(tensordict.copy())
         log_prob = dist.log_prob(tensordict.get(self.tensor_keys.action))
+        if log_prob.ndim > tensordict.ndim:  # per-dimension log densities: sum over the action dims
+            log_prob = log_prob.reshape(*tensordict.batch_size, -1).sum(-1)
         log_prob = log_prob.reshape(-1)
         if not torch.isfinite(log_prob).all():
             raise ValueError(
-                "log pi(a|s) is not finite: actions on the boundary of a TanhNormal's support "
-                "(|a| = 1) have zero density; clip stored actions slightly inside the bounds"
+                "log pi(a|s) is not finite: check the stored actions for NaN and for values "
+                "outside the distribution's support (clip them slightly inside the bounds)"
             )
         loss = -((self.lambda_aw * weights + self.lambda_bc) * log_prob).mean()
         return loss, {**meta, "log_prob": log_prob.detach().mean()}

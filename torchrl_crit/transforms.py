@@ -38,6 +38,8 @@ from torchrl_crit.core.space import PerturbationSpace
 
 __all__ = ["ApplyPerturbation", "CriticalPerturbation"]
 
+_UNIFORM = ProposalConfig.uniform()
+
 #: Order of :class:`CriticalPerturbation`'s ``out_keys``.
 DEFAULT_OUT_KEYS = (
     keys.PERTURBATION,
@@ -175,7 +177,7 @@ class CriticalPerturbation(Transform):
         self.mode = mode
         self.state_fn = state_fn
         self.generator = torch.Generator().manual_seed(seed) if seed is not None else None
-        self.register_buffer("_natural", space.natural_probs(), persistent=False)
+        self._natural = space.natural  # None = uniform (skips per-step validation of P)
 
     @property
     def mode(self) -> str:
@@ -195,12 +197,12 @@ class CriticalPerturbation(Transform):
     @property
     def active_proposal(self) -> ProposalConfig:
         """The proposal in use: :attr:`proposal` in guided mode, ``eps = 1`` in uniform mode."""
-        return self.proposal if self._mode == "guided" else ProposalConfig.uniform()
+        return self.proposal if self._mode == "guided" else _UNIFORM
 
     # -- the draw -------------------------------------------------------------------------
     def _state(self, tensordict: TensorDictBase) -> torch.Tensor:
-        parts = [tensordict.get(key).to(torch.float32) for key in self.in_keys]
-        state = torch.cat([p.reshape(*tensordict.batch_size, -1) for p in parts], -1)
+        parts = [tensordict.get(key).reshape(*tensordict.batch_size, -1) for key in self.in_keys]
+        state = (parts[0] if len(parts) == 1 else torch.cat(parts, -1)).to(torch.float32)
         return self.state_fn(state) if self.state_fn is not None else state
 
     def draw(self, tensordict: TensorDictBase, episode_log_weight: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
@@ -215,7 +217,8 @@ class CriticalPerturbation(Transform):
         """
         batch = tensordict.batch_size
         state = self._state(tensordict).reshape(-1, self.scorer.state_dim)
-        scores = self.scorer(state).to(torch.float64)  # [N, K]
+        scores32 = self.scorer(state)  # [N, K]
+        scores = scores32.to(torch.float64)
         prior = (
             torch.zeros(state.shape[0], dtype=torch.float64)
             if episode_log_weight is None
@@ -227,8 +230,8 @@ class CriticalPerturbation(Transform):
         values = (
             self.space.candidates[index],
             index,
-            scores.gather(-1, index[:, None]).squeeze(-1).float(),
-            scores.max(-1).values.float(),
+            scores32.gather(-1, index[:, None]).squeeze(-1),
+            scores32.amax(-1),
             sample.log_step_weight,
             prior + sample.log_step_weight,
         )
@@ -273,7 +276,7 @@ class CriticalPerturbation(Transform):
             prior = torch.zeros(batch, dtype=torch.float64)
         drawn = self.draw(next_tensordict, prior)
         done = next_tensordict.get("done", None)
-        if done is not None:
+        if done is not None and done.any():
             done = done.reshape(batch)
             drawn = self._where(~done, drawn, self._null_draw(batch, prior))
         next_tensordict.update(drawn)

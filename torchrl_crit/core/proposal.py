@@ -54,15 +54,16 @@ def _check_scores(scores: torch.Tensor) -> None:
         raise ValueError("scores has K = 0 candidates: the candidate set must not be empty")
     if not torch.is_floating_point(scores):
         raise ValueError(f"scores must be a floating tensor, got dtype {scores.dtype}")
+    if bool((torch.isfinite(scores) & (scores >= 0)).all()):  # one pass on the hot path
+        return
     if torch.isnan(scores).any():
         raise ValueError("scores contain NaN: check the criticality model's inputs")
-    if (scores < 0).any():
-        raise ValueError(
-            "scores must be non-negative criticality values C(s) in [0, 1]; got a minimum of "
-            f"{scores.min().item():.4g} (pass probabilities, not logits)"
-        )
     if torch.isinf(scores).any():
         raise ValueError("scores contain inf: pass probabilities C(s), not unbounded values")
+    raise ValueError(
+        "scores must be non-negative criticality values C(s) in [0, 1]; got a minimum of "
+        f"{scores.min().item():.4g} (pass probabilities, not logits)"
+    )
 
 
 def validate_natural(natural: torch.Tensor | None, num_candidates: int) -> torch.Tensor | None:
@@ -147,16 +148,22 @@ def mixture_proposal(
         natural_q = torch.full_like(scores64, 1.0 / num_candidates)
     else:
         natural_q = natural.to(scores64.device).expand_as(scores64)
+    use_natural = None
     if kappa == "exp":
         shaped = torch.softmax(beta * scores64, dim=-1)  # exp(beta C) / sum exp(beta C), stable
-        use_natural = torch.zeros(scores64.shape[:-1], dtype=torch.bool, device=scores64.device)
     else:
         total = scores64.sum(-1, keepdim=True)
-        use_natural = total.squeeze(-1) <= 0
-        shaped = scores64 / torch.where(total > 0, total, torch.ones_like(total))
+        if bool((total > 0).all()):
+            shaped = scores64 / total
+        else:  # rows with all-zero scores: no criticality signal, use P
+            use_natural = total.squeeze(-1) <= 0
+            shaped = scores64 / torch.where(total > 0, total, torch.ones_like(total))
     if gate_threshold is not None:
-        use_natural = use_natural | (scores64.amax(-1) <= gate_threshold)
+        gated = scores64.amax(-1) <= gate_threshold
+        use_natural = gated if use_natural is None else use_natural | gated
     q = (1.0 - epsilon) * shaped + epsilon * natural_q
+    if use_natural is None:
+        return q
     return torch.where(use_natural.unsqueeze(-1), natural_q, q)
 
 
@@ -204,7 +211,10 @@ def sample_proposal(
     q64 = q.to(torch.float64)
     flat_q = q64.reshape(-1, num_candidates)
     draws = 1 if num_samples is None else int(num_samples)
-    index = torch.multinomial(flat_q, draws, replacement=True, generator=generator)
+    cdf = flat_q.cumsum(-1)
+    uniform = torch.rand(flat_q.shape[0], draws, dtype=torch.float64, generator=generator)
+    # inverse CDF: P(index = k) = (cdf_k - cdf_{k-1}) / cdf_K = q_k
+    index = torch.searchsorted(cdf, uniform * cdf[:, -1:], right=True).clamp_max_(num_candidates - 1)
     index = index.reshape(*q.shape[:-1], draws)  # [..., draws]
     log_q = torch.gather(q64, -1, index).log()
     if natural is None:

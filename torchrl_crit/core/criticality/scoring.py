@@ -118,8 +118,10 @@ class CandidateScorer(nn.Module):
             )
         states = states.to(self.candidates.dtype)
         rows_per_chunk = max(1, self.max_rows // self.num_candidates)
-        out = [self._logits(chunk) for chunk in states.split(rows_per_chunk)]
-        logits = torch.cat(out)
+        if states.shape[0] <= rows_per_chunk:
+            logits = self._logits(states)
+        else:
+            logits = torch.cat([self._logits(chunk) for chunk in states.split(rows_per_chunk)])
         return logits.squeeze(0) if squeeze else logits
 
     def _logits(self, states: torch.Tensor) -> torch.Tensor:

@@ -1,0 +1,145 @@
+"""AWACBCLoss values and gradients; RoutedPolicy decisions."""
+
+import math
+
+import pytest
+import torch
+from tensordict import TensorDict
+from tensordict.nn import NormalParamExtractor, TensorDictModule
+from torch import nn
+from torchrl.modules import ProbabilisticActor, TanhNormal
+
+from torchrl_crit import AWACBCLoss, RoutedPolicy, keys, monte_carlo_return
+
+
+class _Affine(nn.Module):
+    def __init__(self, weight, bias=0.0):
+        super().__init__()
+        self.weight = nn.Parameter(torch.tensor(float(weight)))
+        self.bias = nn.Parameter(torch.tensor(float(bias)))
+
+    def forward(self, x):
+        return self.weight * x + self.bias
+
+
+class _LocScale(nn.Module):
+    def __init__(self):
+        super().__init__()
+        self.loc = _Affine(2.0)
+
+    def forward(self, x):
+        return self.loc(x), torch.ones_like(x)
+
+
+def _normal_actor():
+    net = TensorDictModule(_LocScale(), in_keys=["observation"], out_keys=["loc", "scale"])
+    return ProbabilisticActor(net, in_keys=["loc", "scale"], distribution_class=torch.distributions.Normal)
+
+
+def _value():
+    return TensorDictModule(_Affine(0.5), in_keys=["observation"], out_keys=["state_value"])
+
+
+def _batch():
+    return TensorDict({
+        "observation": torch.tensor([[1.0], [0.0], [-1.0]]),
+        "action": torch.tensor([[1.5], [0.5], [-2.0]]),
+        "value_target": torch.tensor([[1.0], [0.0], [-1.0]]),
+    }, [3])
+
+
+def test_loss_matches_hand_computation():
+    loss = AWACBCLoss(_normal_actor(), _value(), lambda_aw=0.7, lambda_bc=0.3, lambda_v=2.0, beta=0.5)
+    out = loss(_batch())
+    obs = torch.tensor([1.0, 0.0, -1.0])
+    act = torch.tensor([1.5, 0.5, -2.0])
+    ret = torch.tensor([1.0, 0.0, -1.0])
+    log_prob = -0.5 * (act - 2.0 * obs) ** 2 - 0.5 * math.log(2 * math.pi)
+    value = 0.5 * obs
+    adv = ret - value  # [0.5, 0, -0.5]
+    omega = 3 * torch.exp(adv / 0.5) / torch.exp(adv / 0.5).sum()
+    expected_policy = -((0.7 * omega + 0.3) * log_prob).mean()
+    expected_value = 2.0 * ((value - ret) ** 2).mean()
+    assert out["loss_policy"].item() == pytest.approx(expected_policy.item(), rel=1e-6)
+    assert out["loss_value"].item() == pytest.approx(expected_value.item(), rel=1e-6)
+    assert out["loss_aux"].item() == 0.0
+    assert out["weight_max"].item() == pytest.approx(omega.max().item(), rel=1e-6)
+
+
+def test_gradients_flow_only_where_intended():
+    actor, value = _normal_actor(), _value()
+    loss = AWACBCLoss(actor, value)
+    out = loss(_batch())
+    out["loss_policy"].backward()
+    assert all(p.grad is not None for p in actor.parameters())
+    assert all(p.grad is None for p in value.parameters())  # advantages are detached
+    actor.zero_grad(set_to_none=True)
+    loss(_batch())["loss_value"].backward()
+    assert all(p.grad is None for p in actor.parameters())
+    assert all(p.grad is not None for p in value.parameters())
+
+
+def test_large_beta_reduces_to_bc():
+    batch = _batch()
+    awac = AWACBCLoss(_normal_actor(), _value(), lambda_aw=0.6, lambda_bc=0.4, beta=1e9)(batch)
+    bc = AWACBCLoss(_normal_actor(), _value(), lambda_aw=0.0, lambda_bc=1.0)(batch)
+    assert awac["loss_policy"].item() == pytest.approx(bc["loss_policy"].item(), rel=1e-6)
+
+
+def test_tanh_normal_actor_and_aux_term():
+    net = TensorDictModule(nn.Sequential(nn.Linear(3, 4), NormalParamExtractor()),
+                           in_keys=["observation"], out_keys=["loc", "scale"])
+    actor = ProbabilisticActor(net, in_keys=["loc", "scale"], distribution_class=TanhNormal)
+    value = TensorDictModule(nn.Linear(3, 1), in_keys=["observation"], out_keys=["state_value"])
+    aux_calls = []
+
+    def aux(td):
+        aux_calls.append(1)
+        return td["observation"].pow(2).mean(), {"aux_metric": torch.tensor(1.0)}
+
+    loss = AWACBCLoss(actor, value, lambda_aux=0.5, aux_loss=aux)
+    td = TensorDict({"observation": torch.randn(8, 3), "action": torch.rand(8, 2) * 1.8 - 0.9,
+                     "value_target": torch.randn(8, 1)}, [8])
+    out = loss(td)
+    assert torch.isfinite(out["loss_policy"]) and out["loss_aux"] > 0 and aux_calls
+    with pytest.raises(ValueError, match="not finite"):
+        loss(td.set("action", torch.full((8, 2), float("nan"))))
+    with pytest.raises(ValueError, match="aux_loss"):
+        AWACBCLoss(actor, value, lambda_aux=1.0)
+
+
+def test_set_keys():
+    loss = AWACBCLoss(_normal_actor(), _value())
+    loss.set_keys(value_target="return")
+    td = _batch().rename_key_("value_target", "return")
+    assert torch.isfinite(loss(td)["loss_value"])
+
+
+def test_monte_carlo_return_with_sparse_terminal_reward():
+    reward = torch.zeros(1, 5, 1)
+    reward[0, 2] = -1.0  # failure at step 2 ends the first episode
+    done = torch.zeros(1, 5, 1, dtype=torch.bool)
+    done[0, 2] = True
+    td = TensorDict({"next": {"reward": reward, "done": done}}, [1, 5])
+    out = monte_carlo_return(td, gamma=0.9)["value_target"].reshape(-1)
+    torch.testing.assert_close(out, torch.tensor([-0.81, -0.9, -1.0, 0.0, 0.0]))
+
+
+def _const_policy(value):
+    return TensorDictModule(lambda obs: torch.full((*obs.shape[:-1], 2), float(value)),
+                            in_keys=["observation"], out_keys=["action"])
+
+
+def test_routed_policy_decisions():
+    policy = RoutedPolicy(_const_policy(0), _const_policy(1), tau=0.6)
+    td = TensorDict({"observation": torch.zeros(4, 3),
+                     keys.MAX_CRITICALITY: torch.tensor([0.0, 0.59, 0.6, 0.95])}, [4])
+    out = policy(td)
+    assert out[keys.ROUTED_TO_FINETUNED].tolist() == [False, False, True, True]
+    assert out["action"][:, 0].tolist() == [0.0, 0.0, 1.0, 1.0]
+    always = RoutedPolicy(_const_policy(0), _const_policy(1), tau=0.0)(td.clone())
+    assert always[keys.ROUTED_TO_FINETUNED].all()
+    with pytest.raises(KeyError, match="CriticalPerturbation"):
+        policy(TensorDict({"observation": torch.zeros(2, 3)}, [2]))
+    with pytest.raises(ValueError, match="tau"):
+        RoutedPolicy(_const_policy(0), _const_policy(1), tau=1.5)
