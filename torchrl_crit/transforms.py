@@ -35,6 +35,7 @@ from torchrl_crit.core import keys
 from torchrl_crit.core.criticality.scoring import CandidateScorer
 from torchrl_crit.core.proposal import ProposalConfig, sample_proposal
 from torchrl_crit.core.space import PerturbationSpace
+from torchrl_crit.core.two_stage import CellPartition, TwoStageProposal
 
 __all__ = ["ApplyPerturbation", "CriticalPerturbation"]
 
@@ -134,6 +135,11 @@ class CriticalPerturbation(Transform):
         state_fn: optional map from the concatenated observation to the criticality state.
         seed: seed of the transform's own generator; ``None`` uses torch's global RNG (seed it,
             or give each collector worker its own seed).
+        partition: draw with the two-stage proposal over these cells instead of scoring every
+            candidate (:class:`~torchrl_crit.core.two_stage.TwoStageProposal`); the weights stay
+            exact. ``max_criticality`` is then the larger of the stage-1 maximum over cell
+            representatives and the maximum over the chosen cell: a lower bound of the true max.
+        cell_epsilon: stage-1 floor of the two-stage proposal (default: ``proposal.epsilon``).
 
     Examples:
         >>> from torchrl.envs import GymEnv, TransformedEnv, Compose
@@ -159,6 +165,8 @@ class CriticalPerturbation(Transform):
         out_keys: Sequence[str] | None = None,
         state_fn: Callable[[torch.Tensor], torch.Tensor] | None = None,
         seed: int | None = None,
+        partition: CellPartition | None = None,
+        cell_epsilon: float | None = None,
     ) -> None:
         in_keys = list(in_keys) if in_keys is not None else ["observation"]
         out_keys = list(out_keys) if out_keys is not None else list(DEFAULT_OUT_KEYS)
@@ -178,6 +186,13 @@ class CriticalPerturbation(Transform):
         self.state_fn = state_fn
         self.generator = torch.Generator().manual_seed(seed) if seed is not None else None
         self._natural = space.natural  # None = uniform (skips per-step validation of P)
+        self.partition = partition
+        self.cell_epsilon = cell_epsilon
+        self._two_stage: dict[str, TwoStageProposal] = {}
+        self.rep_scorer = (
+            CandidateScorer(self.scorer.model, partition.representatives_for(space.candidates))
+            if partition is not None else None
+        )
 
     @property
     def mode(self) -> str:
@@ -217,13 +232,15 @@ class CriticalPerturbation(Transform):
         """
         batch = tensordict.batch_size
         state = self._state(tensordict).reshape(-1, self.scorer.state_dim)
-        scores32 = self.scorer(state)  # [N, K]
-        scores = scores32.to(torch.float64)
         prior = (
             torch.zeros(state.shape[0], dtype=torch.float64)
             if episode_log_weight is None
             else episode_log_weight.reshape(-1).to(torch.float64)
         )
+        if self.partition is not None:
+            return self._draw_two_stage(batch, state, prior)
+        scores32 = self.scorer(state)  # [N, K]
+        scores = scores32.to(torch.float64)
         q = self.active_proposal.proposal(scores, natural=self._natural, episode_log_weight=prior)
         sample = sample_proposal(q, natural=self._natural, generator=self.generator)
         index = sample.index
@@ -235,6 +252,30 @@ class CriticalPerturbation(Transform):
             sample.log_step_weight,
             prior + sample.log_step_weight,
         )
+        return self._pack(batch, values)
+
+    def _two_stage_proposal(self) -> TwoStageProposal:
+        if self._mode not in self._two_stage:
+            config = self.active_proposal
+            cell_eps = self.cell_epsilon if self._mode == "guided" else None
+            self._two_stage[self._mode] = TwoStageProposal(self.space, self.partition, config, cell_epsilon=cell_eps)
+        return self._two_stage[self._mode]
+
+    def _draw_two_stage(self, batch: torch.Size, state: torch.Tensor, prior: torch.Tensor) -> dict[str, torch.Tensor]:
+        out = self._two_stage_proposal().draw(
+            self.rep_scorer, self.scorer, state, episode_log_weight=prior, generator=self.generator
+        )
+        values = (
+            self.space.candidates[out.index],
+            out.index,
+            out.criticality,
+            torch.maximum(out.max_criticality_stage1, out.max_criticality_cell),
+            out.log_step_weight,
+            prior + out.log_step_weight,
+        )
+        return self._pack(batch, values)
+
+    def _pack(self, batch: torch.Size, values: tuple) -> dict[str, torch.Tensor]:
         return {
             key: value.reshape(batch + value.shape[1:])
             for key, value in zip(self.out_keys, values, strict=True)

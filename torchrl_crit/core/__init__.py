@@ -58,6 +58,7 @@ from torchrl_crit.core.routing import (
     sweep_routing_threshold,
 )
 from torchrl_crit.core.space import PerturbationSpace, cartesian_grid
+from torchrl_crit.core.two_stage import CellPartition, TwoStageDraw, TwoStageProposal
 from torchrl_crit.core.weights import (
     accumulate_log_weight,
     effective_sample_size,
@@ -70,6 +71,7 @@ __all__ = [
     "KAPPAS",
     "PRESETS",
     "CandidateScorer",
+    "CellPartition",
     "CriticalityMLP",
     "CriticalityModule",
     "CriticalityPreset",
@@ -84,6 +86,8 @@ __all__ = [
     "ProposalDraw",
     "ResidualCriticalityMLP",
     "RoutingSweep",
+    "TwoStageDraw",
+    "TwoStageProposal",
     "accumulate_log_weight",
     "build_criticality_model",
     "cartesian_grid",

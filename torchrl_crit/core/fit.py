@@ -258,7 +258,7 @@ def fit_criticality(
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
             optimizer.step()
-            total += float(loss) * len(batch)
+            total += loss.item() * len(batch)
             seen += len(batch)
         val_probs = predict_proba(model, val_x).numpy()
         val_ap = float(skm.average_precision_score(val_y.numpy(), val_probs))

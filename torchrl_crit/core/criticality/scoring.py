@@ -146,6 +146,37 @@ class CandidateScorer(nn.Module):
                                                device=self.candidates.device)
         return self._workspace[key]
 
+    def subset_logits(self, states: torch.Tensor, candidate_index: torch.Tensor) -> torch.Tensor:
+        """Failure logits of a different subset of candidates per state.
+
+        Args:
+            states: ``[B, D_s]``.
+            candidate_index: ``[B, S]`` indices into :attr:`candidates` (e.g. one cell each).
+
+        Returns:
+            Logits ``[B, S]``.
+        """
+        if states.ndim != 2 or candidate_index.shape[0] != states.shape[0]:
+            raise ValueError("states must be [B, D_s] and candidate_index [B, S] with the same B")
+        states = states.to(self.candidates.dtype)
+        batch, size = candidate_index.shape
+        if not self.factored:
+            pairs = torch.cat([states.unsqueeze(1).expand(batch, size, states.shape[-1]),
+                               self.candidates[candidate_index]], -1)
+            return self.model(pairs.reshape(batch * size, -1)).reshape(batch, size)
+        first = self.model.first_linear
+        state_part = torch.addmm(first.bias, states, first.weight[:, : self.state_dim].T)  # W_s s + b
+        pre = state_part.unsqueeze(1) + self._projection()[candidate_index]  # + W_p p for the subset
+        pre = pre.reshape(batch * size, -1)
+        if self._buffered and not torch.is_grad_enabled() and not self.model.training:
+            return self.model.buffered_trunk(pre, self._buffer).reshape(batch, size)
+        return self.model.trunk(pre).reshape(batch, size)
+
+    def subset(self, states: torch.Tensor, candidate_index: torch.Tensor) -> torch.Tensor:
+        """Failure probabilities of a per-state subset of candidates, ``[B, S]``."""
+        with torch.no_grad():
+            return torch.sigmoid(self.subset_logits(states, candidate_index))
+
     def forward(self, states: torch.Tensor) -> torch.Tensor:
         """Failure probabilities ``C(s, p_k)``, shape ``[B, K]``."""
         with torch.no_grad():
