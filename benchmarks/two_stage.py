@@ -8,6 +8,8 @@ Part 2 - estimator variance: InvertedPendulum-v5 under a fixed PD controller, a 
 pole every step from a 20^3 force grid (8,000 candidates, 25 N per unit), 50-step episodes
 (failure: the pole falls). A criticality model (7 -> 64 -> 64 -> 2) is trained on uniform
 rollouts (last-5-steps labels); then the failure rate is estimated by importance sampling with
+the per-step ManiSkill proposal (softmax(3C), eps 0.01, gate 0.5, guard 1e-2; ``--proposal go2``
+for kappa = C, eps 0.01) with
 the single-stage and the two-stage proposal (5^3 cells of 64) and by plain Monte Carlo, and for
 each the number of episodes needed for a 20% relative CI half-width is reported.
 
@@ -81,7 +83,10 @@ FORCE_SCALE = 25.0
 HORIZON = 50
 
 
-def make_env(space, model, mode, partition, seed, num_envs=8):
+PROPOSALS = {"maniskill": ProposalConfig.maniskill, "go2": ProposalConfig.go2}
+
+
+def make_env(space, model, mode, partition, seed, num_envs=8, proposal="maniskill"):
     from torchrl.envs import DoubleToFloat, GymEnv, SerialEnv, StepCounter, TransformedEnv
 
     from torchrl_crit import ApplyPerturbation, CriticalPerturbation, MujocoBodyForce
@@ -93,7 +98,7 @@ def make_env(space, model, mode, partition, seed, num_envs=8):
         return env
 
     env = TransformedEnv(SerialEnv(num_envs, inner), CriticalPerturbation(
-        space, model, mode=mode, partition=partition, seed=seed, proposal=ProposalConfig(epsilon=0.1)))
+        space, model, mode=mode, partition=partition, seed=seed, proposal=PROPOSALS[proposal]()))
     env.set_seed(seed)
     return env
 
@@ -134,7 +139,7 @@ def collect_episodes(env, episodes: int):
     return out
 
 
-def variance(episodes: int) -> None:
+def variance(episodes: int, proposal: str) -> None:
     space = PerturbationSpace.grid(20, dims=3)
     part = CellPartition.from_grid(space, cells_per_dim=5)
     torch.manual_seed(0)
@@ -157,7 +162,7 @@ def variance(episodes: int) -> None:
                                         ("IS single-stage (8,000 scored)", "guided", None, 3),
                                         ("IS two-stage (125 + 64 scored)", "guided", part, 4)):
         t0 = time.perf_counter()
-        data = collect_episodes(make_env(space, model, mode, partition, seed), episodes)
+        data = collect_episodes(make_env(space, model, mode, partition, seed, proposal=proposal), episodes)
         wall = time.perf_counter() - t0
         failed = torch.tensor(data["failed"], dtype=torch.float64)
         log_w = None if mode == "uniform" else torch.tensor(data["log_w"], dtype=torch.float64)
@@ -166,13 +171,13 @@ def variance(episodes: int) -> None:
         var = float(values.var(correction=1))
         n_needed = 1.96**2 * var / (0.2 * est.rate) ** 2 if est.rate > 0 else math.inf
         rows.append((name, est, var, n_needed, wall, len(failed)))
-    print(f"\nInvertedPendulum-v5 push domain, {episodes} episodes per estimator")
-    print("| estimator | failure rate [95% CI] | failures seen | per-episode variance | "
+    print(f"\nInvertedPendulum-v5 push domain, {episodes} episodes per estimator, proposal {proposal}")
+    print("| estimator | failure rate [95% CI] | failures seen | ESS | per-episode variance | "
           "episodes for 20% half-width | wall s |")
-    print("|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|")
     for name, est, var, n_needed, wall, n in rows:
         print(f"| {name} | {est.rate:.4f} [{est.low:.4f}, {est.high:.4f}] | {est.n_failures}/{n} | "
-              f"{var:.2e} | {n_needed:,.0f} | {wall:.0f} |")
+              f"{est.ess:,.0f} | {var:.2e} | {n_needed:,.0f} | {wall:.0f} |")
     print(f"variance ratio two-stage / single-stage: {rows[2][2] / rows[1][2]:.2f}")
 
 
@@ -180,11 +185,13 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--part", choices=["cost", "variance", "both"], default="both")
     parser.add_argument("--episodes", type=int, default=600)
+    parser.add_argument("--proposal", choices=sorted(PROPOSALS), default="maniskill",
+                        help="per-step proposal (maniskill: softmax(3C), gate 0.5, guard 1e-2)")
     args = parser.parse_args()
     if args.part in ("cost", "both"):
         decision_cost()
     if args.part in ("variance", "both"):
-        variance(args.episodes)
+        variance(args.episodes, args.proposal)
 
 
 if __name__ == "__main__":

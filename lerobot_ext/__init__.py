@@ -1,4 +1,38 @@
 """LeRobot side of torchrl-crit: demonstration selection, samplers, routed policy, hub export.
 
-Builds on :mod:`torchrl_crit.core` only (never on the TorchRL adapters).
+Builds on :mod:`torchrl_crit.core` only (never on the TorchRL adapters). Modules that import
+LeRobot load on first use, so ``import lerobot_ext`` stays light.
 """
+
+import importlib
+
+#: Public name -> module.
+_LAZY = {
+    "EpisodeInitialStates": "lerobot_ext.initial_state",
+    "extract_initial_states": "lerobot_ext.initial_state",
+    "state_hash": "lerobot_ext.initial_state",
+    "RoboTwinConfig": "lerobot_ext.selection",
+    "Selection": "lerobot_ext.selection",
+    "SelectionConfig": "lerobot_ext.selection",
+    "audit_seed_disjoint": "lerobot_ext.selection",
+    "demonstration_proposal": "lerobot_ext.selection",
+    "failure_density": "lerobot_ext.selection",
+    "random_selection": "lerobot_ext.selection",
+    "robotwin_selection": "lerobot_ext.selection",
+    "select_demonstrations": "lerobot_ext.selection",
+    "push_curated_dataset": "lerobot_ext.hub",
+    "write_curated_dataset": "lerobot_ext.hub",
+    "WeightedEpisodeSampler": "lerobot_ext.sampler",
+    "CritSampleWeighter": "lerobot_ext.weighting",
+    "CritRoutedConfig": "lerobot_ext.routed_policy",
+    "CritRoutedPolicy": "lerobot_ext.routed_policy",
+}
+
+
+def __getattr__(name: str):
+    if name in _LAZY:
+        return getattr(importlib.import_module(_LAZY[name]), name)
+    raise AttributeError(f"module 'lerobot_ext' has no attribute {name!r}")
+
+
+__all__ = list(_LAZY)

@@ -1,0 +1,390 @@
+"""LeRobot integration on real LeRobotDatasets built locally (several tasks, state + image)."""
+
+import json
+import math
+import os
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from scipy import stats
+
+pytest.importorskip("lerobot")
+
+from lerobot.datasets.lerobot_dataset import LeRobotDataset  # noqa: E402
+
+from lerobot_ext.hub import push_curated_dataset, write_curated_dataset  # noqa: E402
+from lerobot_ext.initial_state import extract_initial_states  # noqa: E402
+from lerobot_ext.sampler import WeightedEpisodeSampler  # noqa: E402
+from lerobot_ext.selection import (  # noqa: E402
+    MANIFEST_NAME,
+    RoboTwinConfig,
+    Selection,
+    SelectionConfig,
+    audit_seed_disjoint,
+    demonstration_proposal,
+    failure_density,
+    random_selection,
+    robotwin_priorities,
+    robotwin_selection,
+    select_demonstrations,
+)
+from lerobot_ext.weighting import CritSampleWeighter  # noqa: E402
+
+TASKS = ["pick the cube", "place the cube", "push the button"]
+FRAMES = 6
+
+
+def build_dataset(root: Path, episodes: int = 12, repo_id: str = "local/crit_toy", image: bool = True) -> LeRobotDataset:
+    features = {
+        "observation.state": {"dtype": "float32", "shape": (4,), "names": None},
+        "observation.environment_state": {"dtype": "float32", "shape": (6,), "names": None},
+        "action": {"dtype": "float32", "shape": (2,), "names": None},
+    }
+    if image:
+        features["observation.images.cam"] = {"dtype": "image", "shape": (3, 16, 16),
+                                              "names": ["channels", "height", "width"]}
+    ds = LeRobotDataset.create(repo_id=repo_id, root=root, fps=10, use_videos=False, features=features)
+    rng = np.random.default_rng(0)
+    for ep in range(episodes):
+        s0 = np.concatenate([[ep], rng.random(5)]).astype(np.float32)  # env state: first dim = episode id
+        for f in range(FRAMES):
+            frame = {
+                "observation.state": rng.random(4, dtype=np.float32),
+                "observation.environment_state": s0 + f,  # only frame 0 holds s0
+                "action": rng.random(2, dtype=np.float32),
+                "task": TASKS[ep % len(TASKS)],
+            }
+            if image:
+                frame["observation.images.cam"] = rng.random((3, 16, 16), dtype=np.float32)
+            ds.add_frame(frame)
+        ds.save_episode()
+    ds.finalize()
+    return LeRobotDataset(repo_id, root=root)
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory):
+    return build_dataset(tmp_path_factory.mktemp("lr") / "toy")
+
+
+# -- initial states ----------------------------------------------------------------------------
+def test_initial_states_from_first_frame(dataset):
+    pool = extract_initial_states(dataset)
+    assert pool.source == "observation.environment_state"
+    assert len(pool) == 12 and pool.task[:3] == TASKS
+    first = dataset.hf_dataset[0]["observation.environment_state"]
+    torch.testing.assert_close(pool.states[0], torch.as_tensor(first))
+    assert pool.states[:, 0].tolist() == list(range(12))  # the first frame of every episode
+    padded = extract_initial_states(dataset, feature="observation.state", pad_to=92)
+    assert padded.states.shape == (12, 92) and (padded.states[:, 4:] == 0).all()
+
+
+def test_initial_states_errors_and_table(dataset):
+    with pytest.raises(ValueError, match="observation.environment_state"):
+        extract_initial_states(dataset, feature="observation.sim_state")
+    table = {e: np.full(3, e) for e in range(12)}
+    pool = extract_initial_states(dataset, table=table)
+    assert pool.source == "table" and pool.states[5].tolist() == [5.0, 5.0, 5.0]
+    with pytest.raises(ValueError, match="no entry"):
+        extract_initial_states(dataset, table={0: [1.0]})
+    with pytest.raises(ValueError, match="padded dimension"):
+        extract_initial_states(dataset, pad_to=3)
+
+
+# -- selection ---------------------------------------------------------------------------------
+def test_q_matches_formula_with_stratification():
+    scores = torch.tensor([0.1, 0.9, 0.5, 0.2, 0.2, 0.8], dtype=torch.float64)
+    tasks = ["a", "a", "a", "b", "b", "b"]
+    q = demonstration_proposal(scores, tasks, epsilon=0.2)
+    # task a: q_a = 0.2/3 + 0.8 * c / 1.5 ; weight N_a / N = 1/2
+    expected_a = 0.5 * (0.2 / 3 + 0.8 * scores[:3] / 1.5)
+    expected_b = 0.5 * (0.2 / 3 + 0.8 * scores[3:] / 1.2)
+    torch.testing.assert_close(q, torch.cat([expected_a, expected_b]))
+    flat = demonstration_proposal(scores, tasks, epsilon=0.2, stratify=False)
+    torch.testing.assert_close(flat, 0.2 / 6 + 0.8 * scores / scores.sum())
+
+
+def test_selection_frequencies_and_task_shares(dataset):
+    pool = extract_initial_states(dataset)
+    scores = torch.linspace(0.05, 0.95, 12, dtype=torch.float64)
+    sel = select_demonstrations(pool, scores, SelectionConfig(num_demos=30_000, epsilon=0.1, seed=1))
+    q = demonstration_proposal(scores, pool.task, epsilon=0.1)
+    counts = np.zeros(12)
+    counts[sel.episode_index] = sel.multiplicity
+    # stratification: every task gets its share (1/3) of the draws exactly
+    for t in range(3):
+        assert counts[t::3].sum() == 10_000
+        expected = (q[t::3] / q[t::3].sum()).numpy() * 10_000
+        assert stats.chisquare(counts[t::3], expected).pvalue > 0.001
+    torch.testing.assert_close(torch.as_tensor(sel.q), q[sel.episode_index])
+    torch.testing.assert_close(torch.as_tensor(sel.weight), (1 / 12) / q[sel.episode_index])
+    again = select_demonstrations(pool, scores, SelectionConfig(num_demos=30_000, epsilon=0.1, seed=1))
+    assert np.array_equal(again.multiplicity, sel.multiplicity)
+
+
+def test_selection_with_a_model_and_without_replacement(dataset):
+    from torchrl_crit import make_criticality_model
+
+    pool = extract_initial_states(dataset, pad_to=92)
+    model = make_criticality_model("libero").eval()
+    sel = select_demonstrations(pool, lambda s: torch.sigmoid(model(s)),
+                                SelectionConfig(num_demos=9, replacement=False))
+    assert (sel.multiplicity == 1).all() and len(sel.episode_index) == 9
+    with pytest.raises(ValueError, match="without replacement"):
+        select_demonstrations(pool, torch.rand(12), SelectionConfig(num_demos=13, replacement=False))
+    control = random_selection(pool, 9, seed=0)
+    assert control.arm == "random" and len(set(control.episode_index.tolist())) == 9
+
+
+def test_robotwin_scoring_properties(dataset):
+    pool = extract_initial_states(dataset)
+    failed_states = pool.states[[0, 1]] + 0.01  # failures right next to episodes 0 and 1
+    failed_tasks = [pool.task[0], pool.task[1]]
+    density = failure_density(pool.states, pool.task, failed_states, failed_tasks, n_neighbors=1)
+    assert density[0] == 1.0 and density[1] == 1.0  # closest demo of its task
+    assert density[2::3].abs().sum() == 0  # the task without failures
+    config = RoboTwinConfig(num_demos=3000, seed=0)
+    score = torch.linspace(0, 1, 12, dtype=torch.float64)
+    priority = robotwin_priorities(score, pool.task, config)
+    assert (priority >= 1).all() and (priority <= 1 + config.strength).all()
+    for t in range(3):
+        assert priority[t::3].max() / priority[t::3].min() <= config.max_weight_ratio + 1e-9
+    sel = robotwin_selection(pool, torch.rand(12, generator=torch.Generator().manual_seed(0)),
+                             failed_states, failed_tasks, config)
+    q = np.zeros(12)
+    q[sel.episode_index] = sel.q
+    for t in range(3):  # uniform floor: q_t(i) >= 0.35 / N_t inside every bucket
+        q_t = q[t::3] / q[t::3].sum()
+        assert (q_t >= 0.35 / 4 - 1e-12).all()
+    assert sel.replay_fraction == 0.1 and sel.arm == "robotwin"
+
+
+def test_manifest_round_trip(tmp_path, dataset):
+    pool = extract_initial_states(dataset)
+    sel = select_demonstrations(pool, torch.rand(12), SelectionConfig(num_demos=20), dataset=dataset)
+    path = sel.save(tmp_path / MANIFEST_NAME)
+    back = Selection.load(path)
+    assert np.array_equal(back.episode_index, sel.episode_index)
+    assert np.array_equal(back.multiplicity, sel.multiplicity)
+    np.testing.assert_allclose(back.q, sel.q)
+    assert back.s0_hash == sel.s0_hash and back.source["repo_id"] == "local/crit_toy"
+    assert back.source["revision"] and back.config["num_demos"] == 20
+    with pytest.raises(ValueError, match="manifest"):
+        (tmp_path / "bad.json").write_text(json.dumps({"format": "x"}))
+        Selection.load(tmp_path / "bad.json")
+
+
+def test_audit_fails_loudly_on_overlap():
+    audit_seed_disjoint([("t", 1), ("t", 2)], [("t", 3), ("u", 1)])
+    with pytest.raises(ValueError, match="both the training and the evaluation"):
+        audit_seed_disjoint([("t", 1), ("t", 2)], [("t", 2)])
+
+
+# -- curated dataset and hub -------------------------------------------------------------------
+def test_curated_dataset_loads_with_manifest_and_card(tmp_path, dataset):
+    pool = extract_initial_states(dataset)
+    sel = select_demonstrations(pool, torch.linspace(0, 1, 12), SelectionConfig(num_demos=6, replacement=False),
+                                dataset=dataset)
+    out = tmp_path / "curated"
+    curated = write_curated_dataset(dataset, sel, out, repo_id="local/crit_toy_curated")
+    reloaded = LeRobotDataset("local/crit_toy_curated", root=out)
+    assert reloaded.meta.total_episodes == len(sel.episode_index) == 6
+    assert reloaded.num_frames == 6 * FRAMES
+    # the curated episodes are the selected ones, in order, with the same s0
+    cur_pool = extract_initial_states(reloaded)
+    assert cur_pool.hashes() == sel.s0_hash
+    manifest = Selection.load(out / "meta" / MANIFEST_NAME)
+    assert manifest.curated_episode_index.tolist() == list(range(6))
+    assert "criticality" in (out / "README.md").read_text()
+    assert curated.meta.total_episodes == 6
+    with pytest.raises(ValueError, match="exists"):
+        write_curated_dataset(dataset, sel, out, repo_id="x/y")
+    assert not list(tmp_path.glob(".*partial"))
+
+
+def test_push_uses_env_token_and_lerobot_push(tmp_path, dataset, monkeypatch):
+    pool = extract_initial_states(dataset)
+    sel = random_selection(pool, 4, dataset=dataset)
+    curated = write_curated_dataset(dataset, sel, tmp_path / "c", repo_id="someone/crit_toy_curated")
+    monkeypatch.delenv("HF_TOKEN", raising=False)
+    monkeypatch.delenv("HUGGING_FACE_HUB_TOKEN", raising=False)
+    with pytest.raises(RuntimeError, match="HF_TOKEN"):
+        push_curated_dataset(curated)
+    calls = []
+    import huggingface_hub
+
+    def record(name):
+        def fn(self, *args, **kwargs):
+            calls.append((name, kwargs))
+            return huggingface_hub.hf_api.RepoUrl("https://huggingface.co/datasets/someone/crit_toy_curated") \
+                if name == "create_repo" else None
+        return fn
+
+    for name in ("create_repo", "upload_folder", "upload_large_folder", "create_branch", "create_tag",
+                 "delete_tag"):
+        monkeypatch.setattr(huggingface_hub.HfApi, name, record(name))
+    cards = []
+    monkeypatch.setattr(huggingface_hub.RepoCard, "push_to_hub",
+                        lambda self, **kw: cards.append((str(self), kw)))
+    secret = "hf_test_secret_token_123"
+    monkeypatch.setenv("HF_TOKEN", secret)
+    push_curated_dataset(curated, private=True)
+    names = [c[0] for c in calls]
+    assert "create_repo" in names and any(n.startswith("upload") for n in names)
+    create = dict(calls)["create_repo"]
+    assert create.get("repo_id") == "someone/crit_toy_curated" and create.get("private") is True
+    assert cards and "arm: **random**" in cards[0][0]  # the selection card is what the hub gets
+    for path in (tmp_path / "c").rglob("*"):
+        if path.is_file():
+            assert secret.encode() not in path.read_bytes(), path
+
+
+# -- training sampler and weighter -------------------------------------------------------------
+def _sampler(**kwargs):
+    starts = [0, 10, 20, 30]
+    ends = [10, 20, 30, 40]
+    return WeightedEpisodeSampler(starts, ends, **kwargs)
+
+
+def test_weighted_sampler_frequencies_and_replay():
+    s = _sampler(episode_weights={0: 1.0, 2: 3.0}, seed=0)
+    counts = np.zeros(4)
+    for _ in range(200):
+        for i in s:
+            counts[i // 10] += 1
+    assert counts[1] == 0 and counts[3] == 0
+    assert stats.chisquare(counts[[0, 2]], np.array([0.25, 0.75]) * counts.sum()).pvalue > 0.001
+    replay = _sampler(episode_weights={0: 1.0}, replay_fraction=0.2, seed=0)
+    counts = np.zeros(4)
+    for _ in range(300):
+        for i in replay:
+            counts[i // 10] += 1
+    expected = np.array([0.8 + 0.05, 0.05, 0.05, 0.05]) * counts.sum()
+    assert stats.chisquare(counts, expected).pvalue > 0.001
+
+
+def test_weighted_sampler_is_resumable_and_respects_drops():
+    a = _sampler(episode_weights={0: 1.0, 1: 1.0}, seed=3, drop_n_last_frames=4)
+    first = list(a)
+    assert all((i % 10) < 6 for i in first)  # last 4 frames of each episode never drawn
+    epoch1 = list(a)
+    b = _sampler(episode_weights={0: 1.0, 1: 1.0}, seed=3, drop_n_last_frames=4)
+    b.load_state_dict({"epoch": 1, "start_index": 5})
+    assert list(b) == epoch1[5:]
+    c = _sampler(episode_weights={0: 1.0, 1: 1.0}, seed=3, drop_n_last_frames=4)
+    assert list(c) == first  # (seed, epoch) determines the order
+    with pytest.raises(ValueError, match="nothing to sample"):
+        _sampler(episode_weights={})
+    with pytest.raises(ValueError, match="does not have"):
+        _sampler(episode_weights={9: 1.0})
+
+
+def test_crit_sample_weighter_values():
+    w = CritSampleWeighter({0: 2.0, 1: 0.0}, {0: 10, 1: 10, 2: 20}, replay_fraction=0.1)
+    weights, _ = w.compute_batch_weights({"episode_index": torch.tensor([0, 1, 2])})
+    m_bar = (2.0 * 10) / 40
+    torch.testing.assert_close(weights, torch.tensor([0.9 * 2.0 / m_bar + 0.1, 0.1, 0.1]))
+
+
+# -- routed policy ------------------------------------------------------------------------------
+def _tiny_act(seed):
+    from lerobot.configs.types import FeatureType, PolicyFeature
+    from lerobot.policies.act.configuration_act import ACTConfig
+    from lerobot.policies.act.modeling_act import ACTPolicy
+
+    torch.manual_seed(seed)
+    cfg = ACTConfig(
+        input_features={"observation.state": PolicyFeature(type=FeatureType.STATE, shape=(4,)),
+                        "observation.environment_state": PolicyFeature(type=FeatureType.ENV, shape=(6,))},
+        output_features={"action": PolicyFeature(type=FeatureType.ACTION, shape=(2,))},
+        chunk_size=4, n_action_steps=4, dim_model=16, n_heads=2, dim_feedforward=32, n_encoder_layers=1,
+        n_decoder_layers=1, use_vae=False, pretrained_backbone_weights=None, device="cpu")
+    return ACTPolicy(cfg).eval()
+
+
+def _threshold_model():
+    """C(s0) = sigmoid(10 (s0[0] - 0.5)): states with first entry > 0.5 are critical."""
+    from torchrl_crit import CriticalityMLP
+
+    model = CriticalityMLP(6, (1,), head="logit")
+    with torch.no_grad():
+        model.input_linear.weight.zero_()
+        model.input_linear.weight[0, 0] = 1.0
+        model.input_linear.bias.zero_()
+        model.head.weight.fill_(10.0)
+        model.head.bias.fill_(-5.0)
+    return model.eval()
+
+
+def test_routed_policy_decisions_queues_and_round_trip(tmp_path):
+    from lerobot_ext.routed_policy import CritRoutedConfig, CritRoutedPolicy
+
+    base, fine = _tiny_act(0), _tiny_act(1)
+    policy = CritRoutedPolicy(CritRoutedConfig(tau=0.5, state_feature="observation.environment_state"),
+                              base_policy=base, finetuned_policy=fine, criticality=_threshold_model())
+    env_state = torch.zeros(3, 6)
+    env_state[:, 0] = torch.tensor([0.1, 0.9, 0.45])
+    batch = {"observation.state": torch.randn(3, 4), "observation.environment_state": env_state}
+    policy.reset()
+    actions = [policy.select_action(batch) for _ in range(6)]
+    assert policy.use_finetuned.tolist() == [False, True, False]
+    # routed actions equal each policy's own actions for its envs, queues unmixed over a chunk
+    base.reset(), fine.reset()
+    ref_base = [base.select_action(batch) for _ in range(6)]
+    ref_fine = [fine.select_action(batch) for _ in range(6)]
+    for a, rb, rf in zip(actions, ref_base, ref_fine):
+        torch.testing.assert_close(a[[0, 2]], rb[[0, 2]])
+        torch.testing.assert_close(a[1], rf[1])
+    # the decision is made once per episode: a later state does not change it
+    later = {**batch, "observation.environment_state": torch.ones(3, 6)}
+    policy.select_action(later)
+    assert policy.use_finetuned.tolist() == [False, True, False]
+    policy.reset()
+    policy.select_action(later)
+    assert policy.use_finetuned.all()
+    # save / load
+    policy.save_pretrained(tmp_path / "routed")
+    loaded = CritRoutedPolicy.from_pretrained(tmp_path / "routed")
+    assert loaded.config.tau == 0.5 and loaded.config.base_type == "act"
+    loaded.reset(), policy.reset()
+    torch.testing.assert_close(loaded.select_action(batch), policy.select_action(batch))
+
+
+# -- lerobot-crit-train end to end ---------------------------------------------------------------
+@pytest.mark.slow
+def test_lerobot_crit_train_with_act_follows_manifest_weights(tmp_path):
+    import subprocess
+    import sys
+
+    source = build_dataset(tmp_path / "src", episodes=6, repo_id="local/crit_src", image=False)
+    pool = extract_initial_states(source)
+    sel = select_demonstrations(pool, torch.tensor([0.01, 0.01, 0.9, 0.9, 0.5, 0.01]),
+                                SelectionConfig(num_demos=40, epsilon=0.05, stratify=False, seed=0), dataset=source)
+    curated_root = tmp_path / "curated"
+    write_curated_dataset(source, sel, curated_root, repo_id="local/crit_curated")
+    trace = tmp_path / "trace.txt"
+    cmd = [
+        sys.executable, "-m", "lerobot_ext.train",
+        "--dataset.repo_id=local/crit_curated", f"--dataset.root={curated_root}",
+        "--policy.type=act", "--policy.dim_model=16", "--policy.n_heads=2", "--policy.dim_feedforward=32",
+        "--policy.n_encoder_layers=1", "--policy.n_decoder_layers=1", "--policy.use_vae=false",
+        "--policy.chunk_size=4", "--policy.n_action_steps=4", "--policy.pretrained_backbone_weights=null",
+        "--policy.device=cpu", "--policy.push_to_hub=false", "--wandb.enable=false",
+        "--batch_size=8", "--steps=20", "--num_workers=0", "--save_freq=20", "--log_freq=5",
+        f"--output_dir={tmp_path / 'out'}", f"--crit.trace={trace}",
+    ]
+    env = {**os.environ, "HF_HUB_OFFLINE": "1", "HF_DATASETS_OFFLINE": "1"}
+    result = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=600)
+    assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
+    assert (tmp_path / "out" / "checkpoints").exists()
+    frames = np.array([int(x) for x in trace.read_text().split()])
+    assert len(frames) >= 100  # 20 steps of 8 over 18-frame epochs (last batch of an epoch is short)
+    curated = LeRobotDataset("local/crit_curated", root=curated_root)
+    episode = np.searchsorted(np.asarray(curated.meta.episodes["dataset_to_index"]), frames, side="right")
+    counts = np.bincount(episode, minlength=curated.meta.total_episodes)
+    expected = sel.multiplicity / sel.multiplicity.sum()  # equal lengths: frames follow multiplicity
+    assert stats.chisquare(counts, expected * counts.sum()).pvalue > 0.001
+    heavy = int(np.argmax(sel.multiplicity))
+    assert counts[heavy] == counts.max() or math.isclose(counts[heavy], counts.max(), abs_tol=3)
