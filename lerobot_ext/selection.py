@@ -413,9 +413,9 @@ def robotwin_selection(
     *,
     dataset: Any | None = None,
 ) -> Selection:
-    """The RoboTwin recipe: score mix, capped-sigmoid priorities, per-task buckets with a floor.
+    r"""The RoboTwin recipe: score mix, capped-sigmoid priorities, per-task buckets with a floor.
 
-    Within task bucket ``t``: :math:`q_t(i) = \\text{floor}/N_t + (1 - \\text{floor})\\, p_i / \\sum_t p`.
+    Within task bucket ``t``: :math:`q_t(i) = \text{floor}/N_t + (1 - \text{floor})\, p_i / \sum_t p`.
     """
     config = config or RoboTwinConfig()
     crit = torch.as_tensor(criticality, dtype=torch.float64).reshape(-1)
