@@ -36,14 +36,15 @@ TASKS = ["pick the cube", "place the cube", "push the button"]
 FRAMES = 6
 
 
-def build_dataset(root: Path, episodes: int = 12, repo_id: str = "local/crit_toy", image: bool = True) -> LeRobotDataset:
+def build_dataset(root: Path, episodes: int = 12, repo_id: str = "local/crit_toy", image: bool = True,
+                  image_size: int = 16) -> LeRobotDataset:
     features = {
         "observation.state": {"dtype": "float32", "shape": (4,), "names": None},
         "observation.environment_state": {"dtype": "float32", "shape": (6,), "names": None},
         "action": {"dtype": "float32", "shape": (2,), "names": None},
     }
     if image:
-        features["observation.images.cam"] = {"dtype": "image", "shape": (3, 16, 16),
+        features["observation.images.cam"] = {"dtype": "image", "shape": (3, image_size, image_size),
                                               "names": ["channels", "height", "width"]}
     ds = LeRobotDataset.create(repo_id=repo_id, root=root, fps=10, use_videos=False, features=features)
     rng = np.random.default_rng(0)
@@ -57,7 +58,7 @@ def build_dataset(root: Path, episodes: int = 12, repo_id: str = "local/crit_toy
                 "task": TASKS[ep % len(TASKS)],
             }
             if image:
-                frame["observation.images.cam"] = rng.random((3, 16, 16), dtype=np.float32)
+                frame["observation.images.cam"] = rng.random((3, image_size, image_size), dtype=np.float32)
             ds.add_frame(frame)
         ds.save_episode()
     ds.finalize()
@@ -388,3 +389,39 @@ def test_lerobot_crit_train_with_act_follows_manifest_weights(tmp_path):
     assert stats.chisquare(counts, expected * counts.sum()).pvalue > 0.001
     heavy = int(np.argmax(sel.multiplicity))
     assert counts[heavy] == counts.max() or math.isclose(counts[heavy], counts.max(), abs_tol=3)
+
+
+@pytest.mark.slow
+def test_lerobot_crit_train_with_tiny_smolvla_and_sample_weighting(tmp_path):
+    """SmolVLA runs offline with a tiny local backbone; the crit SampleWeighter is used."""
+    import subprocess
+    import sys
+
+    pytest.importorskip("transformers")
+    from tiny_smolvlm import build_tiny_smolvlm
+
+    vlm = build_tiny_smolvlm(tmp_path / "vlm")
+    source = build_dataset(tmp_path / "src", episodes=6, repo_id="local/smol_src", image=True, image_size=64)
+    sel = select_demonstrations(extract_initial_states(source), torch.tensor([0.01, 0.01, 0.9, 0.9, 0.5, 0.01]),
+                                SelectionConfig(num_demos=40, stratify=False), dataset=source)
+    write_curated_dataset(source, sel, tmp_path / "cur", repo_id="local/smol_cur")
+    trace = tmp_path / "trace.txt"
+    cmd = [
+        sys.executable, "-m", "lerobot_ext.train", "--dataset.repo_id=local/smol_cur",
+        f"--dataset.root={tmp_path / 'cur'}", "--policy.type=smolvla", f"--policy.vlm_model_name={vlm}",
+        "--policy.load_vlm_weights=false", "--policy.chunk_size=10", "--policy.n_action_steps=10",
+        "--policy.resize_imgs_with_padding=[64,64]", "--policy.num_steps=2", "--policy.device=cpu",
+        "--policy.push_to_hub=false", "--wandb.enable=false", "--batch_size=4", "--steps=4", "--num_workers=0",
+        "--save_freq=4", "--log_freq=1", f"--output_dir={tmp_path / 'out'}", f"--crit.trace={trace}",
+        "--sample_weighting.type=crit",
+    ]
+    env = {**os.environ, "HF_HUB_OFFLINE": "1", "HF_DATASETS_OFFLINE": "1"}
+    result = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=600)
+    log = result.stdout + result.stderr
+    assert result.returncode == 0, log[-4000:]
+    assert "Creating sample weighter: crit" in log
+    assert len(trace.read_text().split()) >= 16
+    from lerobot.policies.smolvla.modeling_smolvla import SmolVLAPolicy
+
+    checkpoint = next((tmp_path / "out" / "checkpoints").glob("*/pretrained_model"))
+    assert SmolVLAPolicy.from_pretrained(checkpoint) is not None
