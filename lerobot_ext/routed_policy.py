@@ -28,8 +28,9 @@ from torch import Tensor, nn
 
 from torchrl_crit.core.fit import load_criticality, save_criticality
 from torchrl_crit.core.labels import right_pad
+from torchrl_crit.core.routing import RoutingSweep, sweep_routing_threshold
 
-__all__ = ["CritRoutedConfig", "CritRoutedPolicy"]
+__all__ = ["CritRoutedConfig", "CritRoutedPolicy", "tau_per_suite"]
 
 CRITICALITY_FILE = "criticality.pt"
 
@@ -185,3 +186,21 @@ class CritRoutedPolicy(PreTrainedPolicy):
         policy = cls(config, base_policy=base, finetuned_policy=finetuned, criticality=criticality)
         policy.eval()
         return policy
+
+
+def tau_per_suite(records: dict[str, dict[str, Any]], *, thresholds: Any = None) -> dict[str, RoutingSweep]:
+    """Sweep ``tau`` separately for each suite from per-episode validation records.
+
+    Args:
+        records: ``{suite: {"criticality": [N], "base_failed": [N], "finetuned_failed": [N]}}``
+            (optionally ``"log_weight"``) from rollouts of both policies on the same states.
+        thresholds: the grid (default ``torchrl_crit.DEFAULT_THRESHOLDS``).
+
+    Returns:
+        ``{suite: RoutingSweep}``; ``sweep.tau`` goes into ``CritRoutedConfig(tau=...)``.
+    """
+    return {
+        suite: sweep_routing_threshold(r["criticality"], r["base_failed"], r["finetuned_failed"],
+                                       r.get("log_weight"), thresholds=thresholds)
+        for suite, r in records.items()
+    }

@@ -353,6 +353,17 @@ def test_routed_policy_decisions_queues_and_round_trip(tmp_path):
     torch.testing.assert_close(loaded.select_action(batch), policy.select_action(batch))
 
 
+def test_tau_per_suite():
+    from lerobot_ext.routed_policy import tau_per_suite
+
+    sweeps = tau_per_suite({
+        "libero_10": {"criticality": [0.95, 0.2], "base_failed": [1, 0], "finetuned_failed": [0, 1]},
+        "libero_goal": {"criticality": [0.1, 0.3], "base_failed": [1, 1], "finetuned_failed": [0, 0]},
+    }, thresholds=[0.0, 0.5, 0.9, 1.0])
+    assert sweeps["libero_10"].tau == 0.5 and sweeps["libero_10"].failure_rate == 0.0
+    assert sweeps["libero_goal"].tau == 0.0
+
+
 # -- lerobot-crit-train end to end ---------------------------------------------------------------
 @pytest.mark.slow
 def test_lerobot_crit_train_with_act_follows_manifest_weights(tmp_path):
@@ -389,6 +400,12 @@ def test_lerobot_crit_train_with_act_follows_manifest_weights(tmp_path):
     assert stats.chisquare(counts, expected * counts.sum()).pvalue > 0.001
     heavy = int(np.argmax(sel.multiplicity))
     assert counts[heavy] == counts.max() or math.isclose(counts[heavy], counts.max(), abs_tol=3)
+    # plain lerobot-train works on the curated dataset too
+    plain = [sys.executable, "-m", "lerobot.scripts.lerobot_train",
+             *[c for c in cmd[3:] if not c.startswith(("--crit.", "--output_dir", "--steps"))],
+             "--steps=2", f"--output_dir={tmp_path / 'plain'}"]
+    result = subprocess.run(plain, capture_output=True, text=True, env=env, timeout=600)
+    assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
 
 
 @pytest.mark.slow
