@@ -4,7 +4,7 @@ Builds on :mod:`torchrl_crit.core` only (never on the TorchRL adapters). Modules
 LeRobot load on first use, so ``import lerobot_ext`` stays light.
 """
 
-import importlib
+from torchrl_crit.core.lazy import lazy_getattr
 
 #: Public name -> module.
 _LAZY = {
@@ -29,10 +29,6 @@ _LAZY = {
 }
 
 
-def __getattr__(name: str):
-    if name in _LAZY:
-        return getattr(importlib.import_module(_LAZY[name]), name)
-    raise AttributeError(f"module 'lerobot_ext' has no attribute {name!r}")
-
+__getattr__ = lazy_getattr("lerobot_ext", _LAZY)
 
 __all__ = list(_LAZY)

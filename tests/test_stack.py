@@ -44,3 +44,17 @@ def test_core_imports_no_simulator_or_lerobot():
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     assert out.returncode == 0, out.stdout + out.stderr
+
+
+def test_lerobot_ext_never_imports_the_torchrl_adapters():
+    import subprocess
+    import sys
+
+    code = (
+        "import sys, lerobot_ext.selection, lerobot_ext.sampler, lerobot_ext.hub, lerobot_ext.weighting,"
+        " lerobot_ext.routed_policy, lerobot_ext.train;"
+        "bad = [m for m in ('torchrl_crit.transforms', 'torchrl_crit.samplers', 'torchrl_crit.objectives',"
+        " 'torchrl_crit.modules', 'torchrl_crit.appliers') if m in sys.modules]; print(bad); sys.exit(1 if bad else 0)"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert out.returncode == 0, out.stdout[-2000:] + out.stderr[-2000:]

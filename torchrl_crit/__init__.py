@@ -5,10 +5,9 @@ the TorchRL adapters (transforms, sampler, loss, routed policy, appliers) load o
 that ``import torchrl_crit`` stays light.
 """
 
-import importlib
-
 from torchrl_crit.core import *  # noqa: F403
 from torchrl_crit.core import __all__ as _core_all
+from torchrl_crit.core.lazy import lazy_getattr
 
 __version__ = "0.1.0"
 
@@ -27,10 +26,6 @@ _LAZY = {
 }
 
 
-def __getattr__(name: str):
-    if name in _LAZY:
-        return getattr(importlib.import_module(_LAZY[name]), name)
-    raise AttributeError(f"module 'torchrl_crit' has no attribute {name!r}")
-
+__getattr__ = lazy_getattr("torchrl_crit", _LAZY)
 
 __all__ = [*_core_all, *_LAZY, "__version__"]

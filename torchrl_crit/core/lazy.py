@@ -1,0 +1,28 @@
+"""Lazy re-exports: a package-level ``__getattr__`` that imports a name's module on first use."""
+
+from __future__ import annotations
+
+import importlib
+from collections.abc import Callable, Mapping
+from typing import Any
+
+__all__ = ["lazy_getattr"]
+
+
+def lazy_getattr(package: str, names: Mapping[str, str]) -> Callable[[str], Any]:
+    """A module ``__getattr__`` resolving ``names[name]`` (a module path) on first access.
+
+    Args:
+        package: the package's name, for the error message.
+        names: public name -> module that defines it.
+
+    Returns:
+        The ``__getattr__`` function to assign in the package's ``__init__``.
+    """
+
+    def __getattr__(name: str) -> Any:
+        if name in names:
+            return getattr(importlib.import_module(names[name]), name)
+        raise AttributeError(f"module {package!r} has no attribute {name!r}")
+
+    return __getattr__
