@@ -19,6 +19,7 @@ Usage: python benchmarks/two_stage.py [--part cost|variance|both] [--episodes 60
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import math
 import time
 
@@ -28,9 +29,7 @@ from torch.utils import benchmark
 
 from torchrl_crit import (
     CellPartition,
-    CriticalityMLP,
     FitConfig,
-    LastKLabeling,
     PerturbationSpace,
     ProposalConfig,
     TwoStageProposal,
@@ -39,6 +38,8 @@ from torchrl_crit import (
     make_criticality_model,
     sample_proposal,
 )
+from torchrl_crit.domains.gym_force import GymForceConfig, GymForceDomain
+from torchrl_crit.rollouts import collect_episodes
 
 
 # -- part 1 --------------------------------------------------------------------------------
@@ -79,28 +80,7 @@ def decision_cost(rounds: int = 7, min_time: float = 2.0) -> None:
 
 # -- part 2 --------------------------------------------------------------------------------
 GAINS = torch.tensor([1.0, 10.0, 1.0, 2.0])  # a = clip(k . obs): a PD balance controller
-FORCE_SCALE = 25.0
-HORIZON = 50
-
-
 PROPOSALS = {"maniskill": ProposalConfig.maniskill, "go2": ProposalConfig.go2}
-
-
-def make_env(space, model, mode, partition, seed, num_envs=8, proposal="maniskill"):
-    from torchrl.envs import DoubleToFloat, GymEnv, SerialEnv, StepCounter, TransformedEnv
-
-    from torchrl_crit import ApplyPerturbation, CriticalPerturbation, MujocoBodyForce
-
-    def inner():
-        env = TransformedEnv(GymEnv("InvertedPendulum-v5"), DoubleToFloat())
-        env.append_transform(StepCounter(max_steps=HORIZON))
-        env.append_transform(ApplyPerturbation(MujocoBodyForce("pole", scale=FORCE_SCALE), space))
-        return env
-
-    env = TransformedEnv(SerialEnv(num_envs, inner), CriticalPerturbation(
-        space, model, mode=mode, partition=partition, seed=seed, proposal=PROPOSALS[proposal]()))
-    env.set_seed(seed)
-    return env
 
 
 def pd_policy():
@@ -108,64 +88,41 @@ def pd_policy():
                             in_keys=["observation"], out_keys=["action"])
 
 
-def collect_episodes(env, episodes: int):
-    """Roll out until ``episodes`` complete episodes; per episode: failed, log W, steps."""
+def run_episodes(domain, model, mode, proposal, seed, episodes, num_envs=8):
     from torchrl.collectors import Collector
 
-    frames = episodes * HORIZON
-    per_batch = env.batch_size.numel() * HORIZON * 4
-    total = per_batch * (2 * frames // per_batch + 1)
-    collector = Collector(env, pd_policy(), frames_per_batch=per_batch, total_frames=total)
-    out = {"failed": [], "log_w": [], "obs": [], "pert": [], "ep": [], "t": []}
-    done_eps, ep_offset = 0, 0
-    for batch in collector:
-        batch = batch.reshape(-1)
-        traj = batch["collector", "traj_ids"]
-        for tid in torch.unique(traj):
-            sel = batch[traj == tid]
-            if not bool(sel["next", "done"][-1]) or bool(sel["step_count"][0] != 0):
-                continue  # keep whole episodes only
-            out["failed"].append(bool(sel["next", "terminated"].any()))
-            out["log_w"].append(float(sel["next", "episode_log_weight"][-1]))
-            out["obs"].append(sel["observation"])
-            out["pert"].append(sel["perturbation"])
-            out["ep"].append(torch.full((len(sel),), ep_offset))
-            out["t"].append(torch.arange(len(sel)))
-            ep_offset += 1
-            done_eps += 1
-        if done_eps >= episodes:
-            break
-    collector.shutdown()
-    return out
+    def factory(total):
+        env = domain.make_env(model, mode=mode, proposal=PROPOSALS[proposal](), seed=seed, num_envs=num_envs)
+        return Collector(env, pd_policy(), frames_per_batch=num_envs * 200, total_frames=total)
+
+    return collect_episodes(factory, episodes, domain.failed, desc=f"{mode} seed {seed}")
 
 
 def variance(episodes: int, proposal: str) -> None:
-    space = PerturbationSpace.grid(20, dims=3)
-    part = CellPartition.from_grid(space, cells_per_dim=5)
+    config = GymForceConfig(force_scale=25.0, points_per_dim=20, horizon=50, last_k=5, negative_keep=0.2)
+    single = GymForceDomain(config)
+    two_stage = GymForceDomain(dataclasses.replace(config, cells_per_dim=5))
     torch.manual_seed(0)
     start = time.perf_counter()
     # 1. uniform rollouts train the criticality model
-    placeholder = CriticalityMLP(4 + 3, (64, 64)).eval()
-    train = collect_episodes(make_env(space, placeholder, "uniform", part, seed=1), episodes)
-    failed = torch.tensor(train["failed"])
-    labels = LastKLabeling(last_k=5, negative_keep=0.2, full_length=None)(
-        torch.cat(train["ep"]), torch.cat(train["t"]), failed.long())
-    inputs = torch.cat([torch.cat(train["obs"]), torch.cat(train["pert"])], -1)[labels.step_index]
-    model = CriticalityMLP(4 + 3, (64, 64))
+    train = run_episodes(two_stage, single.make_criticality_model().eval(), "uniform", proposal, 1, episodes)
+    labels = single.labeling(train.steps["episode"], train.steps["step"], train.failed.long())
+    inputs = single.criticality_inputs(train.steps)[labels.step_index]
+    model = single.make_criticality_model()
     fit = fit_criticality(model, inputs, labels.label, config=FitConfig(epochs=60, batch_size=256, progress=False))
     model.eval()
-    print(f"\ntraining data: {len(failed)} uniform episodes, {int(failed.sum())} failures; "
+    print(f"\ntraining data: {len(train)} uniform episodes, {int(train.failed.sum())} failures; "
           f"criticality val AP {fit.val_metrics['average_precision']:.3f} ({time.perf_counter() - start:.0f} s)")
     # 2. estimates
     rows = []
-    for name, mode, partition, seed in (("Monte Carlo (uniform)", "uniform", part, 2),
-                                        ("IS single-stage (8,000 scored)", "guided", None, 3),
-                                        ("IS two-stage (125 + 64 scored)", "guided", part, 4)):
+    for name, domain, mode, seed in (("Monte Carlo (uniform)", two_stage, "uniform", 2),
+                                     ("IS single-stage (8,000 scored)", single, "guided", 3),
+                                     ("IS two-stage (125 + 64 scored)", two_stage, "guided", 4)):
         t0 = time.perf_counter()
-        data = collect_episodes(make_env(space, model, mode, partition, seed, proposal=proposal), episodes)
+        data = run_episodes(domain, model, mode, proposal, seed, episodes)
         wall = time.perf_counter() - t0
-        failed = torch.tensor(data["failed"], dtype=torch.float64)
-        log_w = None if mode == "uniform" else torch.tensor(data["log_w"], dtype=torch.float64)
+        failed = data.failed.double()
+        log_w = None if mode == "uniform" else data.log_weight
         est = failure_rate(failed, log_w)
         values = failed if log_w is None else failed * log_w.exp()
         var = float(values.var(correction=1))
