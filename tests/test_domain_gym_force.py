@@ -60,3 +60,31 @@ def test_collected_episodes_carry_exact_weights_and_steps():
     assert labels.label.numel() > 0
     est = failure_rate(records.failed, records.log_weight)
     assert est.n == 12 and est.method == "importance_sampling"
+
+
+def test_collect_episodes_stitches_batches_and_takes_first_episodes_per_env():
+    from tensordict import TensorDict
+
+    def batch(done_rows):
+        done = torch.tensor(done_rows, dtype=torch.bool)[..., None]
+        b, t = done.shape[:2]
+        return TensorDict({"observation": torch.zeros(b, t, 1), "next": {"done": done, "terminated": done,
+                           keys.EPISODE_LOG_WEIGHT: torch.zeros(b, t, dtype=torch.float64)}}, [b, t])
+
+    batches = [
+        batch([[0, 0, 1, 0], [0, 0, 0, 0]]),  # env 0: a 3-step episode, then one that goes on
+        batch([[0, 0, 0, 1], [0, 1, 0, 0]]),  # env 0: it ends after 5 steps; env 1: a 6-step one
+        batch([[1, 1, 1, 1], [0, 0, 1, 1]]),
+    ]
+
+    class FakeCollector:
+        def __iter__(self):
+            return iter(batches)
+
+        def shutdown(self):
+            pass
+
+    records = collect_episodes(lambda total: FakeCollector(), 4, lambda ep: True, progress=False)
+    # first two episodes of env 0 (3, 5 steps), then env 1's (6, 3 steps): stitched across batches
+    assert records.length.tolist() == [3, 5, 6, 5]
+    assert records.steps.numel() == 19

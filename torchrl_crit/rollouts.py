@@ -1,9 +1,8 @@
 """Whole-episode records from TorchRL collectors: outcome, log W and the states seen.
 
 Collectors cut trajectories at batch boundaries; the loop and the evaluations need complete
-episodes with their outcome and final ``log W``. :func:`collect_episodes` runs a collector
-until enough episodes have *started and ended* inside the collected batches and returns them
-as :class:`EpisodeRecords`.
+episodes with their outcome and final ``log W``, gathered so that the sample is not biased
+toward short episodes. :func:`collect_episodes` returns them as :class:`EpisodeRecords`.
 """
 
 from __future__ import annotations
@@ -17,7 +16,7 @@ from tqdm.auto import tqdm
 
 from torchrl_crit.core import keys
 
-__all__ = ["EpisodeRecords", "collect_episodes", "split_episodes"]
+__all__ = ["EpisodeRecords", "collect_episodes"]
 
 
 @dataclass
@@ -42,31 +41,11 @@ class EpisodeRecords:
         return int(self.failed.numel())
 
 
-def split_episodes(
-    batch: TensorDictBase,
-    failed_fn: Callable[[TensorDictBase], bool],
-    *,
-    traj_key=("collector", "traj_ids"),
-    step_count_key: str | None = "step_count",
-) -> list[tuple[TensorDictBase, bool, float]]:
-    """Complete episodes of a collected batch as ``(transitions, failed, log W)``.
-
-    An episode counts when its last stored transition is ``done`` and (with ``step_count_key``)
-    its first one has step count 0; partial trajectories at the batch edges are dropped.
-    """
-    batch = batch.reshape(-1)
-    traj = batch.get(traj_key)
-    out = []
-    for tid in torch.unique(traj):
-        episode = batch[traj == tid]
-        if not bool(episode["next", "done"][-1]):
-            continue
-        if step_count_key is not None and step_count_key in episode.keys() and int(episode[step_count_key][0]) != 0:
-            continue
-        log_w = float(episode["next", keys.EPISODE_LOG_WEIGHT][-1]) if (
-            "next", keys.EPISODE_LOG_WEIGHT) in episode.keys(True) else 0.0
-        out.append((episode, bool(failed_fn(episode)), log_w))
-    return out
+def _env_rows(batch: TensorDictBase) -> list[TensorDictBase]:
+    """The batch as one time-ordered row per sub-env (collectors return ``[T]`` or ``[B, T]``)."""
+    if batch.ndim == 1:
+        return [batch]
+    return [batch[b] for b in range(batch.shape[0])] if batch.ndim == 2 else [batch.reshape(-1)]
 
 
 def collect_episodes(
@@ -78,10 +57,15 @@ def collect_episodes(
     progress: bool = True,
     desc: str = "episodes",
 ) -> EpisodeRecords:
-    """Run a collector until ``episodes`` complete episodes are gathered.
+    """Run a collector until ``episodes`` complete episodes are gathered, without selection bias.
+
+    Trajectories that cross batch boundaries are stitched together. Every sub-env contributes
+    its *first* ``ceil(episodes / B)`` episodes (then the list is cut to ``episodes`` in a fixed
+    env-major order): stopping at the first ``episodes`` to *finish* would favour short ones
+    (failures finish early), and dropping trajectories cut by a batch edge would favour them too.
 
     Args:
-        collector_factory: ``f(total_frames) -> collector`` (e.g. a ``torchrl.collectors.Collector``).
+        collector_factory: ``f(total_frames) -> collector``; called with ``-1`` (run until stopped).
         episodes: number of complete episodes wanted.
         failed_fn: the domain's failure rule on one episode's transitions.
         keep_steps: keep the transitions (for labels and replay), else only outcomes.
@@ -89,31 +73,55 @@ def collect_episodes(
         desc: the bar's label.
 
     Returns:
-        The first ``episodes`` complete episodes, as :class:`EpisodeRecords`.
+        :class:`EpisodeRecords`.
     """
-    gathered: list[tuple[TensorDictBase, bool, float]] = []
     collector = collector_factory(-1)
+    per_env: list[list[tuple[TensorDictBase, bool, float]]] | None = None
+    partial: list[list[TensorDictBase]] = []
+    quota = 0
     bar = tqdm(total=episodes, desc=desc, disable=not progress, leave=False)
     try:
         for batch in collector:
-            found = split_episodes(batch, failed_fn)
-            gathered.extend(found[: episodes - len(gathered)])
-            bar.update(min(len(found), bar.total - bar.n))
-            if len(gathered) >= episodes:
+            rows = _env_rows(batch)
+            if per_env is None:
+                per_env = [[] for _ in rows]
+                partial = [[] for _ in rows]
+                quota = -(-episodes // len(rows))
+            for b, row in enumerate(rows):
+                done = row["next", "done"].reshape(-1)
+                start = 0
+                for end in (torch.nonzero(done).reshape(-1) + 1).tolist():
+                    pieces = [*partial[b], row[start:end]]
+                    partial[b] = []
+                    start = end
+                    if len(per_env[b]) < quota:
+                        episode = torch.cat(pieces) if len(pieces) > 1 else pieces[0]
+                        log_w = float(episode["next", keys.EPISODE_LOG_WEIGHT][-1]) if (
+                            "next", keys.EPISODE_LOG_WEIGHT) in episode.keys(True) else 0.0
+                        per_env[b].append((episode if keep_steps else None, bool(failed_fn(episode)), log_w,
+                                           int(episode.numel())))
+                if start < row.shape[0]:
+                    partial[b].append(row[start:])
+            bar.n = min(episodes, sum(len(e) for e in per_env))
+            bar.refresh()
+            if all(len(e) >= quota for e in per_env):
                 break
     finally:
         collector.shutdown()
         bar.close()
+    gathered = [ep for env_eps in per_env for ep in env_eps][:episodes]
     failed = torch.tensor([g[1] for g in gathered], dtype=torch.bool)
     log_w = torch.tensor([g[2] for g in gathered], dtype=torch.float64)
-    length = torch.tensor([g[0].numel() for g in gathered], dtype=torch.long)
+    length = torch.tensor([g[3] for g in gathered], dtype=torch.long)
     steps = None
     if keep_steps and gathered:
         parts = []
-        for i, (episode, _, _) in enumerate(gathered):
-            episode = episode.clone()
+        for i, (episode, _, _, _) in enumerate(gathered):
+            episode = episode.exclude("collector").clone()
             episode.set("episode", torch.full((episode.numel(),), i, dtype=torch.long))
             episode.set("step", torch.arange(episode.numel()))
-            parts.append(episode.exclude("collector"))
+            episode.set(keys.EPISODE_FINAL_LOG_WEIGHT,
+                        torch.full((episode.numel(),), float(log_w[i]), dtype=torch.float64))
+            parts.append(episode)
         steps = torch.cat(parts)
     return EpisodeRecords(failed=failed, log_weight=log_w, length=length, steps=steps)

@@ -29,7 +29,7 @@ from torchrl_crit.core.io import atomic_torch_save
 __all__ = ["EPISODE_FINAL_LOG_WEIGHT", "EpisodeWeightSampler", "assign_episode_log_weight"]
 
 #: Per-transition copy of its episode's final ``log W`` (what the sampler reads).
-EPISODE_FINAL_LOG_WEIGHT = "episode_final_log_weight"
+EPISODE_FINAL_LOG_WEIGHT = keys.EPISODE_FINAL_LOG_WEIGHT
 
 
 def assign_episode_log_weight(

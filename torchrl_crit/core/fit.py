@@ -87,6 +87,8 @@ class FitResult:
     best_epoch: int
     val_metrics: dict[str, float]
     history: list[dict[str, float]] = field(default_factory=list)
+    val_labels: np.ndarray | None = None  # held-out labels, for PR curves and reliability plots
+    val_probs: np.ndarray | None = None  # the best model's probabilities on them
 
 
 def expected_calibration_error(labels: np.ndarray, probs: np.ndarray, *, n_bins: int = 10) -> float:
@@ -273,8 +275,10 @@ def fit_criticality(
                 break
     model.load_state_dict(best_state)
     model.eval()
-    val_metrics = criticality_metrics(val_y.numpy(), predict_proba(model, val_x).numpy())
-    return FitResult(model=model, best_epoch=best_epoch, val_metrics=val_metrics, history=history)
+    val_probs = predict_proba(model, val_x).numpy()
+    val_metrics = criticality_metrics(val_y.numpy(), val_probs)
+    return FitResult(model=model, best_epoch=best_epoch, val_metrics=val_metrics, history=history,
+                     val_labels=val_y.numpy(), val_probs=val_probs)
 
 
 def save_criticality(

@@ -22,6 +22,8 @@ PERTURBATION_INDEX = "perturbation_index"
 LOG_STEP_WEIGHT = "log_step_weight"
 #: Running ``log W = sum_t log w_t`` of the episode, reset at episode start.
 EPISODE_LOG_WEIGHT = "episode_log_weight"
+#: Per-transition copy of its episode's final ``log W`` (what the replay sampler reads).
+EPISODE_FINAL_LOG_WEIGHT = "episode_final_log_weight"
 #: Binary outcome of an episode: 1 failure, 0 success.
 FAILED = "failed"
 #: Binary training label of a criticality sample.
@@ -33,6 +35,7 @@ __all__ = [
     "CRITICALITY",
     "CRITICALITY_INPUT",
     "CRITICALITY_LOGIT",
+    "EPISODE_FINAL_LOG_WEIGHT",
     "EPISODE_LOG_WEIGHT",
     "FAILED",
     "LABEL",

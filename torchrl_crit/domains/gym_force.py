@@ -92,6 +92,30 @@ class GymForceDomain:
         """A fresh criticality MLP on ``[observation, force]`` with a 2-class head."""
         return CriticalityMLP(self.criticality_input_dim, hidden, head="two_class")
 
+    def make_actor(self, hidden: tuple[int, ...] = (64, 64)) -> Any:
+        """A TanhNormal ``ProbabilisticActor`` over the env's action bounds (the finetuned policy)."""
+        import gymnasium as gym
+        from tensordict.nn import NormalParamExtractor, TensorDictModule
+        from torchrl.modules import MLP, ProbabilisticActor, TanhNormal
+
+        space = gym.make(self.config.env_id).action_space
+        net = nn.Sequential(MLP(in_features=self.observation_dim, out_features=2 * self.action_dim,
+                                num_cells=list(hidden), activation_class=nn.Tanh), NormalParamExtractor())
+        module = TensorDictModule(net, in_keys=["observation"], out_keys=["loc", "scale"])
+        return ProbabilisticActor(
+            module, in_keys=["loc", "scale"], distribution_class=TanhNormal,
+            distribution_kwargs={"low": torch.as_tensor(space.low), "high": torch.as_tensor(space.high)},
+            return_log_prob=False,
+        )
+
+    def make_value(self, hidden: tuple[int, ...] = (64, 64)) -> Any:
+        """A state-value network ``V(s)`` writing ``"state_value"``."""
+        from tensordict.nn import TensorDictModule
+        from torchrl.modules import MLP
+
+        return TensorDictModule(MLP(in_features=self.observation_dim, out_features=1, num_cells=list(hidden),
+                                    activation_class=nn.Tanh), in_keys=["observation"], out_keys=["state_value"])
+
     def make_base_env(self, seed: int = 0) -> Any:
         """One env: float32 observations, the horizon, and the force applier."""
         from torchrl.envs import DoubleToFloat, GymEnv, StepCounter, TransformedEnv

@@ -1,0 +1,14 @@
+# crit-evolve recipe: push-force domain on a gymnasium MuJoCo env (InvertedPendulum-v5).
+# Groups by concern; each builder receives only its group. Scales: loop=quick/paper, eval=quick/paper.
+defaults:
+  - env: inverted_pendulum
+  - perturbation: push_grid
+  - criticality: mlp
+  - collector: serial
+  - loss: awac_bc
+  - optim: adam
+  - loop: quick
+  - eval: quick
+  - logger: csv
+  - _self_
+seed: 0

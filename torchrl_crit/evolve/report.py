@@ -1,0 +1,168 @@
+"""The loop's report: a table in ``report.md`` and four plots, drawn from the run directory only.
+
+Rows: baseline, each round of the random-collection control and of the criticality-guided arm,
+and the routed policy at the chosen tau; columns: IS failure rate with its 95% CI, the uniform
+(Monte Carlo) estimate on the shared evaluation seeds, the change relative to the baseline,
+episodes collected so far, and the paired F->S / S->F counts against the baseline.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from torchrl_crit.core.io import atomic_path, atomic_write_text
+from torchrl_crit.evolve.rundir import RunDir
+
+__all__ = ["PLOTS", "report_rows", "write_report"]
+
+PLOTS = ("failure_rate_per_round.png", "criticality_pr_reliability.png", "routing_tau.png", "is_vs_mc.png")
+
+
+def report_rows(run: RunDir) -> list[dict[str, Any]]:
+    """The table's rows, from ``metrics.jsonl``."""
+    done = {r["unit"]: r for r in run.metrics()}
+    base_rate = done["baseline_eval"]["is"]["rate"]
+    rows = [{"name": "baseline", "unit": "baseline_eval", "episodes": done["round0_collect"]["episodes"]}]
+    for arm, label in (("control", "random control"), ("guided", "criticality-guided")):
+        collected = done["round0_collect"]["episodes"]
+        rnd = 1
+        while f"{arm}_r{rnd}_eval" in done:
+            collected += done[f"{arm}_r{rnd}_collect"]["episodes"]
+            rows.append({"name": f"{label} r{rnd}", "unit": f"{arm}_r{rnd}_eval", "episodes": collected})
+            rnd += 1
+    if "routed_eval" in done:
+        rows.append({"name": f"routed (tau={done['routing']['tau']:g})", "unit": "routed_eval",
+                     "episodes": rows[-1]["episodes"]})
+    for row in rows:
+        record = done[row["unit"]]
+        row["is"], row["mc"] = record["is"], record["mc"]
+        row["relative_change"] = (record["is"]["rate"] - base_rate) / base_rate if base_rate > 0 else float("nan")
+        row["paired"] = record.get("paired_vs_baseline")
+    return rows
+
+
+def _fmt(est: dict[str, Any]) -> str:
+    return f"{est['rate']:.4f} [{est['low']:.4f}, {est['high']:.4f}]"
+
+
+def _save(fig, path: Path) -> None:
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, dpi=100, bbox_inches="tight", format="png")
+
+
+def write_report(run: RunDir) -> Path:
+    """Write ``report.md`` and the plots of :data:`PLOTS`; returns the report's path."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from sklearn.metrics import precision_recall_curve
+
+    rows = report_rows(run)
+    done = {r["unit"]: r for r in run.metrics()}
+    lines = [
+        "# Self-evolving finetuning report", "",
+        "Failure rates with 95% CIs: importance-sampled (guided proposal, bootstrap CI) and plain Monte "
+        "Carlo on shared uniform evaluation seeds (exact binomial CI). Paired counts are against the "
+        "baseline on the same seeds.", "",
+        "| policy | IS failure rate [95% CI] | MC failure rate [95% CI] | change vs baseline | episodes used | F->S | S->F |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for row in rows:
+        paired = row["paired"] or {}
+        change = "-" if row["name"] == "baseline" else f"{100 * row['relative_change']:+.0f}%"
+        lines.append(
+            f"| {row['name']} | {_fmt(row['is'])} | {_fmt(row['mc'])} | {change} | {row['episodes']} | "
+            f"{paired.get('fail_to_success', '-') if row['name'] != 'baseline' else '-'} | "
+            f"{paired.get('success_to_fail', '-') if row['name'] != 'baseline' else '-'} |"
+        )
+    mc = done["baseline_mc"]["mc"]
+    base_is = done["baseline_eval"]["is"]
+
+    def needed(est):
+        half = 0.5 * (est["high"] - est["low"])
+        return est["n"] * (half / (0.2 * est["rate"])) ** 2 if est["rate"] > 0 else float("inf")
+
+    lines += [
+        "", "## Baseline: importance sampling vs a large Monte Carlo run", "",
+        f"- Monte Carlo, {mc['n']} uniform episodes: {_fmt(mc)}; episodes for a 20% relative CI half-width: "
+        f"{needed(mc):,.0f}",
+        f"- Importance sampling, {base_is['n']} guided episodes: {_fmt(base_is)}; episodes for a 20% relative "
+        f"CI half-width: {needed(base_is):,.0f}",
+        "", "## Criticality model", "",
+        *[f"- {u}: val AP {r['val']['average_precision']:.3f}, ROC AUC {r['val']['roc_auc']:.3f}, ECE "
+          f"{r['val']['ece']:.3f} ({r['samples']} samples, {r['positives']} positive)"
+          for u, r in done.items() if u.endswith("criticality")],
+        "", "Plots: " + ", ".join(f"[{p}](plots/{p})" for p in PLOTS), "",
+    ]
+
+    plots = run.path / "plots"
+    # 1. failure rate per round, ours vs control
+    fig, ax = plt.subplots(figsize=(6, 4))
+    base = done["baseline_eval"]["is"]
+    for arm, color in (("guided", "tab:red"), ("control", "tab:blue")):
+        pts = [base]
+        rnd = 1
+        while f"{arm}_r{rnd}_eval" in done:
+            pts.append(done[f"{arm}_r{rnd}_eval"]["is"])
+            rnd += 1
+        x = np.arange(len(pts))
+        ax.plot(x, [p["rate"] for p in pts], "o-", color=color, label=arm)
+        ax.fill_between(x, [p["low"] for p in pts], [p["high"] for p in pts], color=color, alpha=0.2)
+    ax.set_xlabel("round")
+    ax.set_ylabel("IS failure rate (95% CI)")
+    ax.legend()
+    _save(fig, plots / PLOTS[0])
+    plt.close(fig)
+    # 2. PR curve and reliability diagram of the first criticality model
+    val = run.load_tensors("criticality_r0_val")
+    labels, probs = val["labels"].numpy(), val["probs"].numpy()
+    fig, axes = plt.subplots(1, 2, figsize=(9, 4))
+    precision, recall, _ = precision_recall_curve(labels, probs)
+    axes[0].plot(recall, precision)
+    axes[0].set_xlabel("recall")
+    axes[0].set_ylabel("precision")
+    axes[0].set_title("criticality r0: PR curve (validation)")
+    bins = np.clip((probs * 10).astype(int), 0, 9)
+    centres, observed = [], []
+    for b in range(10):
+        mask = bins == b
+        if mask.any():
+            centres.append(probs[mask].mean())
+            observed.append(labels[mask].mean())
+    axes[1].plot([0, 1], [0, 1], "--", color="0.5")
+    axes[1].plot(centres, observed, "o-")
+    axes[1].set_xlabel("predicted C")
+    axes[1].set_ylabel("observed failure share")
+    axes[1].set_title("reliability diagram")
+    _save(fig, plots / PLOTS[1])
+    plt.close(fig)
+    # 3. routed failure rate vs tau
+    fig, ax = plt.subplots(figsize=(6, 4))
+    routing = done["routing"]
+    rates = routing["rates"]
+    ax.errorbar(routing["taus"], [r["rate"] for r in rates],
+                yerr=[[r["rate"] - r["low"] for r in rates], [r["high"] - r["rate"] for r in rates]], fmt="o-")
+    ax.axvline(routing["tau"], color="tab:red", ls="--", label=f"chosen tau = {routing['tau']:g}")
+    ax.set_xlabel("tau")
+    ax.set_ylabel("routed failure rate (validation, MC)")
+    ax.legend()
+    _save(fig, plots / PLOTS[2])
+    plt.close(fig)
+    # 4. IS vs MC estimates per policy
+    fig, ax = plt.subplots(figsize=(7, 4))
+    x = np.arange(len(rows))
+    for k, (key, color) in enumerate((("is", "tab:red"), ("mc", "tab:gray"))):
+        vals = [r[key] for r in rows]
+        ax.errorbar(x + (k - 0.5) * 0.2, [v["rate"] for v in vals],
+                    yerr=[[v["rate"] - v["low"] for v in vals], [v["high"] - v["rate"] for v in vals]],
+                    fmt="o", color=color, label=key.upper())
+    ax.set_xticks(x, [r["name"] for r in rows], rotation=30, ha="right")
+    ax.set_ylabel("failure rate (95% CI)")
+    ax.legend()
+    _save(fig, plots / PLOTS[3])
+    plt.close(fig)
+    return atomic_write_text(run.path / "report.md", "\n".join(lines))

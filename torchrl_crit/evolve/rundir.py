@@ -1,0 +1,100 @@
+"""The run directory: the loop's only state.
+
+Layout: ``config.yaml`` (the composed config), ``state.json`` (completed units, in order),
+``metrics.jsonl`` (one record per completed unit), ``checkpoints/`` (criticality and policy
+weights), ``rollouts/`` (episode records as memory-mapped tensordicts), ``eval/`` (per-episode
+outcomes), ``report.md`` and ``plots/``. A unit writes its outputs first and is marked complete
+last (atomically), so a run killed anywhere resumes at the first incomplete unit without losing
+or duplicating data; units are seeded, so a resumed run reproduces an uninterrupted one.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+from pathlib import Path
+from typing import Any
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+
+from torchrl_crit.core.io import atomic_torch_save, atomic_write_json, atomic_write_text
+
+__all__ = ["RunDir"]
+
+
+class RunDir:
+    """Access to a run directory (see the module docstring).
+
+    Args:
+        path: the folder (created).
+    """
+
+    def __init__(self, path: str | os.PathLike) -> None:
+        self.path = Path(path)
+        for sub in ("checkpoints", "rollouts", "eval", "plots"):
+            (self.path / sub).mkdir(parents=True, exist_ok=True)
+
+    # -- units ------------------------------------------------------------------------------
+    @property
+    def state_file(self) -> Path:
+        return self.path / "state.json"
+
+    def completed(self) -> list[str]:
+        """Names of the completed units, in completion order."""
+        if not self.state_file.exists():
+            return []
+        return list(json.loads(self.state_file.read_text())["completed"])
+
+    def is_done(self, unit: str) -> bool:
+        return unit in self.completed()
+
+    def mark_done(self, unit: str, metrics: dict[str, Any] | None = None) -> None:
+        """Append the unit's metrics record, then mark it complete (the commit point)."""
+        done = self.completed()
+        if unit in done:
+            return
+        if metrics is not None:
+            records = [r for r in self.metrics() if r.get("unit") != unit]  # drop a half-written twin
+            records.append({"unit": unit, **metrics})
+            atomic_write_text(self.path / "metrics.jsonl", "".join(json.dumps(r) + "\n" for r in records))
+        atomic_write_json(self.state_file, {"completed": [*done, unit]})
+
+    def metrics(self) -> list[dict[str, Any]]:
+        """All metrics records."""
+        path = self.path / "metrics.jsonl"
+        if not path.exists():
+            return []
+        return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+
+    def metric(self, unit: str) -> dict[str, Any]:
+        """The record of ``unit``."""
+        for record in self.metrics():
+            if record.get("unit") == unit:
+                return record
+        raise KeyError(f"no metrics for unit {unit!r} in {self.path}")
+
+    # -- artefacts --------------------------------------------------------------------------
+    def save_rollouts(self, name: str, steps: TensorDictBase) -> Path:
+        """Store episode steps as a memory-mapped tensordict (written aside, then renamed)."""
+        final = self.path / "rollouts" / name
+        staging = final.with_name(f".{name}.partial")
+        for folder in (staging, final):
+            if folder.exists():
+                shutil.rmtree(folder)
+        steps.memmap(staging)
+        os.replace(staging, final)
+        return final
+
+    def load_rollouts(self, name: str) -> TensorDictBase:
+        return TensorDict.load_memmap(self.path / "rollouts" / name)
+
+    def save_tensors(self, name: str, tensors: dict[str, torch.Tensor]) -> Path:
+        return atomic_torch_save(tensors, self.path / "eval" / f"{name}.pt")
+
+    def load_tensors(self, name: str) -> dict[str, torch.Tensor]:
+        return torch.load(self.path / "eval" / f"{name}.pt", weights_only=True)
+
+    def checkpoint(self, name: str) -> Path:
+        return self.path / "checkpoints" / name
