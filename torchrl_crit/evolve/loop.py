@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import copy
 import math
+import shutil
 from pathlib import Path
 from typing import Any
 
@@ -182,7 +183,9 @@ class Evolve:
         episode_id = torch.cat([p["episode"] + 1_000_000 * i for i, p in enumerate(parts)])
         data["value_target"] = self._returns(episode_id, terminated * lc.failure_reward, lc.gamma).unsqueeze(-1)
         data["action"] = data["action"].clamp(-2.999, 2.999)
-        storage = LazyMemmapStorage(data.numel(), scratch_dir=self.run.path / "rollouts" / f".buffer_{arm}_r{rnd}")
+        scratch = self.run.path / "rollouts" / f".buffer_{arm}_r{rnd}"
+        shutil.rmtree(scratch, ignore_errors=True)  # left over by a run killed mid-training
+        storage = LazyMemmapStorage(data.numel(), scratch_dir=scratch)
         rb = TensorDictReplayBuffer(storage=storage, sampler=EpisodeWeightSampler(), batch_size=oc.batch_size,
                                     generator=torch.Generator().manual_seed(seed))
         rb.extend(data)
@@ -200,12 +203,10 @@ class Evolve:
             total.backward()
             optim.step()
             if step % 50 == 0 or step == oc.steps - 1:
-                history.append({"step": step, "loss_policy": float(out["loss_policy"]),
-                                "loss_value": float(out["loss_value"])})
-                self.logger.log_scalar(f"{arm}/r{rnd}/loss_policy", float(out["loss_policy"]), step=step)
-        import shutil
-
-        shutil.rmtree(self.run.path / "rollouts" / f".buffer_{arm}_r{rnd}", ignore_errors=True)
+                history.append({"step": step, "loss_policy": out["loss_policy"].item(),
+                                "loss_value": out["loss_value"].item()})
+                self.logger.log_scalar(f"{arm}/r{rnd}/loss_policy", out["loss_policy"].item(), step=step)
+        shutil.rmtree(scratch, ignore_errors=True)
         return actor, {"transitions": int(data.numel()), "history": history}
 
     @staticmethod

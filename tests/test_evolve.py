@@ -1,0 +1,133 @@
+"""The self-evolving loop end to end at tiny scale on a real MuJoCo env, and kill-and-resume."""
+
+import json
+import os
+import re
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+pytest.importorskip("mujoco")
+
+TINY = [
+    "env.horizon=20", "perturbation.points_per_dim=3", "perturbation.force_scale=40", "loop.rounds=2",
+    "loop.round0_episodes=40", "loop.episodes_per_round=16", "loop.stop_threshold=-10.0",
+    "eval.is_episodes=16", "eval.paired_episodes=16", "eval.mc_episodes=16", "eval.routing_taus=[0.0,0.5]",
+    "eval.routing_episodes=8", "collector.num_envs=2", "collector.frames_per_batch=60", "optim.steps=400",
+    "criticality.fit.epochs=3",
+]
+
+
+def _run(run_dir, *extra, overrides=TINY, check=True):
+    cmd = [sys.executable, "-m", "torchrl_crit.evolve.cli", "--run-dir", str(run_dir), "--no-progress", *extra]
+    if "--resume" not in extra:
+        cmd += list(overrides)
+    result = subprocess.run(cmd, capture_output=True, text=True, timeout=900, env={**os.environ, "MPLBACKEND": "Agg"})
+    if check:
+        assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
+    return result
+
+
+def _metrics(run_dir):
+    return [json.loads(line) for line in (Path(run_dir) / "metrics.jsonl").read_text().splitlines()]
+
+
+@pytest.fixture(scope="module")
+def tiny_run(tmp_path_factory):
+    run_dir = tmp_path_factory.mktemp("evolve") / "run"
+    _run(run_dir)
+    return run_dir
+
+
+@pytest.mark.slow
+def test_run_directory_report_and_plots_agree_with_metrics(tiny_run):
+    from torchrl_crit.evolve.report import PLOTS
+
+    run = tiny_run
+    for name in ("config.yaml", "state.json", "metrics.jsonl", "report.md"):
+        assert (run / name).exists(), name
+    metrics = {m["unit"]: m for m in _metrics(run)}
+    units = json.loads((run / "state.json").read_text())["completed"]
+    assert units[:4] == ["baseline_mc", "round0_collect", "round0_criticality", "baseline_eval"]
+    for arm in ("guided", "control"):
+        for rnd in (1, 2):
+            for step in ("collect", "finetune", "eval"):
+                assert f"{arm}_r{rnd}_{step}" in metrics
+            assert (run / "checkpoints" / f"policy_{arm}_r{rnd}.pt").exists()
+    assert (run / "checkpoints" / "criticality_r0.pt").exists() and (run / "rollouts" / "round0").is_dir()
+    assert units[-1] == "report"
+    for plot in PLOTS:
+        data = (run / "plots" / plot).read_bytes()
+        assert data[:4] == b"\x89PNG" and len(data) > 3000
+    report = (run / "report.md").read_text()
+    # every table row carries the IS rate and CI recorded in metrics.jsonl
+    for unit, label in (("baseline_eval", "baseline"), ("guided_r2_eval", "criticality-guided r2"),
+                        ("control_r2_eval", "random control r2")):
+        est = metrics[unit]["is"]
+        row = next(line for line in report.splitlines() if line.startswith(f"| {label} |"))
+        assert f"{est['rate']:.4f} [{est['low']:.4f}, {est['high']:.4f}]" in row
+    tau = metrics["routing"]["tau"]
+    assert re.search(rf"\| routed \(tau={tau:g}\) \|", report)
+    # episodes used: round 0 plus the rounds collected so far
+    row = next(line for line in report.splitlines() if line.startswith("| criticality-guided r2 |"))
+    assert "| 72 |" in row  # 40 + 16 + 16
+    # guided collection carries non-trivial weights, control collection unit weights
+    assert metrics["guided_r1_collect"]["log_weight_mean"] != 0.0
+    assert metrics["control_r1_collect"]["log_weight_mean"] == 0.0
+    assert (run / "logs").exists()  # TorchRL CSV logger output
+
+
+@pytest.mark.slow
+def test_existing_run_needs_resume(tiny_run):
+    result = _run(tiny_run, check=False)
+    assert result.returncode != 0 and "--resume" in result.stderr
+
+
+def _wait_for(run_dir, predicate, timeout=600):
+    state = Path(run_dir) / "state.json"
+    start = time.time()
+    while time.time() - start < timeout:
+        if state.exists():
+            try:
+                done = json.loads(state.read_text())["completed"]
+            except json.JSONDecodeError:
+                done = []
+            if predicate(done):
+                return done
+        time.sleep(0.05)
+    raise TimeoutError(f"{run_dir} did not reach the expected unit")
+
+
+@pytest.mark.slow
+def test_kill_mid_collection_and_mid_training_then_resume_reproduces(tmp_path, tiny_run):
+    run_dir, reference_dir = tmp_path / "killed", tiny_run  # the same config, run without interruption
+    cmd = [sys.executable, "-m", "torchrl_crit.evolve.cli", "--run-dir", str(run_dir), "--no-progress", *TINY]
+    env = {**os.environ, "MPLBACKEND": "Agg"}
+    # 1. kill during the first collection (round 0 is being collected after baseline_mc)
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env)
+    _wait_for(run_dir, lambda done: "baseline_mc" in done)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    assert "round0_collect" not in json.loads((run_dir / "state.json").read_text())["completed"]
+    # 2. resume, and kill during training (the finetune unit after the first guided collection)
+    resume = [sys.executable, "-m", "torchrl_crit.evolve.cli", "--run-dir", str(run_dir), "--no-progress", "--resume"]
+    proc = subprocess.Popen(resume, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env)
+    _wait_for(run_dir, lambda done: "guided_r1_collect" in done)
+    time.sleep(0.5)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    assert "guided_r1_finetune" not in json.loads((run_dir / "state.json").read_text())["completed"]
+    # 3. resume to the end
+    _run(run_dir, "--resume")
+    killed, reference = _metrics(run_dir), _metrics(reference_dir)
+    assert [m["unit"] for m in killed] == [m["unit"] for m in reference]  # nothing lost, nothing twice
+    for a, b in zip(killed, reference):
+        if a["unit"] == "report":
+            continue
+        assert a == b, a["unit"]  # the resumed run reproduces the uninterrupted one
+    round0 = killed[1]
+    assert round0["unit"] == "round0_collect" and round0["episodes"] == 40
