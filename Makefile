@@ -8,7 +8,7 @@ PYTEST_ARGS ?=
 # Python 3.12: python3.12 on PATH, else the newest 3.12 that pyenv knows.
 PYTHON312 := $(shell if python3.12 -c 'import sys' >/dev/null 2>&1; then command -v python3.12; else v=$$(pyenv versions --bare 2>/dev/null | grep -E '^3\.12(\.[0-9]+)?$$' | tail -n 1); [ -n "$$v" ] && PYENV_VERSION=$$v pyenv which python 2>/dev/null; fi)
 
-.PHONY: venv test test-fast run bench lint clean-venv
+.PHONY: venv test test-fast run toy bench lint clean-venv
 
 $(VENV)/.installed: pyproject.toml constraints.txt
 	@if [ -z "$(PYTHON312)" ]; then echo "error: Python 3.12 not found (install python3.12 or 'pyenv install 3.12')" >&2; exit 1; fi
@@ -28,15 +28,21 @@ test: venv
 test-fast: venv
 	$(PY) -m pytest -m "not slow" $(PYTEST_ARGS)
 
-# The main job of the README.
+# The main job of the README: the self-evolving loop at quick scale (report in runs/gym_force/).
+RUN_DIR ?= runs/gym_force
 run: venv
+	@if [ -f $(RUN_DIR)/state.json ]; then $(VENV)/bin/crit-evolve --run-dir $(RUN_DIR) --resume; \
+	else $(VENV)/bin/crit-evolve --recipe gym_force --run-dir $(RUN_DIR); fi
+
+# The information-density experiment (a few minutes).
+toy: venv
 	$(VENV)/bin/crit-toy-density --config recipes/toy_density/paper.yaml --output-dir runs/toy_density
 
 bench: venv
 	$(PY) benchmarks/scoring.py
 
 lint: venv
-	$(PY) -m ruff check torchrl_crit lerobot_ext tests benchmarks
+	$(PY) -m ruff check torchrl_crit lerobot_ext tests benchmarks recipes
 
 clean-venv:
 	rm -rf $(VENV)

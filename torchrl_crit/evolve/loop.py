@@ -121,8 +121,8 @@ class Evolve:
 
     # -- rollouts ---------------------------------------------------------------------------
     def episodes(self, policy: nn.Module, criticality: nn.Module, *, mode: str, n: int, seed: int,
-                 desc: str, keep_steps: bool = False) -> EpisodeRecords:
-        """``n`` complete episodes; the evaluation policy acts deterministically."""
+                 desc: str, keep_steps: bool = False, explore: bool = False) -> EpisodeRecords:
+        """``n`` complete episodes; evaluation acts deterministically, collection (``explore``) samples."""
         col = self.cfg.collector
         if col.backend != "local":
             raise ValueError(f"collector.backend={col.backend!r}: only 'local' is implemented in this recipe")
@@ -131,7 +131,7 @@ class Evolve:
             env = self.domain.make_env(criticality, mode=mode, proposal=self.proposal, seed=seed,
                                        num_envs=col.num_envs)
             return Collector(env, policy, frames_per_batch=col.frames_per_batch, total_frames=total,
-                             exploration_type=ExplorationType.DETERMINISTIC)
+                             exploration_type=ExplorationType.RANDOM if explore else ExplorationType.DETERMINISTIC)
 
         torch.manual_seed(seed)
         return collect_episodes(factory, n, self.domain.failed, keep_steps=keep_steps,
@@ -245,7 +245,7 @@ class Evolve:
 
         def round0_collect():
             rec = self.episodes(baseline, placeholder, mode="uniform", n=cfg.loop.round0_episodes, seed=seed + 2,
-                                desc="round 0", keep_steps=True)
+                                desc="round 0", keep_steps=True, explore=True)
             self.run.save_rollouts("round0", rec.steps)
             return {"episodes": len(rec), "failures": int(rec.failed.sum())}
 
@@ -274,7 +274,7 @@ class Evolve:
                 def collect(policy=policy, crit=crit, mode=mode, tag=tag, rnd=rnd):
                     rec = self.episodes(policy, crit, mode=mode, n=cfg.loop.episodes_per_round,
                                         seed=seed + 100 * rnd + (0 if mode == "guided" else 50), desc=tag,
-                                        keep_steps=True)
+                                        keep_steps=True, explore=True)
                     self.run.save_rollouts(tag, rec.steps)
                     return {"episodes": len(rec), "failures": int(rec.failed.sum()),
                             "log_weight_mean": float(rec.log_weight.mean())}

@@ -1,5 +1,6 @@
 rounds: 2
-round0_episodes: 300        # uniform rollouts of the baseline that train the first criticality model
-episodes_per_round: 200     # collected per round and arm (merged with all earlier rounds)
-stop_threshold: 0.0         # stop when the round-over-round relative reduction falls below this
+round0_episodes: 600        # uniform rollouts of the baseline that train the first criticality model
+episodes_per_round: 300     # collected per round and arm (merged with all earlier rounds)
+stop_threshold: -1.0        # stop when the round-over-round relative reduction falls below this
+                            # (quick scale: only stop if the failure rate more than doubles)
 control_arm: true

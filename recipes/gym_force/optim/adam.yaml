@@ -1,3 +1,3 @@
-lr: 3.0e-4
-steps: 300                  # gradient steps per round
+lr: 1.0e-3
+steps: 1000                 # gradient steps per round
 batch_size: 256
