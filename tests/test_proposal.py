@@ -159,3 +159,23 @@ def test_guard_switches_to_natural_and_is_sticky():
 def test_uniform_config_gives_unit_weights(generator):
     draw, log_w = draw_from_proposal(torch.rand(16, 10, generator=generator), ProposalConfig.uniform())
     assert torch.allclose(log_w, torch.zeros(16, dtype=torch.float64), atol=1e-12)
+
+
+@pytest.mark.parametrize("config", [ProposalConfig.go2(), ProposalConfig.maniskill(), ProposalConfig.uniform(),
+                                    ProposalConfig(epsilon=0.3, kappa="exp", beta=1.5)])
+def test_fused_draw_matches_reference_weights_and_frequencies(config):
+    from torchrl_crit.core.proposal import draw_uniform_natural
+
+    g = torch.Generator().manual_seed(0)
+    scores = torch.rand(5, 40, generator=g) * torch.tensor([[0.2], [1.0], [0.6], [0.0], [0.9]])
+    log_w_prior = torch.log(torch.tensor([1.0, 1.0, 1e-3, 1.0, 0.5], dtype=torch.float64))
+    q = config.proposal(scores, episode_log_weight=log_w_prior)
+    n = 40_000
+    draw = draw_uniform_natural(scores.repeat(n, 1), config, episode_log_weight=log_w_prior.repeat(n),
+                                generator=torch.Generator().manual_seed(1))
+    index = draw.index.reshape(n, 5)
+    expected_log_w = (math.log(1 / 40) - q.log()).gather(-1, index.T).T
+    torch.testing.assert_close(draw.log_step_weight.reshape(n, 5), expected_log_w, rtol=1e-12, atol=1e-12)
+    for r in range(5):
+        counts = torch.bincount(index[:, r], minlength=40).numpy()
+        assert stats.chisquare(counts, q[r].numpy() * n).pvalue > 1e-4, r

@@ -33,7 +33,7 @@ from torchrl.envs.transforms import Transform
 from torchrl_crit.appliers import PerturbationApplier
 from torchrl_crit.core import keys
 from torchrl_crit.core.criticality.scoring import CandidateScorer
-from torchrl_crit.core.proposal import ProposalConfig, sample_proposal
+from torchrl_crit.core.proposal import ProposalConfig, draw_uniform_natural, sample_proposal
 from torchrl_crit.core.space import PerturbationSpace
 from torchrl_crit.core.two_stage import CellPartition, TwoStageProposal
 
@@ -240,9 +240,13 @@ class CriticalPerturbation(Transform):
         if self.partition is not None:
             return self._draw_two_stage(batch, state, prior)
         scores32 = self.scorer(state)  # [N, K]
-        scores = scores32.to(torch.float64)
-        q = self.active_proposal.proposal(scores, natural=self._natural, episode_log_weight=prior)
-        sample = sample_proposal(q, natural=self._natural, generator=self.generator)
+        if self._natural is None:  # uniform P: the fused draw (same q and weights, fewer ops)
+            sample = draw_uniform_natural(scores32, self.active_proposal, episode_log_weight=prior,
+                                          generator=self.generator)
+        else:
+            q = self.active_proposal.proposal(scores32.to(torch.float64), natural=self._natural,
+                                              episode_log_weight=prior)
+            sample = sample_proposal(q, natural=self._natural, generator=self.generator)
         index = sample.index
         values = (
             self.space.candidates[index],

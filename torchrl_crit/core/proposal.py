@@ -27,6 +27,7 @@ __all__ = [
     "ProposalConfig",
     "ProposalDraw",
     "draw_from_proposal",
+    "draw_uniform_natural",
     "guard_active",
     "mixture_proposal",
     "sample_proposal",
@@ -363,3 +364,53 @@ def draw_from_proposal(
     q = config.proposal(scores, natural=natural, episode_log_weight=episode_log_weight)
     draw = sample_proposal(q, natural=natural, generator=generator)
     return draw, episode_log_weight.to(draw.log_step_weight.device) + draw.log_step_weight
+
+
+def draw_uniform_natural(
+    scores: torch.Tensor,
+    config: ProposalConfig,
+    *,
+    episode_log_weight: torch.Tensor,
+    generator: torch.Generator | None = None,
+) -> ProposalDraw:
+    r"""One draw per row from :meth:`ProposalConfig.proposal` with uniform ``P``, fused.
+
+    The same distribution and weights as ``sample_proposal(config.proposal(...))`` in a few
+    vector ops (the per-step hot path of :class:`~torchrl_crit.transforms.CriticalPerturbation`):
+    rows where the gate, the guard or an all-zero score switch to ``P`` get ``eps = 1``, and
+
+    .. math::
+
+        F_k = (1 - \epsilon_r)\,\textstyle\sum_{j \le k} \hat\kappa_j + \epsilon_r\, k / K, \qquad
+        \log w = -\log K - \log q_i
+
+    Args:
+        scores: ``[N, K]`` criticality (validated like :func:`mixture_proposal`).
+        config: proposal settings.
+        episode_log_weight: ``[N]`` running ``log W`` (for the guard).
+        generator: seeded generator.
+
+    Returns:
+        :class:`ProposalDraw` of shape ``[N]``.
+    """
+    _check_scores(scores)
+    scores64 = scores.to(torch.float64).reshape(-1, scores.shape[-1])
+    rows, num_candidates = scores64.shape
+    if config.kappa == "exp":
+        shaped = torch.softmax(config.beta * scores64, dim=-1)
+        to_natural = torch.zeros(rows, dtype=torch.bool)
+    else:
+        total = scores64.sum(-1, keepdim=True)
+        to_natural = total.squeeze(-1) <= 0
+        shaped = scores64 / total.clamp_min(torch.finfo(torch.float64).tiny)
+    if config.gate_threshold is not None:
+        to_natural = to_natural | (scores64.amax(-1) <= config.gate_threshold)
+    if config.guard_threshold is not None:
+        to_natural = to_natural | guard_active(episode_log_weight.reshape(-1).to(torch.float64), config.guard_threshold)
+    eps = torch.full((rows,), config.epsilon, dtype=torch.float64).masked_fill(to_natural, 1.0).unsqueeze(-1)
+    ramp = torch.arange(1, num_candidates + 1, dtype=torch.float64) / num_candidates  # cumulative P
+    cdf = (1.0 - eps) * shaped.cumsum(-1) + eps * ramp
+    uniform = torch.rand(rows, 1, dtype=torch.float64, generator=generator) * cdf[:, -1:]
+    index = torch.searchsorted(cdf, uniform, right=True).clamp_max_(num_candidates - 1).squeeze(-1)
+    q_index = (1.0 - eps.squeeze(-1)) * shaped.gather(-1, index[:, None]).squeeze(-1) + eps.squeeze(-1) / num_candidates
+    return ProposalDraw(index, -math.log(num_candidates) - q_index.log())  # log w = log P - log q
