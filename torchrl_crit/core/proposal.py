@@ -29,6 +29,7 @@ __all__ = [
     "draw_from_proposal",
     "draw_uniform_natural",
     "guard_active",
+    "inverse_cdf_sample",
     "mixture_proposal",
     "sample_proposal",
     "validate_natural",
@@ -168,6 +169,21 @@ def mixture_proposal(
     return torch.where(use_natural.unsqueeze(-1), natural_q, q)
 
 
+def inverse_cdf_sample(
+    cdf: torch.Tensor, num_samples: int = 1, *, generator: torch.Generator | None = None
+) -> torch.Tensor:
+    """Draw ``num_samples`` indices per row from row-wise cumulative weights ``cdf`` ``[N, K]``.
+
+    ``P(index = k) = (cdf_k - cdf_{k-1}) / cdf_K``: the rows need not be normalised, and entries
+    of zero mass are never drawn.
+
+    Returns:
+        ``[N, num_samples]`` int64 indices.
+    """
+    uniform = torch.rand(cdf.shape[0], num_samples, dtype=torch.float64, generator=generator)
+    return torch.searchsorted(cdf, uniform * cdf[:, -1:], right=True).clamp_max_(cdf.shape[-1] - 1)
+
+
 class ProposalDraw(NamedTuple):
     """One draw per row: the candidate index and ``log w = log P - log q`` of the draw."""
 
@@ -212,10 +228,7 @@ def sample_proposal(
     q64 = q.to(torch.float64)
     flat_q = q64.reshape(-1, num_candidates)
     draws = 1 if num_samples is None else int(num_samples)
-    cdf = flat_q.cumsum(-1)
-    uniform = torch.rand(flat_q.shape[0], draws, dtype=torch.float64, generator=generator)
-    # inverse CDF: P(index = k) = (cdf_k - cdf_{k-1}) / cdf_K = q_k
-    index = torch.searchsorted(cdf, uniform * cdf[:, -1:], right=True).clamp_max_(num_candidates - 1)
+    index = inverse_cdf_sample(flat_q.cumsum(-1), draws, generator=generator)  # P(k) = q_k
     index = index.reshape(*q.shape[:-1], draws)  # [..., draws]
     log_q = torch.gather(q64, -1, index).log()
     if natural is None:
@@ -410,7 +423,6 @@ def draw_uniform_natural(
     eps = torch.full((rows,), config.epsilon, dtype=torch.float64).masked_fill(to_natural, 1.0).unsqueeze(-1)
     ramp = torch.arange(1, num_candidates + 1, dtype=torch.float64) / num_candidates  # cumulative P
     cdf = (1.0 - eps) * shaped.cumsum(-1) + eps * ramp
-    uniform = torch.rand(rows, 1, dtype=torch.float64, generator=generator) * cdf[:, -1:]
-    index = torch.searchsorted(cdf, uniform, right=True).clamp_max_(num_candidates - 1).squeeze(-1)
+    index = inverse_cdf_sample(cdf, generator=generator).squeeze(-1)
     q_index = (1.0 - eps.squeeze(-1)) * shaped.gather(-1, index[:, None]).squeeze(-1) + eps.squeeze(-1) / num_candidates
     return ProposalDraw(index, -math.log(num_candidates) - q_index.log())  # log w = log P - log q

@@ -31,7 +31,12 @@ from typing import NamedTuple
 import torch
 
 from torchrl_crit.core.criticality.scoring import CandidateScorer
-from torchrl_crit.core.proposal import ProposalConfig, guard_active, mixture_proposal
+from torchrl_crit.core.proposal import (
+    ProposalConfig,
+    guard_active,
+    inverse_cdf_sample,
+    mixture_proposal,
+)
 from torchrl_crit.core.space import PerturbationSpace
 
 __all__ = ["CellPartition", "TwoStageDraw", "TwoStageProposal"]
@@ -205,21 +210,15 @@ class TwoStageProposal:
             A :class:`TwoStageDraw`.
         """
         rep_scores = rep_scorer(states)  # [N, M]
-        rows = rep_scores.shape[0]
         q1 = self.q_cells(rep_scores.double(), episode_log_weight=episode_log_weight)
-        cdf1 = q1.cumsum(-1)
-        u1 = torch.rand(rows, 1, dtype=torch.float64, generator=generator)
-        cell = torch.searchsorted(cdf1, u1 * cdf1[:, -1:], right=True).clamp_max_(self.partition.num_cells - 1)
-        cell = cell.squeeze(-1)
+        cell = inverse_cdf_sample(q1.cumsum(-1), generator=generator).squeeze(-1)
         member_index = self.members[cell]  # [N, S]
         cell_scores = full_scorer.subset(states, member_index)  # [N, S]
         gate_open = None
         if self.config.gate_threshold is not None:
             gate_open = rep_scores.amax(-1) > self.config.gate_threshold
         q2 = self.q_within(cell_scores.double(), cell, gate_open=gate_open, episode_log_weight=episode_log_weight)
-        cdf2 = q2.cumsum(-1)
-        u2 = torch.rand(rows, 1, dtype=torch.float64, generator=generator)
-        slot = torch.searchsorted(cdf2, u2 * cdf2[:, -1:], right=True).clamp_max_(self.partition.cell_size - 1)
+        slot = inverse_cdf_sample(q2.cumsum(-1), generator=generator)  # [N, 1]
         index = member_index.gather(1, slot).squeeze(-1)
         log_q = q1.gather(1, cell[:, None]).squeeze(-1).log() + q2.gather(1, slot).squeeze(-1).log()
         log_p = self.space.natural_probs()[index].log()

@@ -128,7 +128,7 @@ class CandidateScorer(nn.Module):
         if not self.factored:
             return score_candidates_naive(self.model, states, self.candidates)
         first = self.model.first_linear
-        state_part = torch.addmm(first.bias, states, first.weight[:, : self.state_dim].T)  # W_s s + b
+        state_part = self._state_part(states)
         batch, num_candidates, hidden = states.shape[0], self.num_candidates, first.out_features
         if self._buffered and not torch.is_grad_enabled() and not self.model.training:
             x = self._buffer(batch * num_candidates, hidden, 0)
@@ -137,6 +137,11 @@ class CandidateScorer(nn.Module):
             return self.model.buffered_trunk(x, self._buffer).reshape(batch, num_candidates)
         pre = state_part.unsqueeze(1) + self._projection().unsqueeze(0)  # [B, K, H] = (W_s s + b) + W_p p
         return self.model.trunk(pre.reshape(batch * num_candidates, hidden)).reshape(batch, num_candidates)
+
+    def _state_part(self, states: torch.Tensor) -> torch.Tensor:
+        """The state half of the first layer, ``W_s s + b`` (``[B, H]``)."""
+        first = self.model.first_linear
+        return torch.addmm(first.bias, states, first.weight[:, : self.state_dim].T)
 
     def _buffer(self, rows: int, width: int, slot: int) -> torch.Tensor:
         """A workspace tensor ``[rows, width]`` kept across calls (``slot`` tells users apart)."""
@@ -164,8 +169,7 @@ class CandidateScorer(nn.Module):
             pairs = torch.cat([states.unsqueeze(1).expand(batch, size, states.shape[-1]),
                                self.candidates[candidate_index]], -1)
             return self.model(pairs.reshape(batch * size, -1)).reshape(batch, size)
-        first = self.model.first_linear
-        state_part = torch.addmm(first.bias, states, first.weight[:, : self.state_dim].T)  # W_s s + b
+        state_part = self._state_part(states)
         pre = state_part.unsqueeze(1) + self._projection()[candidate_index]  # + W_p p for the subset
         pre = pre.reshape(batch * size, -1)
         if self._buffered and not torch.is_grad_enabled() and not self.model.training:
