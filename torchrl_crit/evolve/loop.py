@@ -30,6 +30,7 @@ from torch import nn
 from torchrl.collectors import Collector
 from torchrl.data import LazyMemmapStorage, TensorDictReplayBuffer
 from torchrl.envs.utils import ExplorationType
+from torchrl.objectives.value.functional import reward2go
 from tqdm.auto import tqdm
 
 from torchrl_crit.core import keys
@@ -211,14 +212,10 @@ class Evolve:
 
     @staticmethod
     def _returns(episode_id: torch.Tensor, reward: torch.Tensor, gamma: float) -> torch.Tensor:
-        out = torch.zeros_like(reward)
-        running, last = 0.0, None
-        for i in range(len(reward) - 1, -1, -1):  # stored in time order per episode
-            if episode_id[i] != last:
-                running, last = 0.0, episode_id[i]
-            running = float(reward[i]) + gamma * running
-            out[i] = running
-        return out
+        """Discounted return-to-go per step of time-ordered episodes (TorchRL's ``reward2go``)."""
+        last = torch.ones_like(episode_id, dtype=torch.bool)
+        last[:-1] = episode_id[1:] != episode_id[:-1]  # an episode ends where the id changes
+        return reward2go(reward.unsqueeze(-1), last.unsqueeze(-1), gamma, time_dim=-2).reshape(-1)
 
     # -- the loop ---------------------------------------------------------------------------
     def _unit(self, name: str, fn) -> dict[str, Any]:
