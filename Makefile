@@ -1,7 +1,7 @@
 # Set-up and entry points. `make test` and `make run` create/reuse .venv themselves.
 SHELL := /bin/bash
 VENV ?= .venv
-EXTRAS ?= dev,lerobot,gym
+EXTRAS ?= dev,lerobot,gym,go2,ray,maniskill
 PY := $(VENV)/bin/python
 PYTEST_ARGS ?=
 
@@ -28,11 +28,12 @@ test: venv
 test-fast: venv
 	$(PY) -m pytest -m "not slow" $(PYTEST_ARGS)
 
-# The main job of the README: the self-evolving loop at quick scale (report in runs/gym_force/).
-RUN_DIR ?= runs/gym_force
+# The main job of the README: the self-evolving loop on Go2 at quick scale (report in runs/go2/).
+RECIPE ?= go2
+RUN_DIR ?= runs/$(RECIPE)
 run: venv
 	@if [ -f $(RUN_DIR)/state.json ]; then $(VENV)/bin/crit-evolve --run-dir $(RUN_DIR) --resume; \
-	else $(VENV)/bin/crit-evolve --recipe gym_force --run-dir $(RUN_DIR); fi
+	else $(VENV)/bin/crit-evolve --recipe $(RECIPE) --run-dir $(RUN_DIR); fi
 
 # The information-density experiment (a few minutes).
 toy: venv
@@ -40,6 +41,7 @@ toy: venv
 
 bench: venv
 	$(PY) benchmarks/scoring.py
+	$(PY) benchmarks/go2.py
 
 lint: venv
 	$(PY) -m ruff check torchrl_crit lerobot_ext tests benchmarks recipes

@@ -143,3 +143,53 @@ def test_routed_policy_decisions():
         policy(TensorDict({"observation": torch.zeros(2, 3)}, [2]))
     with pytest.raises(ValueError, match="tau"):
         RoutedPolicy(_const_policy(0), _const_policy(1), tau=1.5)
+
+
+def _tanh_actor():
+    torch.manual_seed(0)
+    net = TensorDictModule(nn.Sequential(nn.Linear(3, 4), NormalParamExtractor()), in_keys=["observation"],
+                           out_keys=["loc", "scale"])
+    return ProbabilisticActor(net, in_keys=["loc", "scale"], distribution_class=TanhNormal)
+
+
+def test_crash_hinge_repels_the_mean_action_from_crash_actions():
+    from torchrl_crit.objectives import CrashHingeRepulsion
+
+    actor = _tanh_actor()
+    obs = torch.randn(64, 3)
+    with torch.no_grad():
+        mean = actor.get_dist(TensorDict({"observation": obs}, [64])).deterministic_sample
+    crash = torch.zeros(64, dtype=torch.bool)
+    crash[:16] = True
+    td = TensorDict({"observation": obs, "action": mean + 0.05, "crash": crash}, [64])  # crash actions nearby
+    hinge = CrashHingeRepulsion(actor, margin=0.5)
+    loss, meta = hinge(td)
+    assert int(meta["crashes"]) == 16 and meta["crash_distance"] == pytest.approx(0.05 * math.sqrt(2), rel=1e-3)
+    # only crash rows count: (0.5 - 0.0707)^2 on 16 of 64 rows
+    assert loss.item() == pytest.approx(16 / 64 * (0.5 - 0.05 * math.sqrt(2)) ** 2, rel=1e-3)
+    optim = torch.optim.SGD(actor.parameters(), lr=0.5)
+    for _ in range(50):
+        optim.zero_grad()
+        hinge(td)[0].backward()
+        optim.step()
+    assert hinge(td)[1]["crash_distance"] > 0.2  # pushed away
+    far = td.clone().set("action", mean + 1.0)  # farther than the margin: no loss, no gradient
+    assert hinge(far)[0].item() == 0.0
+
+
+def test_filter_crashes_drops_crash_transitions_from_imitation():
+    actor, value = _tanh_actor(), TensorDictModule(nn.Linear(3, 1), in_keys=["observation"], out_keys=["state_value"])
+    td = TensorDict({"observation": torch.randn(8, 3), "action": torch.rand(8, 2) * 1.8 - 0.9,
+                     "value_target": torch.zeros(8, 1), "crash": torch.ones(8, dtype=torch.bool)}, [8])
+    assert AWACBCLoss(actor, value, filter_crashes=True).policy_loss(td)[0].item() == 0.0
+    assert AWACBCLoss(actor, value).policy_loss(td)[0].item() != 0.0
+
+
+def test_loop_flags_the_last_steps_of_failed_episodes():
+    from torchrl_crit.evolve.loop import Evolve
+
+    episode = torch.tensor([0, 0, 0, 0, 0, 1, 1, 2, 2, 2, 3])
+    terminated = torch.tensor([0, 0, 0, 0, 1, 0, 0, 0, 0, 1, 1.0])
+    crash = Evolve._crash_steps(episode, terminated, 2)
+    assert crash.tolist() == [False, False, False, True, True, False, False, False, True, True, True]
+    assert not Evolve._crash_steps(episode, terminated, 0).any()

@@ -18,6 +18,8 @@ _LAZY = {
     "EpisodeWeightSampler": "torchrl_crit.samplers",
     "assign_episode_log_weight": "torchrl_crit.samplers",
     "AWACBCLoss": "torchrl_crit.objectives",
+    "CrashHingeRepulsion": "torchrl_crit.objectives",
+    "TerrainBump": "torchrl_crit.appliers",
     "monte_carlo_return": "torchrl_crit.objectives",
     "RoutedPolicy": "torchrl_crit.modules",
     "ActionNoise": "torchrl_crit.appliers",

@@ -9,7 +9,9 @@ Built in:
 - :class:`MujocoBodyForce`: an external force (or torque) on a named MuJoCo body through
   ``data.xfrc_applied``, which MuJoCo keeps applying at every substep until it is changed, so it
   is held for the whole control step (all ``frame_skip`` substeps);
-- :class:`ActionNoise`: additive noise ``a + scale * p`` on the action.
+- :class:`ActionNoise`: additive noise ``a + scale * p`` on the action;
+- :class:`TerrainBump`: a terrain bump realised by an env that edits its height field
+  (:class:`~torchrl_crit.domains.go2_terrain.Go2TerrainEnv`).
 """
 
 from __future__ import annotations
@@ -19,7 +21,7 @@ from typing import Any, Protocol, runtime_checkable
 import torch
 from tensordict import TensorDictBase
 
-__all__ = ["ActionNoise", "MujocoBodyForce", "PerturbationApplier", "unwrap_mujoco"]
+__all__ = ["ActionNoise", "MujocoBodyForce", "PerturbationApplier", "TerrainBump", "unwrap_mujoco"]
 
 
 @runtime_checkable
@@ -139,3 +141,25 @@ class ActionNoise:
 
     def clear(self, env: Any) -> None:
         """Nothing lasts beyond a step."""
+
+
+class TerrainBump:
+    """A terrain bump ``p = (forward, lateral, radius, height) in [-1, 1]^4`` for the coming step.
+
+    The env behind the TorchRL wrapper must offer ``add_bump(p)`` and ``flatten_terrain()``
+    (:class:`~torchrl_crit.domains.go2_terrain.Go2TerrainEnv` maps ``p`` to metres and edits its
+    MuJoCo height field in place).
+    """
+
+    def apply(self, env: Any, tensordict: TensorDictBase, perturbation: torch.Tensor) -> TensorDictBase:
+        """Realise the bump relative to the robot's current pose."""
+        if perturbation.numel() != 4:
+            raise ValueError(
+                f"TerrainBump takes one 4-D perturbation per (unbatched) env, got shape {tuple(perturbation.shape)}"
+            )
+        unwrap_mujoco(env).add_bump(perturbation.reshape(4).double().numpy())
+        return tensordict
+
+    def clear(self, env: Any) -> None:
+        """Flatten the terrain."""
+        unwrap_mujoco(env).flatten_terrain()

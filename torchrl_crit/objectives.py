@@ -26,7 +26,7 @@ from tensordict.utils import NestedKey
 from torchrl.objectives import LossModule
 from torchrl.objectives.value.functional import reward2go
 
-__all__ = ["AWACBCLoss", "monte_carlo_return"]
+__all__ = ["AWACBCLoss", "CrashHingeRepulsion", "monte_carlo_return"]
 
 
 def monte_carlo_return(
@@ -95,11 +95,14 @@ class AWACBCLoss(LossModule):
             action: the action taken. Defaults to ``"action"``.
             value: the state value written by the value network. Defaults to ``"state_value"``.
             value_target: the return ``R``. Defaults to ``"value_target"``.
+            crash: bool flag of transitions that led to a crash (read with ``filter_crashes``).
+                Defaults to ``"crash"``.
         """
 
         action: NestedKey = "action"
         value: NestedKey = "state_value"
         value_target: NestedKey = "value_target"
+        crash: NestedKey = "crash"
 
     default_keys = _AcceptedKeys
     tensor_keys: _AcceptedKeys
@@ -116,6 +119,7 @@ class AWACBCLoss(LossModule):
         beta: float = 1.0,
         aux_loss: Callable[[TensorDictBase], tuple[torch.Tensor, dict]] | None = None,
         max_weight: float | None = None,
+        filter_crashes: bool = False,
     ) -> None:
         super().__init__()
         if beta <= 0:
@@ -130,6 +134,7 @@ class AWACBCLoss(LossModule):
         self.beta = beta
         self.aux_loss = aux_loss
         self.max_weight = max_weight
+        self.filter_crashes = filter_crashes
 
     def _forward_value_estimator_keys(self, **kwargs) -> None:
         """The loss uses stored returns, not a value estimator: nothing to forward."""
@@ -167,7 +172,10 @@ class AWACBCLoss(LossModule):
                 "log pi(a|s) is not finite: check the stored actions for NaN and for values "
                 "outside the distribution's support (clip them slightly inside the bounds)"
             )
-        loss = -((self.lambda_aw * weights + self.lambda_bc) * log_prob).mean()
+        coefficient = self.lambda_aw * weights + self.lambda_bc
+        if self.filter_crashes:  # Filter-BC: crash transitions are never imitated
+            coefficient = coefficient * (~tensordict.get(self.tensor_keys.crash).reshape(-1)).to(coefficient.dtype)
+        loss = -(coefficient * log_prob).mean()
         return loss, {**meta, "log_prob": log_prob.detach().mean()}
 
     def value_loss(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, dict]:
@@ -193,3 +201,55 @@ class AWACBCLoss(LossModule):
         for name, value in {**meta_policy, **meta_value, **meta_aux}.items():
             out[name] = torch.as_tensor(value).detach()
         return TensorDict(out, batch_size=[])
+
+
+class CrashHingeRepulsion:
+    r"""Auxiliary term that pushes the policy's action away from actions that led to crashes.
+
+    .. math::
+
+        \mathcal{L}_{aux} = \frac{1}{N}\sum_{i} c_i\,
+            \max\big(0,\ m - \lVert \bar a_\theta(s_i) - a_i \rVert_2\big)^2
+
+    over a batch of ``N`` transitions, ``c_i = 1`` for a crash transition (the last steps of a
+    failed episode), ``\bar a_\theta`` the policy's deterministic action and ``m`` the margin:
+    the policy is repelled from a crash action until it is ``m`` away, then left alone.
+
+    Args:
+        actor: the policy (a TorchRL ``ProbabilisticActor``).
+        margin: the hinge margin ``m`` in action units.
+        crash_key: bool flag of crash transitions.
+        action_key: the action taken.
+
+    Examples:
+        >>> from tensordict import TensorDict
+        >>> from tensordict.nn import TensorDictModule
+        >>> from torchrl.modules import ProbabilisticActor, TanhNormal
+        >>> from tensordict.nn import NormalParamExtractor
+        >>> net = TensorDictModule(torch.nn.Sequential(torch.nn.Linear(3, 4), NormalParamExtractor()),
+        ...                        in_keys=["observation"], out_keys=["loc", "scale"])
+        >>> actor = ProbabilisticActor(net, in_keys=["loc", "scale"], distribution_class=TanhNormal)
+        >>> td = TensorDict({"observation": torch.zeros(5, 3), "action": torch.zeros(5, 2),
+        ...                  "crash": torch.tensor([True, False, False, False, False])}, [5])
+        >>> loss, meta = CrashHingeRepulsion(actor, margin=0.5)(td)
+        >>> loss.shape, int(meta["crashes"])
+        (torch.Size([]), 1)
+    """
+
+    def __init__(self, actor: TensorDictModule, *, margin: float = 0.5, crash_key: NestedKey = "crash",
+                 action_key: NestedKey = "action") -> None:
+        if margin <= 0:
+            raise ValueError(f"margin must be > 0, got {margin}")
+        self.actor, self.margin, self.crash_key, self.action_key = actor, margin, crash_key, action_key
+
+    def __call__(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, dict]:
+        """``(loss, {"crashes": count, "crash_distance": mean distance})``."""
+        crash = tensordict.get(self.crash_key).reshape(-1)
+        dist = self.actor.get_dist(tensordict.copy())
+        mean_action = dist.deterministic_sample.reshape(crash.numel(), -1)
+        taken = tensordict.get(self.action_key).reshape(crash.numel(), -1).to(mean_action.dtype)
+        distance = (mean_action - taken).norm(dim=-1)
+        hinge = torch.relu(self.margin - distance).pow(2) * crash.to(distance.dtype)
+        count = crash.sum()
+        crash_distance = (distance * crash).sum() / count.clamp_min(1)
+        return hinge.mean(), {"crashes": count, "crash_distance": crash_distance.detach()}

@@ -42,10 +42,16 @@ class EpisodeRecords:
 
 
 def _env_rows(batch: TensorDictBase) -> list[TensorDictBase]:
-    """The batch as one time-ordered row per sub-env (collectors return ``[T]`` or ``[B, T]``)."""
+    """The batch as one time-ordered row per sub-env.
+
+    Collectors return ``[T]`` (one env), ``[B, T]`` (a batched env) or, from several collectors
+    stacked in a fixed order (``RayCollector(sync=True)``), ``[C, T]`` / ``[C, B, T]``: time is
+    always the last dim, so every leading index is one env.
+    """
     if batch.ndim == 1:
         return [batch]
-    return [batch[b] for b in range(batch.shape[0])] if batch.ndim == 2 else [batch.reshape(-1)]
+    flat = batch.reshape(-1, batch.shape[-1])
+    return [flat[b] for b in range(flat.shape[0])]
 
 
 def collect_episodes(
@@ -109,6 +115,8 @@ def collect_episodes(
     finally:
         collector.shutdown()
         bar.close()
+    if per_env is None:
+        raise RuntimeError(f"the collector yielded no batch (check its total_frames); {episodes} episodes wanted")
     gathered = [ep for env_eps in per_env for ep in env_eps][:episodes]
     failed = torch.tensor([g[1] for g in gathered], dtype=torch.bool)
     log_w = torch.tensor([g[2] for g in gathered], dtype=torch.float64)

@@ -10,17 +10,16 @@ horizon (the pole falls, the hopper falls). The criticality input is ``[observat
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any, Literal
+from typing import Any
 
 import torch
-from tensordict import TensorDictBase
 from torch import nn
 
 from torchrl_crit.core.criticality.models import CriticalityMLP
 from torchrl_crit.core.labels import LastKLabeling
-from torchrl_crit.core.proposal import ProposalConfig
 from torchrl_crit.core.space import PerturbationSpace
 from torchrl_crit.core.two_stage import CellPartition
+from torchrl_crit.domains.base import PerturbationDomain
 
 __all__ = ["GymForceConfig", "GymForceDomain"]
 
@@ -56,7 +55,7 @@ class GymForceConfig:
             raise ValueError("cells_per_dim must divide points_per_dim")
 
 
-class GymForceDomain:
+class GymForceDomain(PerturbationDomain):
     """Env factories, failure rule, criticality input and labels of a push-force domain.
 
     Args:
@@ -79,7 +78,8 @@ class GymForceDomain:
 
         probe = gym.make(self.config.env_id)
         self.observation_dim = int(probe.observation_space.shape[0])
-        self.action_dim = int(probe.action_space.shape[0])
+        self.action_low = torch.as_tensor(probe.action_space.low, dtype=torch.float32)
+        self.action_high = torch.as_tensor(probe.action_space.high, dtype=torch.float32)
         probe.close()
         self.labeling = LastKLabeling(last_k=self.config.last_k, negative_keep=self.config.negative_keep,
                                       full_length=None)
@@ -88,33 +88,9 @@ class GymForceDomain:
     def criticality_input_dim(self) -> int:
         return self.observation_dim + self.space.dim
 
-    def make_criticality_model(self, hidden: tuple[int, ...] = (64, 64)) -> nn.Module:
+    def make_criticality_model(self, hidden: tuple[int, ...] | None = (64, 64)) -> nn.Module:
         """A fresh criticality MLP on ``[observation, force]`` with a 2-class head."""
-        return CriticalityMLP(self.criticality_input_dim, hidden, head="two_class")
-
-    def make_actor(self, hidden: tuple[int, ...] = (64, 64)) -> Any:
-        """A TanhNormal ``ProbabilisticActor`` over the env's action bounds (the finetuned policy)."""
-        import gymnasium as gym
-        from tensordict.nn import NormalParamExtractor, TensorDictModule
-        from torchrl.modules import MLP, ProbabilisticActor, TanhNormal
-
-        space = gym.make(self.config.env_id).action_space
-        net = nn.Sequential(MLP(in_features=self.observation_dim, out_features=2 * self.action_dim,
-                                num_cells=list(hidden), activation_class=nn.Tanh), NormalParamExtractor())
-        module = TensorDictModule(net, in_keys=["observation"], out_keys=["loc", "scale"])
-        return ProbabilisticActor(
-            module, in_keys=["loc", "scale"], distribution_class=TanhNormal,
-            distribution_kwargs={"low": torch.as_tensor(space.low), "high": torch.as_tensor(space.high)},
-            return_log_prob=False,
-        )
-
-    def make_value(self, hidden: tuple[int, ...] = (64, 64)) -> Any:
-        """A state-value network ``V(s)`` writing ``"state_value"``."""
-        from tensordict.nn import TensorDictModule
-        from torchrl.modules import MLP
-
-        return TensorDictModule(MLP(in_features=self.observation_dim, out_features=1, num_cells=list(hidden),
-                                    activation_class=nn.Tanh), in_keys=["observation"], out_keys=["state_value"])
+        return CriticalityMLP(self.criticality_input_dim, tuple(hidden or (64, 64)), head="two_class")
 
     def make_base_env(self, seed: int = 0) -> Any:
         """One env: float32 observations, the horizon, and the force applier."""
@@ -129,34 +105,3 @@ class GymForceDomain:
                                                self.space))
         env.set_seed(seed)
         return env
-
-    def make_env(
-        self,
-        criticality: nn.Module,
-        *,
-        mode: Literal["guided", "uniform"] = "guided",
-        proposal: ProposalConfig | None = None,
-        seed: int = 0,
-        num_envs: int = 1,
-    ) -> Any:
-        """The perturbed env: ``num_envs`` sub-envs (``SerialEnv``) under one ``CriticalPerturbation``."""
-        from torchrl.envs import SerialEnv, TransformedEnv
-
-        from torchrl_crit.transforms import CriticalPerturbation
-
-        base = self.make_base_env(seed) if num_envs == 1 else SerialEnv(
-            num_envs, lambda: self.make_base_env(seed))
-        env = TransformedEnv(base, CriticalPerturbation(
-            self.space, criticality, proposal=proposal or ProposalConfig.maniskill(), mode=mode, seed=seed,
-            partition=self.partition))
-        if num_envs > 1:
-            env.set_seed(seed)
-        return env
-
-    def failed(self, episode: TensorDictBase) -> bool:
-        """Failure rule: the env terminated before the horizon."""
-        return bool(episode["next", "terminated"].any())
-
-    def criticality_inputs(self, steps: TensorDictBase) -> torch.Tensor:
-        """``[observation, perturbation]`` of every stored step."""
-        return torch.cat([steps["observation"].float(), steps["perturbation"].float()], -1)

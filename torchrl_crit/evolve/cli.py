@@ -1,9 +1,10 @@
 """``crit-evolve``: run (or resume) the self-evolving loop of a recipe.
 
 Examples:
-    crit-evolve --recipe gym_force                       # quick scale, run dir runs/gym_force
-    crit-evolve --recipe gym_force loop=paper eval=paper --run-dir runs/paper
-    crit-evolve --run-dir runs/gym_force --resume        # continue after a crash or kill
+    crit-evolve                                          # Go2, quick scale, run dir runs/go2
+    crit-evolve --recipe gym_force                       # InvertedPendulum push forces, runs/gym_force
+    crit-evolve --recipe go2 env=go2 perturbation=paper loop=paper eval=paper collector=ray --run-dir runs/paper
+    crit-evolve --run-dir runs/go2 --resume              # continue after a crash or kill
 """
 
 from __future__ import annotations
@@ -31,7 +32,7 @@ def main(argv: list[str] | None = None) -> None:
     """Console entry point."""
     parser = argparse.ArgumentParser(prog="crit-evolve", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--recipe", default="gym_force", help="recipe folder or name under recipes/")
+    parser.add_argument("--recipe", default="go2", help="recipe folder or name under recipes/")
     parser.add_argument("--run-dir", type=Path, help="run directory (default runs/<recipe>)")
     parser.add_argument("--resume", action="store_true", help="continue the run in --run-dir")
     parser.add_argument("--no-progress", action="store_true")

@@ -19,13 +19,15 @@ Units (each resumable, see :class:`~torchrl_crit.evolve.rundir.RunDir`):
 from __future__ import annotations
 
 import copy
+import functools
 import math
 import shutil
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 import torch
-from omegaconf import DictConfig, OmegaConf
+from omegaconf import DictConfig, ListConfig, OmegaConf
 from torch import nn
 from torchrl.collectors import Collector
 from torchrl.data import LazyMemmapStorage, TensorDictReplayBuffer
@@ -38,15 +40,16 @@ from torchrl_crit.core.estimate import failure_rate, paired_outcomes
 from torchrl_crit.core.fit import FitConfig, fit_criticality, load_criticality, save_criticality
 from torchrl_crit.core.io import atomic_torch_save
 from torchrl_crit.core.proposal import ProposalConfig
-from torchrl_crit.domains.gym_force import GymForceConfig, GymForceDomain
+from torchrl_crit.domains.base import PerturbationDomain
 from torchrl_crit.evolve.rundir import RunDir
 from torchrl_crit.modules import RoutedPolicy
-from torchrl_crit.objectives import AWACBCLoss
+from torchrl_crit.objectives import AWACBCLoss, CrashHingeRepulsion
 from torchrl_crit.rollouts import EpisodeRecords, collect_episodes
 from torchrl_crit.samplers import EpisodeWeightSampler
 
 __all__ = [
     "Evolve",
+    "make_collector",
     "make_domain",
     "make_fit_config",
     "make_logger",
@@ -55,13 +58,83 @@ __all__ = [
 
 
 # -- builders: each gets only its config group ----------------------------------------------
-def make_domain(env: DictConfig, perturbation: DictConfig, criticality: DictConfig) -> GymForceDomain:
-    """The domain from the ``env``, ``perturbation`` and (labeling part of) ``criticality`` groups."""
-    return GymForceDomain(GymForceConfig(
-        env_id=env.env_id, body=env.body, force_scale=perturbation.force_scale,
-        points_per_dim=perturbation.points_per_dim, horizon=env.horizon, last_k=criticality.last_k,
-        negative_keep=criticality.negative_keep, cells_per_dim=perturbation.cells_per_dim,
-    ))
+def make_domain(env: DictConfig, perturbation: DictConfig, criticality: DictConfig) -> PerturbationDomain:
+    """The domain from the ``env``, ``perturbation`` and (labeling part of) ``criticality`` groups.
+
+    ``env.domain`` picks it: ``"gym_force"`` (default; push forces on a gymnasium MuJoCo env) or
+    ``"go2"`` (Go2 on terrain bumps; ``env.terrain`` overrides its env settings) or ``"maniskill"``
+    (StackCube / PegInsertionSide under 3-D forces).
+    """
+    name = env.get("domain", "gym_force")
+    if name == "gym_force":
+        from torchrl_crit.domains.gym_force import GymForceConfig, GymForceDomain
+
+        return GymForceDomain(GymForceConfig(
+            env_id=env.env_id, body=env.body, force_scale=perturbation.force_scale,
+            points_per_dim=perturbation.points_per_dim, horizon=env.horizon, last_k=criticality.last_k,
+            negative_keep=criticality.negative_keep, cells_per_dim=perturbation.cells_per_dim,
+        ))
+    if name == "go2":
+        from torchrl_crit.domains.go2 import Go2Config, Go2Domain
+
+        terrain = OmegaConf.to_container(env.get("terrain", {}), resolve=True)
+        for key in ("forward_range", "lateral_range", "radius_range", "height_range"):
+            if key in perturbation:
+                terrain[key] = list(perturbation[key])
+        return Go2Domain(Go2Config(
+            env=terrain, points_per_dim=perturbation.points_per_dim, last_k=criticality.last_k,
+            negative_keep=criticality.negative_keep, parallel=bool(env.get("parallel", False)),
+            cells_per_dim=OmegaConf.to_container(perturbation.cells_per_dim)
+            if isinstance(perturbation.cells_per_dim, ListConfig) else perturbation.cells_per_dim,
+        ))
+    if name == "maniskill":
+        from torchrl_crit.domains.maniskill import ManiSkillConfig, ManiSkillDomain
+
+        scale = perturbation.force_scale
+        return ManiSkillDomain(ManiSkillConfig(
+            tasks=tuple(env.get("one_hot_tasks", env.tasks)), rollout_tasks=tuple(env.tasks), task=env.tasks[0],
+            horizon=env.get("horizon", None),
+            force_scale=OmegaConf.to_container(scale) if isinstance(scale, DictConfig) else float(scale),
+            target=perturbation.get("target", "object"), points_per_dim=perturbation.points_per_dim,
+            sim_backend=env.get("sim_backend", "cpu"), last_k=criticality.last_k,
+            negative_keep=criticality.negative_keep,
+        ))
+    raise ValueError(f"env.domain={name!r} is not a known domain; use 'gym_force', 'go2' or 'maniskill'")
+
+
+def make_collector(collector: DictConfig, make_env: Callable[[int], Any], policy: nn.Module, *,
+                   total_frames: int, exploration_type: ExplorationType) -> Any:
+    """A TorchRL collector for the ``collector`` group.
+
+    ``backend: local`` -> ``torchrl.collectors.Collector`` over ``make_env(0)`` (a batched env of
+    ``num_envs`` sub-envs); ``backend: ray`` -> ``torchrl.collectors.distributed.RayCollector``
+    with ``ray.num_collectors`` remote collectors, collector ``i`` on ``make_env(i)`` (its own
+    seed), batches stacked in a fixed collector order (``sync=True``) so that episodes can be
+    stitched per env. Ray is started with ``ray.init_config`` unless it already runs (or
+    connects to a cluster through ``ray.init_config.address``).
+    """
+    if collector.backend == "local":
+        return Collector(make_env(0), policy, frames_per_batch=collector.frames_per_batch, total_frames=total_frames,
+                         exploration_type=exploration_type)
+    if collector.backend == "ray":
+        import ray
+        from torchrl.collectors.distributed import RayCollector
+
+        ray_cfg = collector.ray
+        init_config = OmegaConf.to_container(ray_cfg.init_config, resolve=True)
+        if not ray.is_initialized():
+            ray.init(**init_config)
+        num = int(ray_cfg.num_collectors)
+        return RayCollector(
+            [functools.partial(make_env, i) for i in range(num)], policy,
+            # RayCollector reads total_frames=-1 as "nothing to collect": use an unbounded count
+            frames_per_batch=collector.frames_per_batch * num, total_frames=total_frames if total_frames > 0 else 2**62,
+            num_collectors=num,
+            sync=True, ray_init_config=init_config,
+            remote_configs=OmegaConf.to_container(ray_cfg.remote_config, resolve=True),
+            exploration_type=exploration_type, collector_kwargs={"device": "cpu", "storing_device": "cpu"},
+        )
+    raise ValueError(f"collector.backend={collector.backend!r}: use 'local' or 'ray'")
 
 
 def make_proposal(perturbation: DictConfig) -> ProposalConfig:
@@ -106,7 +179,13 @@ class Evolve:
     # -- policies and models ----------------------------------------------------------------
     def baseline(self) -> nn.Module:
         actor = self.domain.make_actor(tuple(self.cfg.env.actor_hidden))
-        state = torch.load(self.recipe_dir / self.cfg.env.baseline, weights_only=True)
+        path = self.recipe_dir / self.cfg.env.baseline
+        if not path.exists():
+            raise FileNotFoundError(
+                f"the recipe's baseline checkpoint {path} does not exist: train it with "
+                f"python {self.recipe_dir / 'train_baseline.py'} (or point env.baseline at one)"
+            )
+        state = torch.load(path, weights_only=True)
         actor.load_state_dict(state["actor"])
         return actor
 
@@ -124,19 +203,18 @@ class Evolve:
     def episodes(self, policy: nn.Module, criticality: nn.Module, *, mode: str, n: int, seed: int,
                  desc: str, keep_steps: bool = False, explore: bool = False) -> EpisodeRecords:
         """``n`` complete episodes; evaluation acts deterministically, collection (``explore``) samples."""
-        col = self.cfg.collector
-        if col.backend != "local":
-            raise ValueError(f"collector.backend={col.backend!r}: only 'local' is implemented in this recipe")
+        domain, proposal = self.domain, self.proposal
 
-        def factory(total: int) -> Collector:
-            env = self.domain.make_env(criticality, mode=mode, proposal=self.proposal, seed=seed,
-                                       num_envs=col.num_envs)
-            return Collector(env, policy, frames_per_batch=col.frames_per_batch, total_frames=total,
-                             exploration_type=ExplorationType.RANDOM if explore else ExplorationType.DETERMINISTIC)
+        def make_env(worker: int) -> Any:
+            return domain.make_env(criticality, mode=mode, proposal=proposal, seed=seed + 1009 * worker,
+                                   num_envs=self.cfg.collector.num_envs)
 
+        exploration = ExplorationType.RANDOM if explore else ExplorationType.DETERMINISTIC
         torch.manual_seed(seed)
-        return collect_episodes(factory, n, self.domain.failed, keep_steps=keep_steps,
-                                progress=self.progress, desc=desc)
+        return collect_episodes(
+            lambda total: make_collector(self.cfg.collector, make_env, policy, total_frames=total,
+                                         exploration_type=exploration),
+            n, self.domain.failed, keep_steps=keep_steps, progress=self.progress, desc=desc)
 
     def _evaluate(self, unit: str, policy: nn.Module, criticality: nn.Module, seed: int) -> dict[str, Any]:
         """IS estimate plus uniform episodes on the shared evaluation seeds (saved per episode)."""
@@ -160,7 +238,7 @@ class Evolve:
         labels = self.domain.labeling(steps["episode"], steps["step"], failed.long())
         inputs = self.domain.criticality_inputs(steps)[labels.step_index]
         torch.manual_seed(seed)
-        model = self.domain.make_criticality_model(tuple(self.cfg.criticality.hidden))
+        model = self.domain.make_criticality_model(_hidden(self.cfg.criticality))
         result = fit_criticality(model, inputs, labels.label, config=make_fit_config(self.cfg.criticality, seed))
         save_criticality(result.model, self.run.checkpoint(f"criticality_{name}.pt"),
                          metadata={k: float(v) for k, v in result.val_metrics.items()})
@@ -183,7 +261,9 @@ class Evolve:
         terminated = data["next", "terminated"].reshape(-1).float()
         episode_id = torch.cat([p["episode"] + 1_000_000 * i for i, p in enumerate(parts)])
         data["value_target"] = self._returns(episode_id, terminated * lc.failure_reward, lc.gamma).unsqueeze(-1)
-        data["action"] = data["action"].clamp(-2.999, 2.999)
+        data["crash"] = self._crash_steps(episode_id, terminated, int(lc.get("crash_steps", 0)))
+        low, high = self.domain.action_low, self.domain.action_high  # TanhNormal log-prob is -inf at the bounds
+        data["action"] = data["action"].clamp(low + 1e-3 * (high - low), high - 1e-3 * (high - low))
         scratch = self.run.path / "rollouts" / f".buffer_{arm}_r{rnd}"
         shutil.rmtree(scratch, ignore_errors=True)  # left over by a run killed mid-training
         storage = LazyMemmapStorage(data.numel(), scratch_dir=scratch)
@@ -193,8 +273,11 @@ class Evolve:
         torch.manual_seed(seed)
         actor = copy.deepcopy(start)
         value = self.domain.make_value(tuple(self.cfg.env.actor_hidden))
+        lambda_aux = float(lc.get("lambda_aux", 0.0))
         loss_fn = AWACBCLoss(actor, value, lambda_aw=lc.lambda_aw, lambda_bc=lc.lambda_bc, lambda_v=lc.lambda_v,
-                             beta=lc.beta)
+                             beta=lc.beta, filter_crashes=bool(lc.get("filter_crashes", False)), lambda_aux=lambda_aux,
+                             aux_loss=CrashHingeRepulsion(actor, margin=float(lc.get("hinge_margin", 0.5)))
+                             if lambda_aux > 0 else None)
         optim = torch.optim.Adam(loss_fn.parameters(), lr=oc.lr)
         history = []
         for step in tqdm(range(oc.steps), desc=f"finetune {arm} r{rnd}", disable=not self.progress, leave=False):
@@ -209,6 +292,19 @@ class Evolve:
                 self.logger.log_scalar(f"{arm}/r{rnd}/loss_policy", out["loss_policy"].item(), step=step)
         shutil.rmtree(scratch, ignore_errors=True)
         return actor, {"transitions": int(data.numel()), "history": history}
+
+    @staticmethod
+    def _crash_steps(episode_id: torch.Tensor, terminated: torch.Tensor, k: int) -> torch.Tensor:
+        """Flag the last ``k`` transitions of every failed episode (those that led to the crash)."""
+        crash = torch.zeros(episode_id.numel(), dtype=torch.bool)
+        if k <= 0:
+            return crash
+        for end in torch.nonzero(terminated > 0).reshape(-1).tolist():
+            start = end
+            while start > 0 and end - start + 1 < k and episode_id[start - 1] == episode_id[end]:
+                start -= 1
+            crash[start:end + 1] = True
+        return crash
 
     @staticmethod
     def _returns(episode_id: torch.Tensor, reward: torch.Tensor, gamma: float) -> torch.Tensor:
@@ -232,7 +328,7 @@ class Evolve:
         """Run (or resume) every unit; returns the report path."""
         cfg, seed = self.cfg, int(self.cfg.seed)
         baseline = self.baseline()
-        placeholder = self.domain.make_criticality_model(tuple(cfg.criticality.hidden)).eval()
+        placeholder = self.domain.make_criticality_model(_hidden(cfg.criticality)).eval()
 
         def baseline_mc():
             rec = self.episodes(baseline, placeholder, mode="uniform", n=cfg.eval.mc_episodes, seed=seed + 1,
@@ -344,3 +440,9 @@ def _flatten(d: dict, prefix: str = "") -> dict[str, Any]:
         else:
             out[key] = v
     return out
+
+
+def _hidden(criticality: DictConfig) -> tuple[int, ...] | None:
+    """Hidden widths of the criticality group (``null``: the domain's preset)."""
+    hidden = criticality.get("hidden", None)
+    return tuple(hidden) if hidden is not None else None

@@ -1,0 +1,1 @@
+backend: csv                # torchrl.record.loggers: csv | tensorboard | wandb

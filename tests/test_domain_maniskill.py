@@ -1,0 +1,197 @@
+"""ManiSkill3 domain on the real simulator (CPU backend, state obs), and the exact wrapper algorithm."""
+
+import math
+
+import numpy as np
+import pytest
+import torch
+from torch import nn
+
+from torchrl_crit import CriticalPerturbation, PerturbationSpace, ProposalConfig, keys
+
+
+def _reference_wrapper_weights(scores: np.ndarray, drawn: np.ndarray) -> np.ndarray:
+    """The paper's ManiSkill wrapper, written out independently: log w of each drawn candidate.
+
+    Per step: if the guard has not tripped and max(c) > 0.5, ``q = 0.99 softmax(3 c) + 0.01/1331``,
+    else uniform; ``w = (1/1331) / q``; the guard trips once the running product of weights
+    drops below 1e-2 and keeps the rest of the episode uniform.
+    """
+    num = scores.shape[-1]
+    log_w, running, tripped = [], 1.0, False
+    for c, i in zip(scores, drawn, strict=True):
+        if not tripped and c.max() > 0.5:
+            soft = np.exp(3.0 * c - (3.0 * c).max())
+            q = 0.99 * soft / soft.sum() + 0.01 / num
+        else:
+            q = np.full(num, 1.0 / num)
+        w = (1.0 / num) / q[i]
+        running *= w
+        tripped = tripped or running < 1e-2
+        log_w.append(math.log(w))
+    return np.array(log_w)
+
+
+class RecordedCriticality(nn.Module):
+    """A 'network' on ``[t, force]`` that returns recorded criticality vectors ``c[t, k]``."""
+
+    def __init__(self, recorded: torch.Tensor, space: PerturbationSpace) -> None:
+        super().__init__()
+        self.recorded, self.space, self.in_features = recorded, space, 1 + space.dim
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        t = x[:, 0].round().long()
+        index = ((x[:, 1:] + 1.0) / 2.0 * 10.0).round().long()  # grid coordinates on the 11^3 grid
+        k = (index[:, 0] * 11 + index[:, 1]) * 11 + index[:, 2]
+        return torch.logit(self.recorded[t, k].double().clamp(1e-6, 1 - 1e-6)).float()
+
+
+def test_transform_maniskill_mode_is_the_papers_wrapper_on_recorded_criticality():
+    space = PerturbationSpace.grid(11, dims=3)
+    gen = torch.Generator().manual_seed(0)
+    steps = 60
+    # recorded criticality vectors: some steps below the gate (max <= 0.5), most above, sharp peaks
+    recorded = torch.rand(steps, 1331, generator=gen) * 0.4
+    hot = torch.rand(steps, generator=gen) > 0.3
+    peaks = torch.randint(0, 1331, (steps, 40), generator=gen)
+    for t in range(steps):
+        if hot[t]:
+            recorded[t, peaks[t]] = 0.6 + 0.4 * torch.rand(40, generator=gen)
+    transform = CriticalPerturbation(space, RecordedCriticality(recorded, space),
+                                     proposal=ProposalConfig.maniskill(), seed=3)
+    from tensordict import TensorDict
+
+    log_w, drawn, log_W = [], [], torch.zeros(1, dtype=torch.float64)
+    for t in range(steps):
+        out = transform.draw(TensorDict({"observation": torch.full((1, 1), float(t))}, [1]), log_W)
+        drawn.append(int(out[keys.PERTURBATION_INDEX]))
+        log_w.append(float(out[keys.LOG_STEP_WEIGHT]))
+        log_W = out[keys.EPISODE_LOG_WEIGHT]
+        np.testing.assert_allclose(float(out[keys.MAX_CRITICALITY]), float(recorded[t].max()), rtol=1e-5)
+    reference = _reference_wrapper_weights(recorded.double().numpy(), np.array(drawn))
+    np.testing.assert_allclose(np.array(log_w), reference, rtol=1e-6, atol=1e-9)
+    # the draws exercised every branch: gated (w != 1), below the gate (w = 1), and the guard
+    assert np.any(np.abs(reference) > 1e-6) and np.any(reference == 0.0)
+    assert np.exp(np.cumsum(reference)).min() < 1e-2
+    # after the guard trips every weight is 1
+    tripped_at = int(np.argmax(np.exp(np.cumsum(reference)) < 1e-2))
+    assert np.all(reference[tripped_at + 1:] == 0.0)
+    # eps = 1 (evaluation mode) gives w = 1 everywhere
+    transform.mode = "uniform"
+    out = transform.draw(TensorDict({"observation": torch.zeros(1, 1)}, [1]))
+    assert float(out[keys.LOG_STEP_WEIGHT]) == 0.0
+
+
+def test_softmax_temperature_and_mixture_match_by_frequency():
+    """Chi-square: draws under the gated softmax(3 c) mixture follow the reference q."""
+    from scipy.stats import chisquare
+
+    space = PerturbationSpace.grid(11, dims=3)
+    c = torch.linspace(0.0, 1.0, 1331)  # max 1 > 0.5: gated
+    recorded = c.expand(1, 1331)
+    transform = CriticalPerturbation(space, RecordedCriticality(recorded, space),
+                                     proposal=ProposalConfig.maniskill(), seed=5)
+    from tensordict import TensorDict
+
+    n = 40_000
+    out = transform.draw(TensorDict({"observation": torch.zeros(n, 1)}, [n]))
+    soft = torch.softmax(3.0 * c.double(), 0)
+    q = 0.99 * soft + 0.01 / 1331
+    # pool candidates into 11 bins of 121 so that every expected count is large
+    observed = torch.bincount(out[keys.PERTURBATION_INDEX] // 121, minlength=11).double()
+    expected = n * q.reshape(11, 121).sum(-1)
+    assert chisquare(observed.numpy(), expected.numpy()).pvalue > 1e-3
+
+
+# -- the real simulator ------------------------------------------------------------------
+def _maniskill():
+    pytest.importorskip("mani_skill")
+    try:
+        import sapien
+
+        sapien.physx.PhysxCpuSystem()
+        from torchrl_crit.domains.maniskill import ManiSkillDomain
+
+        ManiSkillDomain().make_gym_env().close()
+    except RuntimeError as err:  # no Vulkan device: run scripts/install_vulkan.sh
+        pytest.skip(f"ManiSkill needs a Vulkan device (scripts/install_vulkan.sh): {err}")
+
+
+@pytest.fixture(scope="module")
+def domain():
+    _maniskill()
+    from torchrl_crit.domains.maniskill import ManiSkillConfig, ManiSkillDomain
+
+    return ManiSkillDomain(ManiSkillConfig(force_scale=0.2))
+
+
+def _push(domain, direction, magnitude, steps=5, task="StackCube-v1"):
+    from torchrl_crit.domains.maniskill import OBJECTS, ManiSkillForce
+
+    env = domain.make_gym_env(task)
+    env.reset(seed=0)
+    body = getattr(env.maniskill_env, OBJECTS[task])
+    start = body.pose.p[0].clone()
+    force = ManiSkillForce("object", scale=magnitude)
+
+    class Holder:
+        _env = env
+
+    for _ in range(steps):
+        force.apply(Holder, None, torch.tensor(direction, dtype=torch.float32))
+        env.step(np.zeros(8, dtype=np.float32))
+    moved = (body.pose.p[0] - start).numpy()
+    env.close()
+    return moved
+
+
+def test_force_moves_the_cube_in_the_commanded_direction_growing_with_magnitude(domain):
+    assert np.abs(_push(domain, [1.0, 0.0, 0.0], 0.0)).max() < 1e-3  # no force: the cube rests
+    along_x = [_push(domain, [1.0, 0.0, 0.0], m)[0] for m in (0.25, 0.5, 1.0)]  # above static friction
+    assert 0 < along_x[0] < along_x[1] < along_x[2]
+    back = _push(domain, [-1.0, 0.0, 0.0], 0.5)
+    side = _push(domain, [0.0, 1.0, 0.0], 0.5)
+    assert back[0] < -1e-3 and abs(back[1]) < abs(back[0]) / 5
+    assert side[1] > 1e-3 and abs(side[0]) < side[1] / 5
+
+
+def test_force_acts_on_the_peg_too(domain):
+    moved = _push(domain, [0.0, 1.0, 0.0], 4.0, task="PegInsertionSide-v1")  # the peg weighs 0.27 kg
+    assert moved[1] > 1e-3
+
+
+@pytest.mark.parametrize("task", ["StackCube-v1", "PegInsertionSide-v1"])
+def test_both_tasks_reset_step_and_fail_at_the_horizon_through_torchrl(domain, task):
+    from torchrl.envs.utils import check_env_specs
+
+    from torchrl_crit.domains.maniskill import ManiSkillConfig, ManiSkillDomain
+
+    short = ManiSkillDomain(ManiSkillConfig(task=task, horizon=8, force_scale=0.2))
+    env = short.make_env(short.make_criticality_model().eval(), mode="guided", seed=0)
+    check_env_specs(env)
+    td = env.rollout(20, lambda td: td.set("action", torch.zeros(8)))
+    assert td.shape == (8,) and td["observation"].shape == (8, 50)
+    assert td["next", "terminated"][-1].item() and not td["next", "terminated"][:-1].any()  # failure at the horizon
+    one_hot = td["observation"][0, 48:]
+    assert one_hot.tolist() == ([1.0, 0.0] if task == "StackCube-v1" else [0.0, 1.0])
+    assert short.criticality_inputs(td).shape == (8, 51)
+    assert short.failed(td)
+
+
+def test_stackcube_success_is_reported_as_a_successful_end(domain):
+    from mani_skill.utils.structs.pose import Pose
+
+    env = domain.make_base_env(seed=0)
+    td = env.reset()
+    base = env.base_env._env.maniskill_env
+    top = base.cubeB.pose.p.clone()
+    top[..., 2] += 0.04  # cube A resting on cube B (both 4 cm cubes)
+    base.cubeA.set_pose(Pose.create_from_pq(p=top, q=base.cubeB.pose.q))
+    outcome = []
+    for _ in range(10):
+        td = env.step(td.set("action", torch.zeros(8)))
+        outcome.append((bool(td["next", "terminated"]), bool(td["next", "truncated"])))
+        if any(outcome[-1]):
+            break
+        td = td["next"]
+    assert outcome[-1] == (False, True)  # success: the episode ends without a failure

@@ -1,0 +1,128 @@
+"""What every per-step perturbation domain shares: policy/value factories, the perturbed env, outcome.
+
+A concrete domain sets :attr:`PerturbationDomain.space`, :attr:`observation_dim`,
+:attr:`action_low` / :attr:`action_high`, :attr:`labeling` and :attr:`partition`, and implements
+:meth:`make_base_env` (one sub-env with its :class:`~torchrl_crit.transforms.ApplyPerturbation`)
+and :meth:`make_criticality_model`. The criticality state is read from :attr:`crit_state_keys`
+(``["observation"]`` unless the domain observes more, e.g. Go2's heightmap).
+"""
+
+from __future__ import annotations
+
+import functools
+from collections.abc import Callable
+from typing import Any, Literal
+
+import torch
+from tensordict import TensorDictBase
+from torch import nn
+
+from torchrl_crit.core.labels import LastKLabeling
+from torchrl_crit.core.proposal import ProposalConfig
+from torchrl_crit.core.space import PerturbationSpace
+from torchrl_crit.core.two_stage import CellPartition
+
+__all__ = ["PerturbationDomain"]
+
+
+class PerturbationDomain:
+    """Base of the per-step domains (:class:`GymForceDomain`, :class:`Go2Domain`, ...)."""
+
+    space: PerturbationSpace
+    partition: CellPartition | None = None
+    labeling: LastKLabeling
+    observation_dim: int
+    action_low: torch.Tensor
+    action_high: torch.Tensor
+    crit_state_keys: tuple[str, ...] = ("observation",)
+    #: scale mapping of the actor's ``NormalParamExtractor`` (TorchRL's name).
+    actor_scale_mapping: str = "biased_softplus_1.0"
+    #: multiplier on the actor's last-layer initial weights (small: start near the zero action).
+    actor_init_gain: float = 1.0
+    parallel: bool = False
+
+    @property
+    def action_dim(self) -> int:
+        return int(self.action_low.numel())
+
+    # -- to implement ---------------------------------------------------------------------
+    def make_base_env(self, seed: int = 0) -> Any:
+        """One sub-env whose last transform is ``ApplyPerturbation``."""
+        raise NotImplementedError
+
+    def make_criticality_model(self, hidden: tuple[int, ...] | None = None) -> nn.Module:
+        """A fresh criticality model on ``[crit_state, perturbation]``."""
+        raise NotImplementedError
+
+    # -- shared ---------------------------------------------------------------------------
+    def make_actor(self, hidden: tuple[int, ...] = (64, 64), *, return_log_prob: bool = False) -> Any:
+        """A TanhNormal ``ProbabilisticActor`` over the action bounds (the finetuned policy).
+
+        ``return_log_prob=True`` writes ``"action_log_prob"`` too (for PPO's importance ratio).
+        """
+        from tensordict.nn import NormalParamExtractor, TensorDictModule
+        from torchrl.modules import MLP, ProbabilisticActor, TanhNormal
+
+        mlp = MLP(in_features=self.observation_dim, out_features=2 * self.action_dim, num_cells=list(hidden),
+                  activation_class=nn.Tanh)
+        if self.actor_init_gain != 1.0:
+            with torch.no_grad():
+                mlp[-1].weight.mul_(self.actor_init_gain)
+                mlp[-1].bias.zero_()
+        net = nn.Sequential(mlp, NormalParamExtractor(scale_mapping=self.actor_scale_mapping))
+        module = TensorDictModule(net, in_keys=["observation"], out_keys=["loc", "scale"])
+        return ProbabilisticActor(
+            module, in_keys=["loc", "scale"], distribution_class=TanhNormal,
+            distribution_kwargs={"low": self.action_low, "high": self.action_high},
+            return_log_prob=return_log_prob,
+        )
+
+    def make_value(self, hidden: tuple[int, ...] = (64, 64)) -> Any:
+        """A state-value network ``V(s)`` writing ``"state_value"``."""
+        from tensordict.nn import TensorDictModule
+        from torchrl.modules import MLP
+
+        return TensorDictModule(MLP(in_features=self.observation_dim, out_features=1, num_cells=list(hidden),
+                                    activation_class=nn.Tanh), in_keys=["observation"], out_keys=["state_value"])
+
+    def make_env(
+        self,
+        criticality: nn.Module,
+        *,
+        mode: Literal["guided", "uniform"] = "guided",
+        proposal: ProposalConfig | None = None,
+        seed: int = 0,
+        num_envs: int = 1,
+    ) -> Any:
+        """The perturbed env: ``num_envs`` sub-envs (``SerialEnv``, or ``ParallelEnv`` when
+        :attr:`parallel`) under one ``CriticalPerturbation`` that scores them in one batch.
+        """
+        from torchrl.envs import ParallelEnv, SerialEnv, TransformedEnv
+
+        from torchrl_crit.transforms import CriticalPerturbation
+
+        factories = self.sub_env_factories(num_envs, seed)
+        if num_envs == 1:
+            base = factories[0]()
+        else:
+            batched = ParallelEnv if self.parallel else SerialEnv
+            base = batched(num_envs, factories)
+        env = TransformedEnv(base, CriticalPerturbation(
+            self.space, criticality, proposal=proposal or ProposalConfig.maniskill(), mode=mode, seed=seed,
+            partition=self.partition, in_keys=list(self.crit_state_keys)))
+        if num_envs > 1:
+            env.set_seed(seed)
+        return env
+
+    def sub_env_factories(self, num_envs: int, seed: int) -> list[Callable[[], Any]]:
+        """One factory per sub-env (the same env by default; multi-task domains cycle tasks)."""
+        return [functools.partial(self.make_base_env, seed)] * num_envs
+
+    def failed(self, episode: TensorDictBase) -> bool:
+        """Failure rule: the env terminated (failures are terminal; success and time-outs truncate)."""
+        return bool(episode["next", "terminated"].any())
+
+    def criticality_inputs(self, steps: TensorDictBase) -> torch.Tensor:
+        """``[crit_state, perturbation]`` of every stored step."""
+        parts = [steps[key].float().reshape(steps.shape[0], -1) for key in self.crit_state_keys]
+        return torch.cat([*parts, steps["perturbation"].float()], -1)

@@ -1,0 +1,120 @@
+"""The Go2 terrain domain: TorchRL env factories, bump space, failure rule and labels.
+
+The simulator is :class:`~torchrl_crit.domains.go2_terrain.Go2TerrainEnv` (Unitree Go2, PD trot
+at 200 Hz, height field). The policy observes 48-D and outputs 12-D joint-target corrections in
+``[-1, 1]`` (scaled by ``action_scale`` rad); each step a bump from the 4-D grid (10 points per
+axis over ``[-1, 1]``: 10,000 candidates) is realised ahead of the robot. The criticality input
+is ``[crit_state (36-D robot state + 16-D heightmap), bump (4-D)]`` = 56-D, the ``go2`` preset
+(56 -> 256 -> 256 -> 2), labelled by the last-4-steps rule with 1:100 negative downsampling and
+early-failure truncation.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import torch
+from torch import nn
+
+from torchrl_crit.core.labels import LastKLabeling
+from torchrl_crit.core.space import PerturbationSpace
+from torchrl_crit.core.two_stage import CellPartition
+from torchrl_crit.domains.base import PerturbationDomain
+
+__all__ = ["Go2Config", "Go2Domain"]
+
+
+@dataclass
+class Go2Config:
+    """Settings of the Go2 domain (defaults: the paper's).
+
+    Args:
+        env: overrides of :class:`~torchrl_crit.domains.go2_terrain.Go2TerrainConfig` (e.g.
+            ``{"height_range": [-0.05, 0.05]}``).
+        points_per_dim: grid points per bump dimension (10 -> 10,000 candidates).
+        last_k: failed episodes label their last ``k`` steps positive.
+        negative_keep: share of negative steps kept (1:100).
+        cells_per_dim: two-stage partition of the grid, coarse bins per dimension (one int or 4;
+            None: score all candidates each step).
+        parallel: run sub-envs in worker processes (``ParallelEnv``) instead of ``SerialEnv``.
+    """
+
+    env: dict[str, Any] = field(default_factory=dict)
+    points_per_dim: int = 10
+    last_k: int = 4
+    negative_keep: float = 0.01
+    cells_per_dim: int | list[int] | None = None
+    parallel: bool = False
+
+    def __post_init__(self) -> None:
+        if self.points_per_dim < 2:
+            raise ValueError("points_per_dim must be >= 2")
+        if self.cells_per_dim is not None:
+            cells = [self.cells_per_dim] * 4 if isinstance(self.cells_per_dim, int) else list(self.cells_per_dim)
+            if len(cells) != 4 or any(self.points_per_dim % c for c in cells):
+                raise ValueError(f"cells_per_dim={self.cells_per_dim} must be one int or 4 ints that divide "
+                                 f"points_per_dim={self.points_per_dim}")
+            self.cells_per_dim = cells
+
+
+class Go2Domain(PerturbationDomain):
+    """Env factories, failure rule, criticality input and labels of the Go2 terrain domain.
+
+    Args:
+        config: the domain settings.
+
+    Examples:
+        >>> domain = Go2Domain()
+        >>> domain.space.num_candidates, domain.observation_dim, domain.criticality_input_dim
+        (10000, 48, 56)
+    """
+
+    crit_state_keys = ("crit_state",)
+    actor_scale_mapping = "biased_softplus_0.1"  # exploration std 0.1 (0.02 rad) at start
+    actor_init_gain = 0.01  # the residual starts at ~0: the baseline begins as the plain PD trot
+
+    def __init__(self, config: Go2Config | None = None) -> None:
+        from torchrl_crit.domains.go2_terrain import Go2TerrainConfig
+
+        self.config = config or Go2Config()
+        self.env_config = Go2TerrainConfig(**{k: tuple(v) if isinstance(v, list) else v
+                                              for k, v in dict(self.config.env).items()})
+        self.space = PerturbationSpace.grid(self.config.points_per_dim, dims=4)
+        self.partition = (
+            CellPartition.from_grid(self.space, self.config.cells_per_dim)
+            if self.config.cells_per_dim is not None else None
+        )
+        self.parallel = self.config.parallel
+        self.observation_dim = 48
+        self.action_low = -torch.ones(12)
+        self.action_high = torch.ones(12)
+        self.labeling = LastKLabeling(last_k=self.config.last_k, negative_keep=self.config.negative_keep,
+                                      full_length=self.env_config.max_steps)
+
+    @property
+    def criticality_input_dim(self) -> int:
+        return 52 + self.space.dim
+
+    def make_criticality_model(self, hidden: tuple[int, ...] | None = None) -> nn.Module:
+        """The ``go2`` preset (56 -> 256 -> 256 -> 2), or an MLP with other ``hidden`` widths."""
+        from torchrl_crit.core.criticality.presets import make_criticality_model
+
+        return make_criticality_model("go2", **({"hidden": list(hidden)} if hidden else {}))
+
+    def make_gym_env(self) -> Any:
+        """The plain gymnasium env (no perturbation transform)."""
+        from torchrl_crit.domains.go2_terrain import Go2TerrainEnv
+
+        return Go2TerrainEnv(self.env_config)
+
+    def make_base_env(self, seed: int = 0) -> Any:
+        """One env: ``GymWrapper`` over :class:`Go2TerrainEnv` plus the bump applier."""
+        from torchrl.envs import GymWrapper, TransformedEnv
+
+        from torchrl_crit.appliers import TerrainBump
+        from torchrl_crit.transforms import ApplyPerturbation
+
+        env = TransformedEnv(GymWrapper(self.make_gym_env()), ApplyPerturbation(TerrainBump(), self.space))
+        env.set_seed(seed)
+        return env
