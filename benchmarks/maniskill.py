@@ -3,7 +3,7 @@
 Same env (CPU backend, state obs, ``pd_joint_delta_pos``), same zero policy, same number of
 steps. Variants: the plain TorchRL env (``GymWrapper`` over the wrapped ManiSkill env), + the force
 applier, + ``CriticalPerturbation`` in the paper's ManiSkill mode scoring all 1,331 candidates per
-step with the ``maniskill`` preset (5-layer residual MLP, 512 wide). Variants alternate round by
+step with the ``maniskill`` preset (5-layer residual MLP, 512 wide) and a 128-wide one. Variants alternate round by
 round; 2 threads.
 
 Usage: python benchmarks/maniskill.py [--task StackCube-v1] [--steps 300] [--rounds 3]
@@ -18,7 +18,7 @@ import numpy as np
 import torch
 
 
-def make(domain, variant: str, task: str):
+def make(domain, variant: str, task: str, width: int | None = None):
     from torchrl.envs import GymWrapper, TransformedEnv
 
     from torchrl_crit.core.proposal import ProposalConfig
@@ -28,7 +28,8 @@ def make(domain, variant: str, task: str):
         return GymWrapper(domain.make_gym_env(task))
     env = domain.make_base_env(seed=0, task=task)
     if variant == "transform":
-        env = TransformedEnv(env, CriticalPerturbation(domain.space, domain.make_criticality_model().eval(),
+        model = domain.make_criticality_model((width,) if width else None).eval()
+        env = TransformedEnv(env, CriticalPerturbation(domain.space, model,
                                                        proposal=ProposalConfig.maniskill(), seed=0,
                                                        in_keys=list(domain.crit_state_keys)))
     return env
@@ -47,12 +48,16 @@ def main() -> None:
     parser.add_argument("--task", default="StackCube-v1")
     parser.add_argument("--steps", type=int, default=300)
     parser.add_argument("--rounds", type=int, default=3)
+    parser.add_argument("--widths", type=int, nargs="+", default=[512, 128],
+                        help="criticality widths of the transform variant (512: the maniskill preset)")
     args = parser.parse_args()
     torch.set_num_threads(2)
     from torchrl_crit.domains.maniskill import ManiSkillConfig, ManiSkillDomain
 
     domain = ManiSkillDomain(ManiSkillConfig(task=args.task))
-    envs = {v: make(domain, v, args.task) for v in ("plain", "applier", "transform")}
+    envs = {"plain": make(domain, "plain", args.task), "applier": make(domain, "applier", args.task)}
+    for width in args.widths:
+        envs[f"transform (width {width})"] = make(domain, "transform", args.task, width)
     rates: dict[str, list[float]] = {v: [] for v in envs}
     for _ in range(args.rounds):
         for variant, env in envs.items():

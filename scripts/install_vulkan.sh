@@ -6,7 +6,50 @@
 # keyring, suite bookworm-backports); no host name is written here. Idempotent: does nothing when
 # a lavapipe ICD from Mesa >= 25 is already installed. Exits non-zero with a message saying why
 # when it cannot install (not Debian 12, no Debian source, not root and no sudo).
+#
+#   scripts/install_vulkan.sh                 install (root or password-less sudo)
+#   scripts/install_vulkan.sh --print-source  only print the derived apt source (APT_ETC=/etc/apt)
 set -euo pipefail
+APT_ETC=${APT_ETC:-/etc/apt}
+PRINT_ONLY=0
+[ "${1:-}" = "--print-source" ] && PRINT_ONLY=1
+
+derive_source() {
+  # Find the mirror and keyring of the main Debian source (deb822 .sources first, then one-line lists).
+  uri=""; keyring=""
+  for f in "$APT_ETC"/sources.list.d/*.sources; do
+    [ -f "$f" ] || continue
+    block_uri=""; block_suites=""; block_key=""
+    while IFS= read -r line || [ -n "$line" ]; do
+      case "$line" in
+        URIs:*) block_uri="${line#URIs:}";;
+        Suites:*) block_suites="${line#Suites:}";;
+        Signed-By:*) block_key="${line#Signed-By:}";;
+        "") if [ -z "$uri" ] && echo " $block_suites " | grep -qE '[[:space:]]bookworm[[:space:]]'; then
+              uri="$block_uri"; keyring="$block_key"; fi
+            block_uri=""; block_suites=""; block_key="";;
+      esac
+    done < "$f"
+    if [ -z "$uri" ] && echo " $block_suites " | grep -qE '[[:space:]]bookworm[[:space:]]'; then
+      uri="$block_uri"; keyring="$block_key"
+    fi
+  done
+  if [ -z "$uri" ] && [ -f "$APT_ETC/sources.list" ]; then
+    uri=$(awk '$1 == "deb" && $0 ~ / bookworm / {for (i = 2; i <= NF; i++) if ($i ~ /^(https?|file|mirror):/) {print $i; exit}}' "$APT_ETC/sources.list")
+  fi
+  uri=$(echo "$uri" | awk '{print $1}')
+  keyring=$(echo "$keyring" | awk '{print $1}')
+  case "$keyring" in /*) ;; *) keyring="";; esac  # an inline key block is not carried over
+  if [ -z "$uri" ]; then
+    echo "install_vulkan: no Debian 'bookworm' apt source found in $APT_ETC to derive bookworm-backports from" >&2
+    exit 4
+  fi
+  printf "Types: deb\nURIs: %s\nSuites: bookworm-backports\nComponents: main\n" "$uri"
+  [ -n "$keyring" ] && printf "Signed-By: %s\n" "$keyring"
+  return 0
+}
+
+if [ "$PRINT_ONLY" -eq 1 ]; then derive_source; exit $?; fi
 
 ICD_GLOB=/usr/share/vulkan/icd.d/lvp_icd*.json
 mesa_major() { dpkg-query -W -f='${Version}' mesa-vulkan-drivers 2>/dev/null | sed -E 's/^([0-9]+:)?([0-9]+).*/\2/'; }
@@ -31,44 +74,10 @@ if [ "$(id -u)" -ne 0 ]; then
   fi
 fi
 
-# Find the mirror and keyring of the main Debian source (deb822 .sources first, then one-line lists).
-uri=""; keyring=""
-for f in /etc/apt/sources.list.d/*.sources; do
-  [ -f "$f" ] || continue
-  block_uri=""; block_suites=""; block_key=""
-  while IFS= read -r line || [ -n "$line" ]; do
-    case "$line" in
-      URIs:*) block_uri="${line#URIs:}";;
-      Suites:*) block_suites="${line#Suites:}";;
-      Signed-By:*) block_key="${line#Signed-By:}";;
-      "") if [ -z "$uri" ] && echo " $block_suites " | grep -qE '[[:space:]]bookworm[[:space:]]'; then
-            uri="$block_uri"; keyring="$block_key"; fi
-          block_uri=""; block_suites=""; block_key="";;
-    esac
-  done < "$f"
-  if [ -z "$uri" ] && echo " $block_suites " | grep -qE '[[:space:]]bookworm[[:space:]]'; then
-    uri="$block_uri"; keyring="$block_key"
-  fi
-done
-if [ -z "$uri" ] && [ -f /etc/apt/sources.list ]; then
-  uri=$(awk '$1 == "deb" && $0 ~ / bookworm / {for (i = 2; i <= NF; i++) if ($i ~ /^(https?|file|mirror):/) {print $i; exit}}' /etc/apt/sources.list)
-fi
-uri=$(echo "$uri" | awk '{print $1}')
-keyring=$(echo "$keyring" | awk '{print $1}')
-if [ -z "$uri" ]; then
-  echo "install_vulkan: no Debian 'bookworm' apt source found in /etc/apt to derive bookworm-backports from" >&2
-  exit 4
-fi
-
 target=/etc/apt/sources.list.d/torchrl-crit-bookworm-backports.sources
 tmp=$(mktemp)
-{
-  echo "Types: deb"
-  echo "URIs: $uri"
-  echo "Suites: bookworm-backports"
-  echo "Components: main"
-  [ -n "$keyring" ] && echo "Signed-By: $keyring"
-} > "$tmp"
+derive_source > "$tmp" || { rm -f "$tmp"; exit 4; }
+uri=$(awk '/^URIs:/ {print $2}' "$tmp")
 $SUDO install -m 0644 "$tmp" "$target"
 rm -f "$tmp"
 echo "install_vulkan: added $target (URIs: $uri, suite bookworm-backports)"

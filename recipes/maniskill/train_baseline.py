@@ -62,8 +62,12 @@ def stack_cube_expert(base) -> np.ndarray:
     else:  # approach A: height falls with the horizontal distance; close once at the cube
         horizontal = float(np.linalg.norm(tcp[:2] - cube_a[:2]))
         target = cube_a + [0, 0, 0.08 * _smooth(horizontal, 0.03)]
-        grip = -1.0 if horizontal < 0.008 and tcp[2] - cube_a[2] < 0.006 else 1.0
-    return np.concatenate([np.clip((target - tcp) / 0.1 * 1.5, -0.3, 0.3), [grip]]).astype(np.float32)
+        grip = -1.0 if horizontal < 0.01 and tcp[2] - cube_a[2] < 0.01 else 1.0
+    step = np.clip((target - tcp) / 0.1 * 1.5, -0.3, 0.3)
+    norm = float(np.linalg.norm(step))
+    if 1e-9 < norm < 0.1 and np.linalg.norm(target - tcp) > 0.003:
+        step = step * (0.1 / norm)  # at least 1 cm per step until 3 mm away: no creeping a clone can stall in
+    return np.concatenate([step, [grip]]).astype(np.float32)
 
 
 EXPERTS = {"StackCube-v1": stack_cube_expert}

@@ -9,6 +9,7 @@ and :meth:`make_criticality_model`. The criticality state is read from :attr:`cr
 
 from __future__ import annotations
 
+import abc
 import functools
 from collections.abc import Callable
 from typing import Any, Literal
@@ -25,7 +26,7 @@ from torchrl_crit.core.two_stage import CellPartition
 __all__ = ["PerturbationDomain"]
 
 
-class PerturbationDomain:
+class PerturbationDomain(abc.ABC):
     """Base of the per-step domains (:class:`GymForceDomain`, :class:`Go2Domain`, ...)."""
 
     space: PerturbationSpace
@@ -46,13 +47,13 @@ class PerturbationDomain:
         return int(self.action_low.numel())
 
     # -- to implement ---------------------------------------------------------------------
+    @abc.abstractmethod
     def make_base_env(self, seed: int = 0) -> Any:
         """One sub-env whose last transform is ``ApplyPerturbation``."""
-        raise NotImplementedError
 
+    @abc.abstractmethod
     def make_criticality_model(self, hidden: tuple[int, ...] | None = None) -> nn.Module:
         """A fresh criticality model on ``[crit_state, perturbation]``."""
-        raise NotImplementedError
 
     # -- shared ---------------------------------------------------------------------------
     def make_actor(self, hidden: tuple[int, ...] = (64, 64), *, return_log_prob: bool = False) -> Any:

@@ -43,7 +43,7 @@ the terrain under the base).
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -133,7 +133,6 @@ class Go2TerrainConfig:
     min_speed: float = 0.05
     stuck_grace_steps: int = 6
     init_noise: float = 0.02
-    extra: dict[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         for name in ("forward_range", "lateral_range", "radius_range", "height_range"):
