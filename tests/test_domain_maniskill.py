@@ -9,6 +9,8 @@ from torch import nn
 
 from torchrl_crit import CriticalPerturbation, PerturbationSpace, ProposalConfig, keys
 
+pytestmark = pytest.mark.maniskill  # ordered last by conftest.py (SAPIEN breaks later forks)
+
 
 def _reference_wrapper_weights(scores: np.ndarray, drawn: np.ndarray) -> np.ndarray:
     """The paper's ManiSkill wrapper, written out independently: log w of each drawn candidate.

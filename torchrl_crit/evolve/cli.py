@@ -32,7 +32,8 @@ def main(argv: list[str] | None = None) -> None:
     """Console entry point."""
     parser = argparse.ArgumentParser(prog="crit-evolve", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--recipe", default="go2", help="recipe folder or name under recipes/")
+    parser.add_argument("--recipe", default=None,
+                        help="recipe folder or name under recipes/ (default go2; --resume: the run's own)")
     parser.add_argument("--run-dir", type=Path, help="run directory (default runs/<recipe>)")
     parser.add_argument("--resume", action="store_true", help="continue the run in --run-dir")
     parser.add_argument("--no-progress", action="store_true")
@@ -43,7 +44,12 @@ def main(argv: list[str] | None = None) -> None:
 
     from torchrl_crit.evolve.loop import Evolve
 
-    recipe_dir = recipe_path(args.recipe)
+    if args.resume and args.run_dir is None:
+        parser.error("--resume needs the --run-dir of the run to continue")
+    if args.resume and args.recipe is None:
+        recipe_dir = Evolve.saved_recipe_dir(args.run_dir)
+    else:
+        recipe_dir = recipe_path(args.recipe or "go2")
     run_dir = args.run_dir or Path("runs") / recipe_dir.name
     saved = run_dir / "config.yaml"
     if args.resume:

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import copy
 import functools
+import json
 import math
 import shutil
 from collections.abc import Callable
@@ -38,7 +39,7 @@ from tqdm.auto import tqdm
 from torchrl_crit.core import keys
 from torchrl_crit.core.estimate import failure_rate, paired_outcomes
 from torchrl_crit.core.fit import FitConfig, fit_criticality, load_criticality, save_criticality
-from torchrl_crit.core.io import atomic_torch_save
+from torchrl_crit.core.io import atomic_torch_save, atomic_write_json
 from torchrl_crit.core.proposal import ProposalConfig
 from torchrl_crit.domains.base import PerturbationDomain
 from torchrl_crit.evolve.rundir import RunDir
@@ -175,6 +176,17 @@ class Evolve:
         config_path = self.run.path / "config.yaml"
         if not config_path.exists():
             OmegaConf.save(cfg, config_path)
+        recipe_file = self.run.path / "recipe.json"
+        if not recipe_file.exists():  # --resume finds the baseline and recipe files through it
+            atomic_write_json(recipe_file, {"recipe_dir": str(self.recipe_dir.resolve())})
+
+    @staticmethod
+    def saved_recipe_dir(run_dir: str | Path) -> Path:
+        """The recipe folder a run was started from (``recipe.json`` in its run directory)."""
+        recipe_file = Path(run_dir) / "recipe.json"
+        if not recipe_file.exists():
+            raise FileNotFoundError(f"{run_dir} has no recipe.json: pass --recipe with the run's recipe")
+        return Path(json.loads(recipe_file.read_text())["recipe_dir"])
 
     # -- policies and models ----------------------------------------------------------------
     def baseline(self) -> nn.Module:
