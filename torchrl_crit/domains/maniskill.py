@@ -259,10 +259,16 @@ class ManiSkillDomain(PerturbationDomain):
                              self.horizon(task))
 
     def sub_env_factories(self, num_envs: int, seed: int) -> list[Any]:
-        """Sub-env ``i`` runs ``tasks[i % len(tasks)]``: one batched env serves the multi-task policy."""
+        """One factory per sub-env, cycling through the rollout tasks from ``config.task`` on.
+
+        One batched env serves the multi-task policy; a single env runs ``config.task``.
+        """
         import functools
 
-        tasks = self.config.rollout_tasks
+        tasks = list(self.config.rollout_tasks)
+        if self.config.task in tasks:  # start the cycle at config.task
+            start = tasks.index(self.config.task)
+            tasks = tasks[start:] + tasks[:start]
         return [functools.partial(self.make_base_env, seed, tasks[i % len(tasks)]) for i in range(num_envs)]
 
     def make_base_env(self, seed: int = 0, task: str | None = None) -> Any:
