@@ -1,7 +1,7 @@
 # Set-up and entry points. `make test` and `make run` create/reuse .venv themselves.
 SHELL := /bin/bash
 VENV ?= .venv
-EXTRAS ?= dev,lerobot,gym,go2,ray,maniskill
+EXTRAS ?= dev,lerobot,gym,go2,ray,maniskill,libero
 PY := $(VENV)/bin/python
 PYTEST_ARGS ?=
 

@@ -12,7 +12,7 @@ from __future__ import annotations
 import os
 import shutil
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 from lerobot_ext.selection import MANIFEST_NAME, Selection
 from torchrl_crit.core.io import atomic_write_json, atomic_write_text
@@ -55,7 +55,8 @@ def dataset_card(selection: Selection, repo_id: str) -> str:
 
 
 def write_curated_dataset(
-    dataset: Any, selection: Selection, output_dir: str | os.PathLike, *, repo_id: str
+    dataset: Any, selection: Selection, output_dir: str | os.PathLike, *, repo_id: str,
+    stats: Literal["source", "subset"] = "source",
 ) -> Any:
     """Write the selected episodes as a new LeRobotDataset with its manifest and card.
 
@@ -64,6 +65,10 @@ def write_curated_dataset(
         selection: which episodes to keep.
         output_dir: root of the new dataset (must not exist yet).
         repo_id: the new dataset's repo id.
+        stats: normalisation statistics of the curated dataset: ``"source"`` keeps the source
+            dataset's (``lerobot-train --policy.path=BASE`` normalises with the dataset's stats, so
+            a policy finetuned on the subset keeps the base policy's input scaling), ``"subset"``
+            recomputes them over the kept episodes (LeRobot's ``delete_episodes``).
 
     Returns:
         The curated ``LeRobotDataset`` (reloaded from disk).
@@ -75,6 +80,8 @@ def write_curated_dataset(
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     output_dir = Path(output_dir)
+    if stats not in ("source", "subset"):
+        raise ValueError(f"stats must be 'source' or 'subset', got {stats!r}")
     if output_dir.exists():
         raise ValueError(f"{output_dir} exists: choose a new folder for the curated dataset")
     total = int(dataset.meta.total_episodes)
@@ -91,6 +98,9 @@ def write_curated_dataset(
             delete_episodes(dataset, episode_indices=drop, output_dir=staging, repo_id=repo_id)
         else:
             shutil.copytree(dataset.meta.root, staging)
+        source_stats = Path(dataset.meta.root) / "meta" / "stats.json"
+        if stats == "source" and source_stats.exists():
+            shutil.copy2(source_stats, staging / "meta" / "stats.json")
         manifest = selection.to_dict()
         position = {old: new for new, old in enumerate(keep)}  # delete_episodes keeps the order
         for entry in manifest["episodes"]:

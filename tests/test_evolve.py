@@ -153,3 +153,25 @@ def test_go2_recipe_end_to_end_at_tiny_scale(tmp_path):
         assert unit in metrics, unit
     assert metrics["round0_collect"]["episodes"] == 12
     assert "| baseline |" in (run_dir / "report.md").read_text() and "| baseline |" in result.stdout
+
+
+MANISKILL_TINY = [
+    "loop.rounds=1", "loop.round0_episodes=8", "loop.episodes_per_round=4", "eval.is_episodes=4",
+    "eval.paired_episodes=4", "eval.mc_episodes=4", "eval.routing_taus=[0.0]", "eval.routing_episodes=4",
+    "collector.num_envs=2", "collector.frames_per_batch=80", "optim.steps=10", "criticality.fit.epochs=2",
+    "criticality.hidden=[32]",
+]
+
+
+@pytest.mark.slow
+@pytest.mark.maniskill
+def test_maniskill_recipe_end_to_end_at_tiny_scale(tmp_path):
+    """The ManiSkill recipe (StackCube, shipped baseline, offline PPO) runs every unit and writes the report."""
+    pytest.importorskip("mani_skill")
+    run_dir = tmp_path / "maniskill"
+    result = _run(run_dir, overrides=MANISKILL_TINY, recipe="maniskill")
+    metrics = {m["unit"]: m for m in _metrics(run_dir)}
+    for unit in ("baseline_eval", "guided_r1_finetune", "guided_r1_eval", "control_r1_eval", "routed_eval", "report"):
+        assert unit in metrics, unit
+    assert len(metrics["guided_r1_finetune"]["task_weights"]) == 2  # offline PPO's per-task weights
+    assert "| baseline |" in (run_dir / "report.md").read_text() and "| baseline |" in result.stdout

@@ -203,6 +203,13 @@ def test_curated_dataset_loads_with_manifest_and_card(tmp_path, dataset):
     with pytest.raises(ValueError, match="exists"):
         write_curated_dataset(dataset, sel, out, repo_id="x/y")
     assert not list(tmp_path.glob(".*partial"))
+    # normalisation stats: the source's by default (finetuning keeps the base policy's scaling)
+    source_state = dataset.meta.stats["observation.state"]["mean"]
+    np.testing.assert_allclose(reloaded.meta.stats["observation.state"]["mean"], source_state)
+    subset = write_curated_dataset(dataset, sel, tmp_path / "subset", repo_id="local/sub", stats="subset")
+    assert not np.allclose(subset.meta.stats["observation.state"]["mean"], source_state)
+    with pytest.raises(ValueError, match="stats must be"):
+        write_curated_dataset(dataset, sel, tmp_path / "bad", repo_id="local/bad", stats="mean")
 
 
 def test_push_uses_env_token_and_lerobot_push(tmp_path, dataset, monkeypatch):

@@ -1,11 +1,14 @@
 """The loop's builders: each reads only its config group and rejects what it does not know."""
 
+from pathlib import Path
+
 import pytest
 from omegaconf import OmegaConf
 
 from torchrl_crit.evolve.loop import make_collector, make_domain, make_proposal
 
 pytest.importorskip("mujoco")
+RECIPES = Path(__file__).resolve().parents[1] / "recipes"
 
 
 def test_make_domain_rejects_an_unknown_domain():
@@ -34,3 +37,36 @@ def test_go2_builders_read_the_recipe_groups():
     assert domain.partition.num_cells == 100 and domain.labeling.last_k == 4
     proposal = make_proposal(perturbation)
     assert proposal.kappa == "exp" and proposal.epsilon == 0.01
+
+
+def test_make_loss_offline_ppo_writes_behaviour_log_prob_task_ids_and_task_weights():
+    import torch
+    from tensordict import TensorDict
+
+    from torchrl_crit.domains.maniskill import ManiSkillConfig, ManiSkillDomain
+    from torchrl_crit.evolve.loop import make_loss
+    from torchrl_crit.objectives import AWACBCLoss, OfflinePPOLoss
+
+    domain = ManiSkillDomain(ManiSkillConfig(force_scale=0.0))
+    actor, value = domain.make_actor((16,)), domain.make_value((16,))
+    obs = torch.randn(6, domain.observation_dim)
+    obs[:, -2:] = torch.tensor([[1.0, 0.0]] * 3 + [[0.0, 1.0]] * 3)  # episodes 0 (task 0) and 1 (task 1)
+    data = TensorDict({"observation": obs, "action": torch.rand(6, 8) * 1.8 - 0.9,
+                       "value_target": torch.zeros(6, 1),
+                       ("next", "terminated"): torch.tensor([0, 0, 1, 0, 0, 0]).bool().unsqueeze(-1)}, [6])
+    episode_id = torch.tensor([0, 0, 0, 1, 1, 1])
+    cfg = OmegaConf.load(RECIPES / "maniskill/loss/offline_ppo.yaml")
+    loss, meta = make_loss(cfg, actor, value, domain, data, actor, episode_id=episode_id)
+    assert isinstance(loss, OfflinePPOLoss)
+    assert data["task_id"].tolist() == [0, 0, 0, 1, 1, 1]
+    expected = actor.get_dist(data.clone()).log_prob(data["action"]).detach()
+    torch.testing.assert_close(data["action_log_prob"], expected.reshape(-1))
+    # task 0 failed (1/1), task 1 did not (0/1): weights follow, floored at 0.1 x the max, mean 1
+    torch.testing.assert_close(torch.tensor(meta["task_weights"]), torch.tensor([2 / 1.1, 0.2 / 1.1]))
+    out = loss(data.clone())
+    assert torch.isfinite(out["loss_policy"] + out["loss_bc"] + out["loss_value"])
+    awac, _ = make_loss(OmegaConf.load(RECIPES / "maniskill/loss/awac_bc.yaml"), actor, value, domain, data, actor,
+                        episode_id=episode_id)
+    assert isinstance(awac, AWACBCLoss)
+    with pytest.raises(ValueError, match="loss.type must be"):
+        make_loss(OmegaConf.create({"type": "sac"}), actor, value, domain, data, actor, episode_id=episode_id)

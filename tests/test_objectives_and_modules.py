@@ -193,3 +193,64 @@ def test_loop_flags_the_last_steps_of_failed_episodes():
     crash = Evolve._crash_steps(episode, terminated, 2)
     assert crash.tolist() == [False, False, False, True, True, False, False, False, True, True, True]
     assert not Evolve._crash_steps(episode, terminated, 0).any()
+
+
+# -- offline PPO (ManiSkill objective) -----------------------------------------------------------
+def _ppo_parts(seed=0):
+    from tensordict.nn import NormalParamExtractor
+    from torch import nn
+    from torchrl.modules import ProbabilisticActor, TanhNormal
+
+    torch.manual_seed(seed)
+    net = TensorDictModule(nn.Sequential(nn.Linear(3, 4), NormalParamExtractor()), in_keys=["observation"],
+                           out_keys=["loc", "scale"])
+    actor = ProbabilisticActor(net, in_keys=["loc", "scale"], distribution_class=TanhNormal)
+    value = TensorDictModule(nn.Linear(3, 1), in_keys=["observation"], out_keys=["state_value"])
+    td = TensorDict({"observation": torch.randn(64, 3), "action": torch.rand(64, 2) * 1.8 - 0.9,
+                     "value_target": torch.randn(64, 1), "task_id": torch.arange(64) % 2}, [64])
+    td["action_log_prob"] = actor.get_dist(td).log_prob(td["action"]).detach()
+    return actor, value, td
+
+
+def test_offline_ppo_loss_values_weights_and_gradients():
+    from torchrl_crit.objectives import OfflinePPOLoss
+
+    actor, value, td = _ppo_parts()
+    loss = OfflinePPOLoss(actor, value, lambda_bc=0.5, lambda_v=2.0, normalize_advantage=False)
+    out = loss(td.clone())
+    with torch.no_grad():
+        advantage = (td["value_target"] - value(td.clone())["state_value"]).reshape(-1)
+        log_prob = actor.get_dist(td.clone()).log_prob(td["action"]).reshape(-1)
+    # pi == pi_old: ratio 1, the clipped surrogate is -mean(A)
+    torch.testing.assert_close(out["loss_policy"], -advantage.mean())
+    torch.testing.assert_close(out["loss_bc"], -0.5 * log_prob.mean())
+    torch.testing.assert_close(out["loss_value"], 2.0 * advantage.pow(2).mean())
+    # task weights [1, 0]: only task-0 transitions count (mean over all transitions)
+    weighted_loss = OfflinePPOLoss(actor, value, lambda_bc=0.5, task_weights=torch.tensor([1.0, 0.0]),
+                                   normalize_advantage=False)
+    weighted = weighted_loss(td.clone())
+    mask = (td["task_id"] == 0).float()
+    torch.testing.assert_close(weighted["loss_policy"], -(mask * advantage).mean())
+    torch.testing.assert_close(weighted["loss_bc"], -0.5 * (mask * log_prob).mean())
+    # the ratio is clipped: after moving the policy far, the clip fraction is positive
+    total = out["loss_policy"] + out["loss_bc"] + out["loss_value"]
+    total.backward()
+    assert all(p.grad is not None for p in [*actor.parameters(), *value.parameters()])
+    with torch.no_grad():
+        for p in actor.parameters():
+            p.add_(torch.randn_like(p))
+    assert loss(td.clone())["ratio_clip_fraction"] > 0
+    with pytest.raises(ValueError, match="outside the 2 task weights"):
+        bad = td.clone()
+        bad["task_id"] = bad["task_id"] + 5
+        weighted_loss(bad)
+
+
+def test_task_weights_from_failures():
+    from torchrl_crit.objectives import task_weights_from_failures
+
+    w = task_weights_from_failures(torch.tensor([1, 1, 0, 1, 0, 0]), torch.tensor([0, 0, 0, 1, 1, 1]), 3)
+    # f = (2/3, 1/3, unseen -> f_max): mean 1, ordered like the failure rates
+    torch.testing.assert_close(w, torch.tensor([2 / 3, 1 / 3, 2 / 3]) * 3 / (5 / 3))
+    torch.testing.assert_close(w.mean(), torch.tensor(1.0))
+    assert torch.equal(task_weights_from_failures(torch.zeros(4), torch.tensor([0, 1, 0, 1]), 2), torch.ones(2))

@@ -19,6 +19,8 @@ _LAZY = {
     "assign_episode_log_weight": "torchrl_crit.samplers",
     "AWACBCLoss": "torchrl_crit.objectives",
     "CrashHingeRepulsion": "torchrl_crit.objectives",
+    "OfflinePPOLoss": "torchrl_crit.objectives",
+    "task_weights_from_failures": "torchrl_crit.objectives",
     "TerrainBump": "torchrl_crit.appliers",
     "monte_carlo_return": "torchrl_crit.objectives",
     "RoutedPolicy": "torchrl_crit.modules",

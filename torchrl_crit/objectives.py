@@ -1,4 +1,4 @@
-r"""The paper's offline finetuning objective: AWAC advantage weights, a BC anchor, a value loss.
+r"""The paper's offline finetuning objectives: AWAC + BC + value (Go2), offline PPO (ManiSkill).
 
 .. math::
 
@@ -26,7 +26,7 @@ from tensordict.utils import NestedKey
 from torchrl.objectives import LossModule
 from torchrl.objectives.value.functional import reward2go
 
-__all__ = ["AWACBCLoss", "CrashHingeRepulsion", "monte_carlo_return"]
+__all__ = ["AWACBCLoss", "CrashHingeRepulsion", "OfflinePPOLoss", "monte_carlo_return", "task_weights_from_failures"]
 
 
 def monte_carlo_return(
@@ -253,3 +253,180 @@ class CrashHingeRepulsion:
         count = crash.sum()
         crash_distance = (distance * crash).sum() / count.clamp_min(1)
         return hinge.mean(), {"crashes": count, "crash_distance": crash_distance.detach()}
+
+
+class OfflinePPOLoss(LossModule):
+    r"""The paper's ManiSkill objective: offline PPO + BC anchor + value loss, with per-task weights.
+
+    .. math::
+
+        \mathcal{L} = \mathbb{E}\Big[w_{k(s)}\Big(-\min\big(r A, \operatorname{clip}(r, 1 \pm \epsilon) A\big)
+            - \lambda_{bc} \log \pi_\theta(a \mid s) + \lambda_v \ell(V(s), R)\Big)\Big],
+        \qquad r = \frac{\pi_\theta(a \mid s)}{\pi_{old}(a \mid s)}, \quad A = R - V(s)
+
+    The clipped surrogate and the critic term are TorchRL's :class:`~torchrl.objectives.ClipPPOLoss`
+    (per sample, ``reduction="none"``). Offline, ``pi_old`` is the policy finetuning starts from:
+    its ``log pi_old(a|s)`` is stored in the data once (``sample_log_prob``), so the ratio's trust
+    region is around the starting policy (the paper does not say which policy it uses). ``A`` is
+    computed with the current value network, detached. ``w_k`` weighs transitions of task ``k``
+    (the "dynamic per-task weights", e.g. :func:`task_weights_from_failures`); default 1.
+
+    Args:
+        actor_network: a TorchRL ``ProbabilisticActor``.
+        value_network: a ``TensorDictModule`` writing ``state_value``.
+
+    Keyword Args:
+        clip_epsilon: PPO's clip range.
+        lambda_bc: weight of the behaviour-cloning anchor.
+        lambda_v: weight of the value loss.
+        task_weights: ``[K]`` weights per task id (read at ``task`` per transition).
+        normalize_advantage: standardise ``A`` within the batch.
+
+    Examples:
+        >>> from torch import nn
+        >>> from tensordict.nn import NormalParamExtractor
+        >>> from torchrl.modules import ProbabilisticActor, TanhNormal
+        >>> net = TensorDictModule(nn.Sequential(nn.Linear(3, 4), NormalParamExtractor()),
+        ...                        in_keys=["observation"], out_keys=["loc", "scale"])
+        >>> actor = ProbabilisticActor(net, in_keys=["loc", "scale"], distribution_class=TanhNormal)
+        >>> value = TensorDictModule(nn.Linear(3, 1), in_keys=["observation"], out_keys=["state_value"])
+        >>> loss = OfflinePPOLoss(actor, value, task_weights=torch.tensor([1.0, 2.0]))
+        >>> td = TensorDict({"observation": torch.randn(5, 3), "action": torch.rand(5, 2) * 1.8 - 0.9,
+        ...                  "value_target": torch.randn(5, 1), "task_id": torch.tensor([0, 1, 0, 1, 1])}, [5])
+        >>> td["action_log_prob"] = actor.get_dist(td).log_prob(td["action"]).detach()
+        >>> sorted(k for k in loss(td).keys() if k.startswith("loss_"))
+        ['loss_bc', 'loss_policy', 'loss_value']
+    """
+
+    @dataclass
+    class _AcceptedKeys:
+        """Tensordict keys the loss reads; change them with ``loss.set_keys(...)``.
+
+        Attributes:
+            action: the action taken. Defaults to ``"action"``.
+            sample_log_prob: ``log pi_old(a|s)``. Defaults to ``"action_log_prob"``.
+            value: the state value. Defaults to ``"state_value"``.
+            value_target: the return ``R``. Defaults to ``"value_target"``.
+            advantage: where ``A`` is written for the PPO loss. Defaults to ``"advantage"``.
+            task: integer task id per transition (read with ``task_weights``). Defaults to ``"task_id"``.
+        """
+
+        action: NestedKey = "action"
+        sample_log_prob: NestedKey = "action_log_prob"
+        value: NestedKey = "state_value"
+        value_target: NestedKey = "value_target"
+        advantage: NestedKey = "advantage"
+        task: NestedKey = "task_id"
+
+    default_keys = _AcceptedKeys
+    tensor_keys: _AcceptedKeys
+
+    def __init__(self, actor_network: TensorDictModule, value_network: TensorDictModule, *,
+                 clip_epsilon: float = 0.2, lambda_bc: float = 1.0, lambda_v: float = 1.0,
+                 task_weights: torch.Tensor | None = None, normalize_advantage: bool = True) -> None:
+        from torchrl.objectives import ClipPPOLoss
+
+        super().__init__()
+        if not 0 < clip_epsilon < 1:
+            raise ValueError(f"clip_epsilon must lie in (0, 1), got {clip_epsilon}")
+        if min(lambda_bc, lambda_v) < 0:
+            raise ValueError("lambda_bc and lambda_v must be >= 0")
+        self.actor_network = actor_network
+        self.value_network = value_network
+        self.lambda_bc, self.lambda_v = lambda_bc, lambda_v
+        self.normalize_advantage = normalize_advantage
+        self.ppo = ClipPPOLoss(actor_network, value_network, clip_epsilon=clip_epsilon, entropy_bonus=False,
+                               critic_coeff=1.0, loss_critic_type="l2", reduction="none",
+                               functional=False)  # the same modules, no parameter copies
+        self.register_buffer("task_weights", None if task_weights is None else torch.as_tensor(task_weights).float())
+        self._sync_ppo_keys()
+
+    def _sync_ppo_keys(self) -> None:
+        k = self.tensor_keys
+        self.ppo.set_keys(action=k.action, sample_log_prob=k.sample_log_prob, value=k.value,
+                          value_target=k.value_target, advantage=k.advantage)
+
+    def _forward_value_estimator_keys(self, **kwargs) -> None:
+        if hasattr(self, "ppo"):
+            self._sync_ppo_keys()
+
+    @property
+    def in_keys(self) -> list[NestedKey]:
+        k = self.tensor_keys
+        keys = [k.action, k.sample_log_prob, k.value_target]
+        return keys + [x for x in [*self.actor_network.in_keys, *self.value_network.in_keys] if x not in keys]
+
+    def set_task_weights(self, weights: torch.Tensor) -> None:
+        """Replace the per-task weights (e.g. each round, from the current failure rates)."""
+        self.task_weights = torch.as_tensor(weights, dtype=torch.float32)
+
+    # -- named sub-losses, each (loss, metadata) -------------------------------------------
+    def sample_weights(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, dict]:
+        """``w_k`` per transition (ones without task weights)."""
+        n = tensordict.numel()
+        if self.task_weights is None:
+            return torch.ones(n), {}
+        task = tensordict.get(self.tensor_keys.task).reshape(-1).long()
+        if task.min() < 0 or task.max() >= self.task_weights.numel():
+            raise ValueError(f"task ids {task.unique().tolist()} outside the {self.task_weights.numel()} task weights")
+        return self.task_weights[task], {}
+
+    def advantage(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, dict]:
+        """``A = R - V(s)`` (no gradient), standardised in the batch when asked; written for PPO."""
+        with torch.no_grad():
+            value = self.value_network(tensordict.copy()).get(self.tensor_keys.value).reshape(-1)
+            target = tensordict.get(self.tensor_keys.value_target).reshape(-1).to(value.dtype)
+            advantage = target - value
+            if self.normalize_advantage and advantage.numel() > 1:
+                advantage = (advantage - advantage.mean()) / advantage.std().clamp_min(1e-6)
+        tensordict.set(self.tensor_keys.advantage, advantage.reshape(*tensordict.batch_size, 1))
+        return advantage, {"advantage_raw": (target - value).mean()}
+
+    def policy_and_value_loss(self, tensordict: TensorDictBase, weights: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        """Clipped surrogate and ``lambda_v`` times the critic loss, both weighted per task."""
+        self.advantage(tensordict)
+        out = self.ppo(tensordict.copy())
+        policy = (weights * out["loss_objective"].reshape(-1)).mean()
+        value = self.lambda_v * (weights * out["loss_critic"].reshape(-1)).mean()
+        meta = {"ratio_clip_fraction": out["clip_fraction"].mean(), "kl_approx": out["kl_approx"].mean()}
+        return policy, value, meta
+
+    def bc_loss(self, tensordict: TensorDictBase, weights: torch.Tensor) -> tuple[torch.Tensor, dict]:
+        """``-lambda_bc * mean(w log pi(a|s))``."""
+        log_prob = self.actor_network.get_dist(tensordict.copy()).log_prob(tensordict.get(self.tensor_keys.action))
+        log_prob = log_prob.reshape(tensordict.numel(), -1).sum(-1)
+        if not torch.isfinite(log_prob).all():
+            raise ValueError("log pi(a|s) is not finite: clip the stored actions slightly inside the bounds")
+        return -self.lambda_bc * (weights * log_prob).mean(), {"log_prob": log_prob.detach().mean()}
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDict:
+        """``loss_policy``, ``loss_bc``, ``loss_value`` plus metadata entries."""
+        weights, _ = self.sample_weights(tensordict)
+        loss_policy, loss_value, meta = self.policy_and_value_loss(tensordict, weights)
+        loss_bc, meta_bc = self.bc_loss(tensordict, weights)
+        out = {"loss_policy": loss_policy, "loss_bc": loss_bc, "loss_value": loss_value}
+        for name, value in {**meta, **meta_bc}.items():
+            out[name] = torch.as_tensor(value).detach().float()
+        return TensorDict(out, batch_size=[])
+
+
+def task_weights_from_failures(failed: torch.Tensor, task: torch.Tensor, num_tasks: int, *,
+                               floor: float = 0.1) -> torch.Tensor:
+    r"""Per-task weights ``w_k = K * max(f_k, floor * f_max) / sum_j max(f_j, floor * f_max)``.
+
+    ``f_k`` is task ``k``'s failure rate over episodes (``failed``, ``task`` per episode); weights
+    average to 1 over tasks and follow where the policy fails (the paper's "dynamic per-task
+    weights" give no formula: this is the documented choice). Tasks without episodes get 1.
+
+    Examples:
+        >>> task_weights_from_failures(torch.tensor([1, 0, 0, 0]), torch.tensor([0, 0, 1, 1]), 2)
+        tensor([1.8182, 0.1818])
+    """
+    failed = torch.as_tensor(failed, dtype=torch.float64).reshape(-1)
+    task = torch.as_tensor(task).long().reshape(-1)
+    counts = torch.bincount(task, minlength=num_tasks).double()
+    rates = torch.bincount(task, weights=failed, minlength=num_tasks) / counts.clamp_min(1)
+    if rates.max() <= 0:
+        return torch.ones(num_tasks)
+    rates = torch.where(counts > 0, rates.clamp_min(floor * rates.max()), rates.max())
+    return (num_tasks * rates / rates.sum()).float()  # mean 1 over tasks

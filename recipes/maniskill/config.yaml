@@ -1,14 +1,16 @@
 # crit-evolve recipe: ManiSkill3 tabletop tasks under a 3-D external force every step (CPU backend).
 # Needs the maniskill extra and a Vulkan device: scripts/install_vulkan.sh (Mesa 25 lavapipe on Debian 12).
-# NOT RUNNABLE YET: no baseline.pt is shipped. train_baseline.py (scripted expert + BC + DAgger, StackCube)
-# gives a policy that descends over cube A but stalls ~2-4 cm above it (0/30 successes); crit-evolve says so.
-# quick: StackCube only; both tasks: env=both (needs a baseline trained on both).
+# Baseline: baseline.pt from train_baseline.py (scripted StackCube expert, BC + 3 DAgger rounds; 52%
+# deterministic success without forces at horizon 80). Finetuning: offline PPO + BC anchor + value loss with
+# per-task weights (loss=offline_ppo; loss=awac_bc for the Go2 objective).
+# quick: StackCube only. env=both rolls out both tasks but needs a baseline trained on PegInsertionSide too
+# (no scripted PegInsertionSide expert yet).
 defaults:
   - env: stackcube
   - perturbation: force_grid
   - criticality: resmlp
   - collector: serial
-  - loss: awac_bc
+  - loss: offline_ppo
   - optim: adam
   - loop: quick
   - eval: quick

@@ -31,6 +31,7 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 from tqdm.auto import tqdm
 
 from torchrl_crit.core.io import atomic_torch_save
+from torchrl_crit.domains.base import InputStandardizer
 from torchrl_crit.domains.maniskill import ManiSkillConfig, ManiSkillDomain
 
 HERE = Path(__file__).parent
@@ -126,15 +127,21 @@ def rollouts(domain: ManiSkillDomain, task: str, labeler: Labeler, actor, episod
     return np.stack(obs), np.stack(labels), successes / episodes
 
 
-def fit(actor, obs: np.ndarray, labels: np.ndarray, epochs: int) -> float:
-    """Maximum likelihood of the labels; returns the last epoch's mean negative log-likelihood."""
+def fit(actor, obs: np.ndarray, labels: np.ndarray, epochs: int, nll_weight: float = 1e-2) -> float:
+    """Squared error of the deterministic action + ``nll_weight`` x NLL (which sets the std).
+
+    Pure maximum likelihood fits the arm but not the gripper's sharp open/close switch (the
+    clone kept the gripper open above the cube); the squared error on the mode does.
+    Returns the last batch's loss.
+    """
     x = torch.as_tensor(obs)
     y = torch.as_tensor(labels).clamp(-0.999, 0.999)  # TanhNormal log-prob is -inf at +-1
     optim = torch.optim.Adam(actor.parameters(), lr=1e-3)
     loss = torch.zeros(())
     for _ in tqdm(range(epochs), desc="BC", leave=False):
         for idx in torch.randperm(len(x)).split(256):
-            loss = -actor.get_dist(TensorDict({"observation": x[idx]}, [len(idx)])).log_prob(y[idx]).mean()
+            dist = actor.get_dist(TensorDict({"observation": x[idx]}, [len(idx)]))
+            loss = (dist.deterministic_sample - y[idx]).pow(2).sum(-1).mean() - nll_weight * dist.log_prob(y[idx]).mean()
             optim.zero_grad()
             loss.backward()
             optim.step()
@@ -171,14 +178,15 @@ def main() -> None:
     labeler = Labeler(args.task)
     obs, labels, expert_success = rollouts(domain, args.task, labeler, None, args.episodes, seed=0, desc="expert")
     actor = domain.make_actor(tuple(args.hidden))
+    next(m for m in actor.modules() if isinstance(m, InputStandardizer)).fit(torch.as_tensor(obs))
     history = [{"round": 0, "transitions": len(obs), "rollout_success": expert_success,
-                "nll": fit(actor, obs, labels, args.epochs)}]
+                "loss": fit(actor, obs, labels, args.epochs)}]
     for rnd in range(1, args.dagger_rounds + 1):
         more_obs, more_labels, success = rollouts(domain, args.task, labeler, actor, args.episodes, seed=rnd,
                                                   desc=f"DAgger {rnd}")
         obs, labels = np.concatenate([obs, more_obs]), np.concatenate([labels, more_labels])
         history.append({"round": rnd, "transitions": len(obs), "rollout_success": success,
-                        "nll": fit(actor, obs, labels, args.epochs)})
+                        "loss": fit(actor, obs, labels, args.epochs)})
         print(history[-1], flush=True)
     success = evaluate(domain, actor, args.task, args.eval_episodes)
     wall = time.perf_counter() - start

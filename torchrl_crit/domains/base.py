@@ -23,7 +23,34 @@ from torchrl_crit.core.proposal import ProposalConfig
 from torchrl_crit.core.space import PerturbationSpace
 from torchrl_crit.core.two_stage import CellPartition
 
-__all__ = ["PerturbationDomain"]
+__all__ = ["InputStandardizer", "PerturbationDomain"]
+
+
+class InputStandardizer(nn.Module):
+    r"""``(x - loc) / scale`` with buffers, the identity until :meth:`fit`; saved in the state dict.
+
+    Examples:
+        >>> layer = InputStandardizer(2).fit(torch.tensor([[0.0, 1.0], [2.0, 1.0]]))
+        >>> layer(torch.tensor([[1.0, 1.0]]))
+        tensor([[0., 0.]])
+    """
+
+    def __init__(self, dim: int, *, min_scale: float = 1e-3) -> None:
+        super().__init__()
+        self.min_scale = min_scale
+        self.register_buffer("loc", torch.zeros(dim))
+        self.register_buffer("scale", torch.ones(dim))
+
+    @torch.no_grad()
+    def fit(self, inputs: torch.Tensor) -> InputStandardizer:
+        """Set ``loc`` / ``scale`` to the per-feature mean and std (floored at ``min_scale``)."""
+        inputs = torch.as_tensor(inputs, dtype=torch.float32).reshape(-1, self.loc.numel())
+        self.loc.copy_(inputs.mean(0))
+        self.scale.copy_(inputs.std(0, unbiased=False).clamp_min(self.min_scale))
+        return self
+
+    def forward(self, inputs: torch.Tensor) -> torch.Tensor:
+        return (inputs - self.loc) / self.scale
 
 
 class PerturbationDomain(abc.ABC):
@@ -40,11 +67,22 @@ class PerturbationDomain(abc.ABC):
     actor_scale_mapping: str = "biased_softplus_1.0"
     #: multiplier on the actor's last-layer initial weights (small: start near the zero action).
     actor_init_gain: float = 1.0
+    #: standardise the actor's input with fitted buffers (:class:`InputStandardizer`).
+    actor_input_standardizer: bool = False
     parallel: bool = False
 
     @property
     def action_dim(self) -> int:
         return int(self.action_low.numel())
+
+    @property
+    def num_tasks(self) -> int:
+        """Tasks of a multi-task policy (1 for single-task domains)."""
+        return 1
+
+    def task_ids(self, observation: torch.Tensor) -> torch.Tensor:
+        """The task index of each observation ``[..., D] -> [...]`` (all 0 for single-task domains)."""
+        return torch.zeros(observation.shape[:-1], dtype=torch.long)
 
     # -- to implement ---------------------------------------------------------------------
     @abc.abstractmethod
@@ -70,7 +108,8 @@ class PerturbationDomain(abc.ABC):
             with torch.no_grad():
                 mlp[-1].weight.mul_(self.actor_init_gain)
                 mlp[-1].bias.zero_()
-        net = nn.Sequential(mlp, NormalParamExtractor(scale_mapping=self.actor_scale_mapping))
+        layers = [InputStandardizer(self.observation_dim)] if self.actor_input_standardizer else []
+        net = nn.Sequential(*layers, mlp, NormalParamExtractor(scale_mapping=self.actor_scale_mapping))
         module = TensorDictModule(net, in_keys=["observation"], out_keys=["loc", "scale"])
         return ProbabilisticActor(
             module, in_keys=["loc", "scale"], distribution_class=TanhNormal,

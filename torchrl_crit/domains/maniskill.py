@@ -217,6 +217,7 @@ class ManiSkillDomain(PerturbationDomain):
     crit_state_keys = ("crit_state",)
     actor_scale_mapping = "biased_softplus_0.1"
     actor_init_gain = 0.01
+    actor_input_standardizer = True  # state obs mixes metres, radians and velocities
 
     def __init__(self, config: ManiSkillConfig | None = None) -> None:
         self.config = config or ManiSkillConfig()
@@ -230,6 +231,14 @@ class ManiSkillDomain(PerturbationDomain):
     @property
     def criticality_input_dim(self) -> int:
         return PADDED_OBS_DIM + self.space.dim
+
+    @property
+    def num_tasks(self) -> int:
+        return len(self.config.tasks)
+
+    def task_ids(self, observation: torch.Tensor) -> torch.Tensor:
+        """The task of each observation: the argmax of its trailing one-hot."""
+        return observation[..., -self.num_tasks:].argmax(-1)
 
     def make_criticality_model(self, hidden: tuple[int, ...] | None = None) -> nn.Module:
         """The ``maniskill`` preset (5-layer residual MLP, 512 wide, 51-D, 2-class)."""

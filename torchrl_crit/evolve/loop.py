@@ -29,6 +29,7 @@ from typing import Any
 
 import torch
 from omegaconf import DictConfig, ListConfig, OmegaConf
+from tensordict import TensorDictBase
 from torch import nn
 from torchrl.collectors import Collector
 from torchrl.data import LazyMemmapStorage, TensorDictReplayBuffer
@@ -44,7 +45,12 @@ from torchrl_crit.core.proposal import ProposalConfig
 from torchrl_crit.domains.base import PerturbationDomain
 from torchrl_crit.evolve.rundir import RunDir
 from torchrl_crit.modules import RoutedPolicy
-from torchrl_crit.objectives import AWACBCLoss, CrashHingeRepulsion
+from torchrl_crit.objectives import (
+    AWACBCLoss,
+    CrashHingeRepulsion,
+    OfflinePPOLoss,
+    task_weights_from_failures,
+)
 from torchrl_crit.rollouts import EpisodeRecords, collect_episodes
 from torchrl_crit.samplers import EpisodeWeightSampler
 
@@ -136,6 +142,43 @@ def make_collector(collector: DictConfig, make_env: Callable[[int], Any], policy
             exploration_type=exploration_type, collector_kwargs={"device": "cpu", "storing_device": "cpu"},
         )
     raise ValueError(f"collector.backend={collector.backend!r}: use 'local' or 'ray'")
+
+
+def make_loss(loss: DictConfig, actor: nn.Module, value: nn.Module, domain: PerturbationDomain,
+              data: TensorDictBase, start: nn.Module, *,
+              episode_id: torch.Tensor) -> tuple[nn.Module, dict[str, Any]]:
+    """The finetuning objective of the ``loss`` group: ``type`` awac_bc (default) or offline_ppo.
+
+    ``episode_id`` numbers the (time-ordered) episodes of ``data``. ``offline_ppo`` writes into
+    ``data`` what it reads: ``action_log_prob`` (``log pi_old`` of the starting policy) and
+    ``task_id``, and sets per-task weights from the episodes' failure rates.
+    Returns the loss and a metadata dict (non-empty when ``data`` was changed).
+    """
+    kind = loss.get("type", "awac_bc")
+    if kind == "awac_bc":
+        lambda_aux = float(loss.get("lambda_aux", 0.0))
+        return AWACBCLoss(actor, value, lambda_aw=loss.lambda_aw, lambda_bc=loss.lambda_bc, lambda_v=loss.lambda_v,
+                          beta=loss.beta, filter_crashes=bool(loss.get("filter_crashes", False)), lambda_aux=lambda_aux,
+                          aux_loss=CrashHingeRepulsion(actor, margin=float(loss.get("hinge_margin", 0.5)))
+                          if lambda_aux > 0 else None), {}
+    if kind != "offline_ppo":
+        raise ValueError(f"loss.type must be 'awac_bc' or 'offline_ppo', got {kind!r}")
+    with torch.no_grad():
+        log_prob = torch.cat([start.get_dist(chunk.copy()).log_prob(chunk["action"]).reshape(chunk.numel(), -1).sum(-1)
+                              for chunk in data.split(65536)])
+    data["action_log_prob"] = log_prob
+    data["task_id"] = domain.task_ids(data["observation"])
+    episode_start = torch.ones(data.numel(), dtype=torch.bool)
+    episode_start[1:] = episode_id[1:] != episode_id[:-1]  # time-ordered episodes: a new id starts one
+    episode_index = torch.cumsum(episode_start.long(), 0) - 1
+    failed = torch.zeros(int(episode_index[-1]) + 1).index_reduce_(
+        0, episode_index, data["next", "terminated"].reshape(-1).float(), "amax")
+    weights = (task_weights_from_failures(failed, data["task_id"][episode_start], domain.num_tasks,
+                                          floor=float(loss.get("task_weight_floor", 0.1)))
+               if loss.get("task_weights", True) else torch.ones(domain.num_tasks))
+    loss_fn = OfflinePPOLoss(actor, value, clip_epsilon=float(loss.get("clip_epsilon", 0.2)),
+                             lambda_bc=float(loss.lambda_bc), lambda_v=float(loss.lambda_v), task_weights=weights)
+    return loss_fn, {"task_weights": weights.tolist()}
 
 
 def make_proposal(perturbation: DictConfig) -> ProposalConfig:
@@ -276,25 +319,21 @@ class Evolve:
         data["crash"] = self._crash_steps(episode_id, terminated, int(lc.get("crash_steps", 0)))
         low, high = self.domain.action_low, self.domain.action_high  # TanhNormal log-prob is -inf at the bounds
         data["action"] = data["action"].clamp(low + 1e-3 * (high - low), high - 1e-3 * (high - low))
+        torch.manual_seed(seed)
+        actor = copy.deepcopy(start)
+        value = self.domain.make_value(tuple(self.cfg.env.actor_hidden))
+        loss_fn, extra = make_loss(lc, actor, value, self.domain, data, start, episode_id=episode_id)
         scratch = self.run.path / "rollouts" / f".buffer_{arm}_r{rnd}"
         shutil.rmtree(scratch, ignore_errors=True)  # left over by a run killed mid-training
         storage = LazyMemmapStorage(data.numel(), scratch_dir=scratch)
         rb = TensorDictReplayBuffer(storage=storage, sampler=EpisodeWeightSampler(), batch_size=oc.batch_size,
                                     generator=torch.Generator().manual_seed(seed))
         rb.extend(data)
-        torch.manual_seed(seed)
-        actor = copy.deepcopy(start)
-        value = self.domain.make_value(tuple(self.cfg.env.actor_hidden))
-        lambda_aux = float(lc.get("lambda_aux", 0.0))
-        loss_fn = AWACBCLoss(actor, value, lambda_aw=lc.lambda_aw, lambda_bc=lc.lambda_bc, lambda_v=lc.lambda_v,
-                             beta=lc.beta, filter_crashes=bool(lc.get("filter_crashes", False)), lambda_aux=lambda_aux,
-                             aux_loss=CrashHingeRepulsion(actor, margin=float(lc.get("hinge_margin", 0.5)))
-                             if lambda_aux > 0 else None)
         optim = torch.optim.Adam(loss_fn.parameters(), lr=oc.lr)
         history = []
         for step in tqdm(range(oc.steps), desc=f"finetune {arm} r{rnd}", disable=not self.progress, leave=False):
             out = loss_fn(rb.sample())
-            total = out["loss_policy"] + out["loss_value"] + out["loss_aux"]
+            total = sum(v for k, v in out.items() if k.startswith("loss_"))
             optim.zero_grad()
             total.backward()
             optim.step()
@@ -303,7 +342,7 @@ class Evolve:
                                 "loss_value": out["loss_value"].item()})
                 self.logger.log_scalar(f"{arm}/r{rnd}/loss_policy", out["loss_policy"].item(), step=step)
         shutil.rmtree(scratch, ignore_errors=True)
-        return actor, {"transitions": int(data.numel()), "history": history}
+        return actor, {"transitions": int(data.numel()), "history": history, **extra}
 
     @staticmethod
     def _crash_steps(episode_id: torch.Tensor, terminated: torch.Tensor, k: int) -> torch.Tensor:
