@@ -239,7 +239,17 @@ def test_offline_ppo_loss_values_weights_and_gradients():
     with torch.no_grad():
         for p in actor.parameters():
             p.add_(torch.randn_like(p))
-    assert loss(td.clone())["ratio_clip_fraction"] > 0
+    moved = loss(td.clone())
+    assert moved["ratio_clip_fraction"] > 0 and moved["kl_approx"] > 0
+    # guards: a huge log-ratio is clamped (finite loss), a bad action costs at most c |A| (dual clip)
+    far = td.clone()
+    far["action_log_prob"] = far["action_log_prob"] - 1e4
+    far_out = OfflinePPOLoss(actor, value, normalize_advantage=False)(far)
+    assert torch.isfinite(far_out["loss_policy"])
+    with torch.no_grad():
+        advantage = (td["value_target"] - value(td.clone())["state_value"]).reshape(-1)
+    bound = torch.where(advantage < 0, -3.0 * advantage, -0.8 * advantage)  # r -> inf: A<0 capped at 3|A|
+    assert far_out["loss_policy"] <= bound.mean() + 1e-4
     with pytest.raises(ValueError, match="outside the 2 task weights"):
         bad = td.clone()
         bad["task_id"] = bad["task_id"] + 5

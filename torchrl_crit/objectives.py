@@ -260,16 +260,18 @@ class OfflinePPOLoss(LossModule):
 
     .. math::
 
-        \mathcal{L} = \mathbb{E}\Big[w_{k(s)}\Big(-\min\big(r A, \operatorname{clip}(r, 1 \pm \epsilon) A\big)
-            - \lambda_{bc} \log \pi_\theta(a \mid s) + \lambda_v \ell(V(s), R)\Big)\Big],
-        \qquad r = \frac{\pi_\theta(a \mid s)}{\pi_{old}(a \mid s)}, \quad A = R - V(s)
+        \mathcal{L} = \mathbb{E}\Big[w_{k(s)}\Big(-\ell^{clip}(r, A) - \lambda_{bc} \log \pi_\theta(a \mid s)
+            + \lambda_v (V(s) - R)^2\Big)\Big], \quad r = \frac{\pi_\theta(a \mid s)}{\pi_{old}(a \mid s)},
+        \quad A = R - V(s)
 
-    The clipped surrogate and the critic term are TorchRL's :class:`~torchrl.objectives.ClipPPOLoss`
-    (per sample, ``reduction="none"``). Offline, ``pi_old`` is the policy finetuning starts from:
-    its ``log pi_old(a|s)`` is stored in the data once (``sample_log_prob``), so the ratio's trust
-    region is around the starting policy (the paper does not say which policy it uses). ``A`` is
-    computed with the current value network, detached. ``w_k`` weighs transitions of task ``k``
-    (the "dynamic per-task weights", e.g. :func:`task_weights_from_failures`); default 1.
+    with PPO's clipped surrogate ``l = min(r A, clip(r, 1 - eps, 1 + eps) A)``, dual-clipped for
+    ``A < 0`` (``l >= c A``, Ye et al. 2020) and ``log r`` clamped to ``+-max_log_ratio``: offline,
+    the BC anchor sharpens ``pi`` on the data, ``r`` can grow by many nats, and TorchRL's
+    ``ClipPPOLoss`` (neither guard) then overflows. ``pi_old`` is the policy finetuning starts
+    from: its ``log pi_old(a|s)`` is stored in the data once (``sample_log_prob``), so the trust
+    region is around the starting policy (the paper does not say which policy it uses). ``A`` uses
+    the current value network, detached. ``w_k`` weighs transitions of task ``k`` (the "dynamic
+    per-task weights", e.g. :func:`task_weights_from_failures`); default 1.
 
     Args:
         actor_network: a TorchRL ``ProbabilisticActor``.
@@ -277,6 +279,8 @@ class OfflinePPOLoss(LossModule):
 
     Keyword Args:
         clip_epsilon: PPO's clip range.
+        dual_clip: ``c`` of the dual clip (> 1).
+        max_log_ratio: clamp of ``log r``.
         lambda_bc: weight of the behaviour-cloning anchor.
         lambda_v: weight of the value loss.
         task_weights: ``[K]`` weights per task id (read at ``task`` per transition).
@@ -307,7 +311,6 @@ class OfflinePPOLoss(LossModule):
             sample_log_prob: ``log pi_old(a|s)``. Defaults to ``"action_log_prob"``.
             value: the state value. Defaults to ``"state_value"``.
             value_target: the return ``R``. Defaults to ``"value_target"``.
-            advantage: where ``A`` is written for the PPO loss. Defaults to ``"advantage"``.
             task: integer task id per transition (read with ``task_weights``). Defaults to ``"task_id"``.
         """
 
@@ -315,40 +318,31 @@ class OfflinePPOLoss(LossModule):
         sample_log_prob: NestedKey = "action_log_prob"
         value: NestedKey = "state_value"
         value_target: NestedKey = "value_target"
-        advantage: NestedKey = "advantage"
         task: NestedKey = "task_id"
 
     default_keys = _AcceptedKeys
     tensor_keys: _AcceptedKeys
 
     def __init__(self, actor_network: TensorDictModule, value_network: TensorDictModule, *,
-                 clip_epsilon: float = 0.2, lambda_bc: float = 1.0, lambda_v: float = 1.0,
-                 task_weights: torch.Tensor | None = None, normalize_advantage: bool = True) -> None:
-        from torchrl.objectives import ClipPPOLoss
-
+                 clip_epsilon: float = 0.2, dual_clip: float = 3.0, max_log_ratio: float = 10.0,
+                 lambda_bc: float = 1.0, lambda_v: float = 1.0, task_weights: torch.Tensor | None = None,
+                 normalize_advantage: bool = True) -> None:
         super().__init__()
         if not 0 < clip_epsilon < 1:
             raise ValueError(f"clip_epsilon must lie in (0, 1), got {clip_epsilon}")
+        if dual_clip <= 1 or max_log_ratio <= 0:
+            raise ValueError("dual_clip must be > 1 and max_log_ratio > 0")
         if min(lambda_bc, lambda_v) < 0:
             raise ValueError("lambda_bc and lambda_v must be >= 0")
         self.actor_network = actor_network
         self.value_network = value_network
+        self.clip_epsilon, self.dual_clip, self.max_log_ratio = clip_epsilon, dual_clip, max_log_ratio
         self.lambda_bc, self.lambda_v = lambda_bc, lambda_v
         self.normalize_advantage = normalize_advantage
-        self.ppo = ClipPPOLoss(actor_network, value_network, clip_epsilon=clip_epsilon, entropy_bonus=False,
-                               critic_coeff=1.0, loss_critic_type="l2", reduction="none",
-                               functional=False)  # the same modules, no parameter copies
         self.register_buffer("task_weights", None if task_weights is None else torch.as_tensor(task_weights).float())
-        self._sync_ppo_keys()
-
-    def _sync_ppo_keys(self) -> None:
-        k = self.tensor_keys
-        self.ppo.set_keys(action=k.action, sample_log_prob=k.sample_log_prob, value=k.value,
-                          value_target=k.value_target, advantage=k.advantage)
 
     def _forward_value_estimator_keys(self, **kwargs) -> None:
-        if hasattr(self, "ppo"):
-            self._sync_ppo_keys()
+        """The loss uses stored returns, not a value estimator: nothing to forward."""
 
     @property
     def in_keys(self) -> list[NestedKey]:
@@ -372,40 +366,59 @@ class OfflinePPOLoss(LossModule):
         return self.task_weights[task], {}
 
     def advantage(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, dict]:
-        """``A = R - V(s)`` (no gradient), standardised in the batch when asked; written for PPO."""
+        """``A = R - V(s)`` (no gradient), standardised in the batch when asked."""
         with torch.no_grad():
             value = self.value_network(tensordict.copy()).get(self.tensor_keys.value).reshape(-1)
             target = tensordict.get(self.tensor_keys.value_target).reshape(-1).to(value.dtype)
-            advantage = target - value
-            if self.normalize_advantage and advantage.numel() > 1:
-                advantage = (advantage - advantage.mean()) / advantage.std().clamp_min(1e-6)
-        tensordict.set(self.tensor_keys.advantage, advantage.reshape(*tensordict.batch_size, 1))
-        return advantage, {"advantage_raw": (target - value).mean()}
+            raw = target - value
+            advantage = raw
+            if self.normalize_advantage and raw.numel() > 1:
+                advantage = (raw - raw.mean()) / raw.std().clamp_min(1e-6)
+        return advantage, {"advantage_raw": raw.mean()}
 
-    def policy_and_value_loss(self, tensordict: TensorDictBase, weights: torch.Tensor) -> tuple[torch.Tensor, ...]:
-        """Clipped surrogate and ``lambda_v`` times the critic loss, both weighted per task."""
-        self.advantage(tensordict)
-        out = self.ppo(tensordict.copy())
-        policy = (weights * out["loss_objective"].reshape(-1)).mean()
-        value = self.lambda_v * (weights * out["loss_critic"].reshape(-1)).mean()
-        meta = {"ratio_clip_fraction": out["clip_fraction"].mean(), "kl_approx": out["kl_approx"].mean()}
-        return policy, value, meta
-
-    def bc_loss(self, tensordict: TensorDictBase, weights: torch.Tensor) -> tuple[torch.Tensor, dict]:
-        """``-lambda_bc * mean(w log pi(a|s))``."""
+    def log_prob(self, tensordict: TensorDictBase) -> torch.Tensor:
+        """``log pi_theta(a|s)`` per transition (summed over action dims)."""
         log_prob = self.actor_network.get_dist(tensordict.copy()).log_prob(tensordict.get(self.tensor_keys.action))
         log_prob = log_prob.reshape(tensordict.numel(), -1).sum(-1)
         if not torch.isfinite(log_prob).all():
             raise ValueError("log pi(a|s) is not finite: clip the stored actions slightly inside the bounds")
+        return log_prob
+
+    def policy_loss(self, tensordict: TensorDictBase, log_prob: torch.Tensor,
+                    weights: torch.Tensor) -> tuple[torch.Tensor, dict]:
+        """``-mean(w l)`` with the dual-clipped PPO surrogate ``l``."""
+        advantage, meta = self.advantage(tensordict)
+        old = tensordict.get(self.tensor_keys.sample_log_prob).reshape(-1).to(log_prob.dtype)
+        log_ratio = (log_prob - old).clamp(-self.max_log_ratio, self.max_log_ratio)  # exp() cannot overflow
+        ratio = log_ratio.exp()
+        eps = self.clip_epsilon
+        surrogate = torch.min(ratio * advantage, ratio.clamp(1 - eps, 1 + eps) * advantage)
+        surrogate = torch.where(advantage < 0, torch.max(surrogate, self.dual_clip * advantage), surrogate)
+        with torch.no_grad():
+            meta.update(ratio_clip_fraction=((ratio - 1).abs() > eps).float().mean(),
+                        kl_approx=(ratio - 1 - log_ratio).mean())  # E[r - 1 - log r] >= 0 estimates KL(old||new)
+        return -(weights * surrogate).mean(), meta
+
+    def bc_loss(self, log_prob: torch.Tensor, weights: torch.Tensor) -> tuple[torch.Tensor, dict]:
+        """``-lambda_bc * mean(w log pi(a|s))``."""
         return -self.lambda_bc * (weights * log_prob).mean(), {"log_prob": log_prob.detach().mean()}
+
+    def value_loss(self, tensordict: TensorDictBase, weights: torch.Tensor) -> tuple[torch.Tensor, dict]:
+        """``lambda_v * mean(w (V(s) - R)^2)``."""
+        value = self.value_network(tensordict.copy()).get(self.tensor_keys.value).reshape(-1)
+        target = tensordict.get(self.tensor_keys.value_target).reshape(-1).to(value.dtype)
+        error = (value - target).pow(2)
+        return self.lambda_v * (weights * error).mean(), {"value_mse": error.detach().mean()}
 
     def forward(self, tensordict: TensorDictBase) -> TensorDict:
         """``loss_policy``, ``loss_bc``, ``loss_value`` plus metadata entries."""
         weights, _ = self.sample_weights(tensordict)
-        loss_policy, loss_value, meta = self.policy_and_value_loss(tensordict, weights)
-        loss_bc, meta_bc = self.bc_loss(tensordict, weights)
+        log_prob = self.log_prob(tensordict)
+        loss_policy, meta_policy = self.policy_loss(tensordict, log_prob, weights)
+        loss_bc, meta_bc = self.bc_loss(log_prob, weights)
+        loss_value, meta_value = self.value_loss(tensordict, weights)
         out = {"loss_policy": loss_policy, "loss_bc": loss_bc, "loss_value": loss_value}
-        for name, value in {**meta, **meta_bc}.items():
+        for name, value in {**meta_policy, **meta_bc, **meta_value}.items():
             out[name] = torch.as_tensor(value).detach().float()
         return TensorDict(out, batch_size=[])
 
