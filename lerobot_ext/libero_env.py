@@ -117,10 +117,13 @@ class CritLiberoEnv(_lerobot_libero_env()):
         num_steps_wait: no-op steps after the state is set (lerobot's default 10).
 
     Examples:
-        >>> env = CritLiberoEnv("libero_object", 0, cameras=False)  # doctest: +SKIP
-        >>> obs, info = env.reset(seed=0)  # doctest: +SKIP
-        >>> obs["initial_state"].shape, info["initial_state"].shape  # doctest: +SKIP
-        ((110,), (110,))
+        >>> import contextlib, io
+        >>> with contextlib.redirect_stdout(io.StringIO()):  # LIBERO prints its task order
+        ...     env = CritLiberoEnv("libero_object", 0, cameras=False, state_index=3)
+        ...     obs, info = env.reset(seed=0)
+        >>> obs["initial_state"].shape, bool((info["initial_state"] == env.initial_states[3]).all())
+        ((110,), True)
+        >>> env.close()
     """
 
     def __init__(self, suite_name: str, task_id: int, *, initial_states: np.ndarray | None = None,

@@ -1,6 +1,7 @@
 import os
 
 os.environ.setdefault("MPLBACKEND", "Agg")
+os.environ.setdefault("MUJOCO_GL", "egl")  # LIBERO renders offscreen (software EGL) in the camera tests
 
 import pytest
 import torch

@@ -138,7 +138,7 @@ GO2_TINY = [
     "loop.rounds=1", "loop.round0_episodes=12", "loop.episodes_per_round=6", "eval.is_episodes=6",
     "eval.paired_episodes=6", "eval.mc_episodes=6", "eval.routing_taus=[0.0,0.5]", "eval.routing_episodes=4",
     "collector.num_envs=2", "collector.frames_per_batch=40", "optim.steps=20", "criticality.fit.epochs=2",
-    "criticality.negative_keep=0.2", "perturbation.height_range=[-0.08,0.08]",
+    "criticality.negative_keep=0.2", "perturbation.height_range=[-0.1,0.1]",  # the paper range: ~50% failures
 ]
 
 
