@@ -18,7 +18,6 @@ import tempfile
 import time
 from pathlib import Path
 
-
 REPO = Path(__file__).resolve().parents[1]
 
 
@@ -27,7 +26,11 @@ def main() -> None:
     import torch
 
     from lerobot_ext.libero_env import official_initial_states
-    from lerobot_ext.libero_rollout import LiberoRolloutRunner, jobs_for_states, load_policy_with_processors
+    from lerobot_ext.libero_rollout import (
+        LiberoRolloutRunner,
+        jobs_for_states,
+        load_policy_with_processors,
+    )
 
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--steps", type=int, default=100)
