@@ -8,7 +8,7 @@ EGL offscreen, as a VLA needs). Both run ``--envs`` sub-envs in a ``SyncVectorEn
 is timed apart. Also timed: the policy alone (``select_action`` incl. pre/post-processing) per
 batch.
 
-Usage: MUJOCO_GL=egl python benchmarks/libero.py [--steps 100] [--episodes 4] [--envs 2] [--size 128]
+Usage: MUJOCO_GL=egl python benchmarks/libero_rollouts.py [--steps 100] [--episodes 4] [--envs 2] [--size 128]
 """
 
 from __future__ import annotations
