@@ -56,6 +56,12 @@ def monte_carlo_return(
     return rollout
 
 
+def _value_and_return(loss: LossModule, tensordict: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor]:
+    """``V(s)`` from the loss's value network and the stored return ``R``, both flat ``[N]``."""
+    value = loss.value_network(tensordict.copy()).get(loss.tensor_keys.value).reshape(-1)
+    return value, tensordict.get(loss.tensor_keys.value_target).reshape(-1).to(value.dtype)
+
+
 class AWACBCLoss(LossModule):
     """AWAC + BC + value loss of the paper, with an optional auxiliary term.
 
@@ -150,8 +156,7 @@ class AWACBCLoss(LossModule):
     def advantage_weights(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, dict]:
         """``omega = N softmax(A / beta)`` with ``A = R - V(s)`` (no gradient)."""
         with torch.no_grad():
-            value = self.value_network(tensordict.copy()).get(self.tensor_keys.value).reshape(-1)
-            target = tensordict.get(self.tensor_keys.value_target).reshape(-1).to(value.dtype)
+            value, target = _value_and_return(self, tensordict)
             advantage = target - value
             weights = advantage.numel() * torch.softmax(advantage / self.beta, 0)  # N exp(A/b)/sum exp(A/b)
             if self.max_weight is not None:
@@ -180,8 +185,7 @@ class AWACBCLoss(LossModule):
 
     def value_loss(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, dict]:
         """``lambda_v * mean((V(s) - R)^2)``."""
-        value = self.value_network(tensordict.copy()).get(self.tensor_keys.value).reshape(-1)
-        target = tensordict.get(self.tensor_keys.value_target).reshape(-1).to(value.dtype)
+        value, target = _value_and_return(self, tensordict)
         error = (value - target).pow(2).mean()
         return self.lambda_v * error, {"value_mse": error.detach()}
 
@@ -368,8 +372,7 @@ class OfflinePPOLoss(LossModule):
     def advantage(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, dict]:
         """``A = R - V(s)`` (no gradient), standardised in the batch when asked."""
         with torch.no_grad():
-            value = self.value_network(tensordict.copy()).get(self.tensor_keys.value).reshape(-1)
-            target = tensordict.get(self.tensor_keys.value_target).reshape(-1).to(value.dtype)
+            value, target = _value_and_return(self, tensordict)
             raw = target - value
             advantage = raw
             if self.normalize_advantage and raw.numel() > 1:
@@ -405,8 +408,7 @@ class OfflinePPOLoss(LossModule):
 
     def value_loss(self, tensordict: TensorDictBase, weights: torch.Tensor) -> tuple[torch.Tensor, dict]:
         """``lambda_v * mean(w (V(s) - R)^2)``."""
-        value = self.value_network(tensordict.copy()).get(self.tensor_keys.value).reshape(-1)
-        target = tensordict.get(self.tensor_keys.value_target).reshape(-1).to(value.dtype)
+        value, target = _value_and_return(self, tensordict)
         error = (value - target).pow(2)
         return self.lambda_v * (weights * error).mean(), {"value_mse": error.detach().mean()}
 
