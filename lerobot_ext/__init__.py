@@ -1,4 +1,4 @@
-"""LeRobot side of torchrl-crit: demonstration selection, samplers, routed policy, hub export.
+"""LeRobot side of torchrl-crit: demonstration selection, samplers, routed policy, hub export, LIBERO.
 
 Builds on :mod:`torchrl_crit.core` only (never on the TorchRL adapters). Modules that import
 LeRobot load on first use, so ``import lerobot_ext`` stays light.
@@ -26,6 +26,17 @@ _LAZY = {
     "CritSampleWeighter": "lerobot_ext.weighting",
     "CritRoutedConfig": "lerobot_ext.routed_policy",
     "CritRoutedPolicy": "lerobot_ext.routed_policy",
+    "CritLiberoEnv": "lerobot_ext.libero_env",
+    "make_libero_vector_env": "lerobot_ext.libero_env",
+    "official_initial_states": "lerobot_ext.libero_env",
+    "InitialStatePool": "lerobot_ext.libero_pool",
+    "audit_pool": "lerobot_ext.libero_pool",
+    "generate_initial_state_pool": "lerobot_ext.libero_pool",
+    "ScriptedPickPlace": "lerobot_ext.libero_demos",
+    "record_demonstrations": "lerobot_ext.libero_demos",
+    "LiberoRolloutRunner": "lerobot_ext.libero_rollout",
+    "RolloutJob": "lerobot_ext.libero_rollout",
+    "LiberoRecipeConfig": "lerobot_ext.libero_recipe",
 }
 
 
