@@ -154,6 +154,7 @@ def record_demonstrations(
     dataset = LeRobotDataset.create(repo_id=repo_id, root=tmp, fps=20, use_videos=False,
                                     features=_features(pad_to, cameras, camera_size))
     envs: dict[tuple[str, int], CritLiberoEnv] = {}
+    processors: dict[str, Any] = {}
     attempts = []
     try:
         for suite, task_id, state, seed in tqdm(episodes, desc="recording demonstrations", disable=not progress):
@@ -164,7 +165,9 @@ def record_demonstrations(
             env = envs[key]
             env.initial_states = np.asarray(state, dtype=np.float64)[None]
             env.state_index = 0
-            processor = LiberoEnvConfig(task=suite).get_env_processors()[0]
+            if suite not in processors:
+                processors[suite] = LiberoEnvConfig(task=suite).get_env_processors()[0]
+            processor = processors[suite]
             obs, _ = env.reset(seed=int(seed))
             expert.reset(int(seed))
             frames, success, steps = [], False, 0

@@ -132,12 +132,14 @@ class LiberoRolloutRunner:
 
         return LiberoEnvConfig(task=suite).get_env_processors()
 
-    def _run_batch(self, env: Any, jobs: list[RolloutJob], env_processors: tuple[Any, Any]) -> list[dict[str, Any]]:
+    def _run_batch(self, env: Any, jobs: list[RolloutJob], rows: list[int],
+                   env_processors: tuple[Any, Any]) -> list[dict[str, Any]]:
+        """Run ``jobs`` at once; sub-env ``i`` starts from row ``rows[i]`` of its ``initial_states``."""
         import torch
         from lerobot.scripts.lerobot_eval import rollout
 
         padded = jobs + [jobs[-1]] * (env.num_envs - len(jobs))
-        env.set_attr("state_index", [j.state_index for j in padded])
+        env.set_attr("state_index", rows + [rows[-1]] * (env.num_envs - len(jobs)))
         out = rollout(env, self.policy, env_processors[0], env_processors[1], self.preprocessor, self.postprocessor,
                       seeds=[j.seed for j in padded])
         done = out["done"].bool()
@@ -170,13 +172,8 @@ class LiberoRolloutRunner:
             try:
                 for start in range(0, len(task_jobs), env.num_envs):
                     batch = task_jobs[start:start + env.num_envs]
-                    # sub-env i starts from row (start + i) of ``states``
-                    indexed = [RolloutJob(j.suite, j.task_id, j.source, start + i, j.seed, j.state)
-                               for i, j in enumerate(batch)]
-                    new = self._run_batch(env, indexed, processors)
-                    for record, job in zip(new, batch, strict=False):
-                        record["state_index"] = int(job.state_index)
-                    records.extend(new)
+                    rows = list(range(start, start + len(batch)))  # job k's state is row k of ``states``
+                    records.extend(self._run_batch(env, batch, rows, processors))
                     _write_records(self.records_path, records)
                     bar.update(len(batch))
             finally:
