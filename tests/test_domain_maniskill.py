@@ -197,3 +197,61 @@ def test_stackcube_success_is_reported_as_a_successful_end(domain):
             break
         td = td["next"]
     assert outcome[-1] == (False, True)  # success: the episode ends without a failure
+
+
+def test_horizon_per_task_falls_back_to_the_registered_one():
+    from torchrl_crit.domains.maniskill import ManiSkillConfig, ManiSkillDomain
+
+    pytest.importorskip("mani_skill")
+    domain = ManiSkillDomain(ManiSkillConfig(horizon={"PegInsertionSide-v1": 150}))
+    assert domain.horizon("PegInsertionSide-v1") == 150 and domain.horizon("StackCube-v1") == 50
+    with pytest.raises(ValueError, match="not among tasks"):
+        ManiSkillConfig(horizon={"PickCube-v1": 10})
+
+
+@pytest.mark.parametrize(("task", "horizon", "min_successes"), [("StackCube-v1", 80, 3), ("PegInsertionSide-v1", 150, 5)])
+def test_scripted_expert_labels_solve_the_task_through_torchrl(domain, task, horizon, min_successes):
+    """The expert's joint-delta labels, executed in the TorchRL env, solve the task (5 fixed seeds)."""
+    from torchrl_crit.domains.maniskill import ManiSkillConfig, ManiSkillDomain
+    from torchrl_crit.domains.maniskill_experts import JointDeltaLabeler
+
+    no_force = ManiSkillDomain(ManiSkillConfig(task=task, horizon=horizon, force_scale=0.0))
+    labeler = JointDeltaLabeler(task)
+    successes = 0
+    for seed in range(5):
+        env = no_force.make_base_env(seed=seed)
+        base = env.base_env._env.maniskill_env
+        td = env.reset()
+        for _ in range(horizon):
+            label = labeler(base)
+            assert label.shape == (8,) and np.abs(label).max() <= 1.0
+            td = env.step(td.set("action", torch.as_tensor(label)))
+            if td["next", "done"].item():
+                successes += int(not td["next", "terminated"].item())
+                break
+            td = td["next"]
+        env.close()
+    labeler.close()
+    assert successes >= min_successes
+
+
+def test_expert_rotation_actions_turn_the_tcp_towards_the_target(domain):
+    """The measured sign of ``pd_ee_delta_pose`` rotations: the experts' actions reduce the angle error."""
+    import gymnasium as gym
+    from scipy.spatial.transform import Rotation
+
+    from torchrl_crit.domains.maniskill_experts import _ee_action, _rotation_vector
+
+    env = gym.make("PegInsertionSide-v1", obs_mode="state", control_mode="pd_ee_delta_pose", sim_backend="cpu")
+    env.reset(seed=0)
+    tcp = env.unwrapped.agent.tcp
+    for axis in np.eye(3):
+        start = tcp.pose.sp.q
+        target = (Rotation.from_rotvec(0.2 * axis) * Rotation.from_quat(start, scalar_first=True)).as_quat(scalar_first=True)
+        errors = []
+        for _ in range(4):
+            errors.append(float(np.linalg.norm(_rotation_vector(tcp.pose.sp.q, target))))
+            action = _ee_action(np.zeros(3), _rotation_vector(tcp.pose.sp.q, target), 1.0, max_step=0.03, max_rotation=0.06)
+            env.step(action)
+        assert errors[-1] < errors[0] - 0.03, (axis, errors)
+    env.close()

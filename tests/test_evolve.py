@@ -166,7 +166,7 @@ MANISKILL_TINY = [
 @pytest.mark.slow
 @pytest.mark.maniskill
 def test_maniskill_recipe_end_to_end_at_tiny_scale(tmp_path):
-    """The ManiSkill recipe (StackCube, shipped baseline, offline PPO) runs every unit and writes the report."""
+    """The ManiSkill recipe (both tasks, shipped baseline, offline PPO) runs every unit and writes the report."""
     pytest.importorskip("mani_skill")
     run_dir = tmp_path / "maniskill"
     result = _run(run_dir, overrides=MANISKILL_TINY, recipe="maniskill")
@@ -174,4 +174,7 @@ def test_maniskill_recipe_end_to_end_at_tiny_scale(tmp_path):
     for unit in ("baseline_eval", "guided_r1_finetune", "guided_r1_eval", "control_r1_eval", "routed_eval", "report"):
         assert unit in metrics, unit
     assert len(metrics["guided_r1_finetune"]["task_weights"]) == 2  # offline PPO's per-task weights
-    assert "| baseline |" in (run_dir / "report.md").read_text() and "| baseline |" in result.stdout
+    per_task = metrics["baseline_eval"]["mc_per_task"]  # both tasks rolled out, 2 shared-seed episodes each
+    assert sorted(per_task) == ["PegInsertionSide-v1", "StackCube-v1"] and all(e["n"] == 2 for e in per_task.values())
+    report = (run_dir / "report.md").read_text()
+    assert "| baseline |" in report and "| baseline |" in result.stdout and "## Per task" in report

@@ -1,12 +1,11 @@
 # crit-evolve recipe: ManiSkill3 tabletop tasks under a 3-D external force every step (CPU backend).
 # Needs the maniskill extra and a Vulkan device: scripts/install_vulkan.sh (Mesa 25 lavapipe on Debian 12).
-# Baseline: baseline.pt from train_baseline.py (scripted StackCube expert, BC + 3 DAgger rounds; 52%
-# deterministic success without forces at horizon 80). Finetuning: offline PPO + BC anchor + value loss with
-# per-task weights (loss=offline_ppo; loss=awac_bc for the Go2 objective).
-# quick: StackCube only. env=both rolls out both tasks but needs a baseline trained on PegInsertionSide too
-# (no scripted PegInsertionSide expert yet).
+# Baseline: baseline.pt from train_baseline.py (scripted StackCube and PegInsertionSide experts, one
+# multi-task policy, BC + 3 DAgger rounds). Finetuning: offline PPO + BC anchor + value loss with per-task
+# weights (loss=offline_ppo; loss=awac_bc for the Go2 objective).
+# env=both (default) rolls out both tasks (sub-env i runs tasks[i % 2]); env=stackcube only StackCube.
 defaults:
-  - env: stackcube
+  - env: both
   - perturbation: force_grid
   - criticality: resmlp
   - collector: serial

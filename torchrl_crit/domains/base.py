@@ -84,6 +84,11 @@ class PerturbationDomain(abc.ABC):
         """The task index of each observation ``[..., D] -> [...]`` (all 0 for single-task domains)."""
         return torch.zeros(observation.shape[:-1], dtype=torch.long)
 
+    @property
+    def task_names(self) -> tuple[str, ...]:
+        """The name of each task index of :meth:`task_ids`."""
+        return tuple(f"task{i}" for i in range(self.num_tasks))
+
     # -- to implement ---------------------------------------------------------------------
     @abc.abstractmethod
     def make_base_env(self, seed: int = 0) -> Any:

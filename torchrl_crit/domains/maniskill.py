@@ -51,7 +51,8 @@ class ManiSkillConfig:
             StackCube cube weighs 64 g, the peg 273 g).
         target: ``"object"`` (the task's manipulated object) or a robot link name.
         points_per_dim: grid points per axis (11 -> 1,331 forces).
-        horizon: policy steps per episode (None: the task's registered ``max_episode_steps``).
+        horizon: policy steps per episode, one value or one per task (None, or a task left out of
+            the mapping: the task's registered ``max_episode_steps``).
         sim_backend: ``"cpu"`` here; ``"gpu"`` for many parallel envs on a CUDA machine.
         last_k: failed episodes label their last ``k`` steps positive.
         negative_keep: share of negative steps kept.
@@ -63,7 +64,7 @@ class ManiSkillConfig:
     force_scale: float | dict[str, float] = 0.5
     target: str = "object"
     points_per_dim: int = 11
-    horizon: int | None = None
+    horizon: int | dict[str, int] | None = None
     sim_backend: str = "cpu"
     last_k: int = 5
     negative_keep: float = 0.2
@@ -84,6 +85,9 @@ class ManiSkillConfig:
             raise ValueError("force_scale must be >= 0 and points_per_dim >= 1")
         if isinstance(self.force_scale, dict) and not set(self.rollout_tasks) <= set(self.force_scale):
             raise ValueError(f"force_scale per task must name every task of {self.rollout_tasks}")
+        if isinstance(self.horizon, dict) and not set(self.horizon) <= set(self.tasks):
+            raise ValueError(f"horizon names tasks {sorted(set(self.horizon) - set(self.tasks))} "
+                             f"that are not among tasks {self.tasks}")
         if self.sim_backend not in ("cpu", "gpu"):
             raise ValueError(f"sim_backend must be 'cpu' or 'gpu', got {self.sim_backend!r}")
 
@@ -236,6 +240,10 @@ class ManiSkillDomain(PerturbationDomain):
     def num_tasks(self) -> int:
         return len(self.config.tasks)
 
+    @property
+    def task_names(self) -> tuple[str, ...]:
+        return self.config.tasks
+
     def task_ids(self, observation: torch.Tensor) -> torch.Tensor:
         """The task of each observation: the argmax of its trailing one-hot."""
         return observation[..., -self.num_tasks:].argmax(-1)
@@ -248,8 +256,11 @@ class ManiSkillDomain(PerturbationDomain):
 
     def horizon(self, task: str) -> int:
         """Policy steps per episode of ``task``."""
-        if self.config.horizon is not None:
-            return int(self.config.horizon)
+        horizon = self.config.horizon
+        if isinstance(horizon, dict):
+            horizon = horizon.get(task)
+        if horizon is not None:
+            return int(horizon)
         import gymnasium as gym
         import mani_skill.envs  # noqa: F401  (registers the tasks)
 

@@ -100,7 +100,8 @@ def make_domain(env: DictConfig, perturbation: DictConfig, criticality: DictConf
         scale = perturbation.force_scale
         return ManiSkillDomain(ManiSkillConfig(
             tasks=tuple(env.get("one_hot_tasks", env.tasks)), rollout_tasks=tuple(env.tasks), task=env.tasks[0],
-            horizon=env.get("horizon", None),
+            horizon=OmegaConf.to_container(env.horizon) if isinstance(env.get("horizon"), DictConfig)
+            else env.get("horizon", None),
             force_scale=OmegaConf.to_container(scale) if isinstance(scale, DictConfig) else float(scale),
             target=perturbation.get("target", "object"), points_per_dim=perturbation.points_per_dim,
             sim_backend=env.get("sim_backend", "cpu"), last_k=criticality.last_k,
@@ -283,6 +284,11 @@ class Evolve:
         is_est = failure_rate(guided.failed, guided.log_weight, seed=seed)
         mc_est = failure_rate(paired.failed)
         out = {"is": is_est.as_dict(), "mc": mc_est.as_dict()}
+        if self.domain.num_tasks > 1 and paired.steps is not None:
+            first = paired.steps[paired.steps["step"] == 0]  # one row per episode, in episode order
+            task = self.domain.task_ids(first["observation"])
+            out["mc_per_task"] = {name: failure_rate(paired.failed[task == k]).as_dict()
+                                  for k, name in enumerate(self.domain.task_names) if bool((task == k).any())}
         if self.run.is_done("baseline_eval") or unit == "baseline_eval":
             base = paired.failed if unit == "baseline_eval" else self.run.load_tensors("baseline_eval")["mc_failed"]
             n = min(len(base), len(paired.failed))

@@ -79,6 +79,14 @@ def write_report(run: RunDir) -> Path:
             f"{paired.get('fail_to_success', '-') if row['name'] != 'baseline' else '-'} | "
             f"{paired.get('success_to_fail', '-') if row['name'] != 'baseline' else '-'} |"
         )
+    tasks = list(done["baseline_eval"].get("mc_per_task", {}))
+    if tasks:  # multi-task runs: the shared-seed Monte Carlo rate of each task
+        lines += ["", "## Per task (Monte Carlo, shared uniform seeds)", "",
+                  "| policy | " + " | ".join(tasks) + " |", "|---|" + "---|" * len(tasks)]
+        for row in rows:
+            per_task = done[row["unit"]].get("mc_per_task", {})
+            lines.append(f"| {row['name']} | " + " | ".join(
+                f"{_fmt(per_task[t])} (n={per_task[t]['n']})" if t in per_task else "-" for t in tasks) + " |")
     mc = done["baseline_mc"]["mc"]
     base_is = done["baseline_eval"]["is"]
 

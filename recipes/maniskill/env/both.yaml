@@ -1,7 +1,9 @@
 domain: maniskill
-tasks: [StackCube-v1, PegInsertionSide-v1]
+tasks: [StackCube-v1, PegInsertionSide-v1]  # sub-env i runs tasks[i % len]
 one_hot_tasks: [StackCube-v1, PegInsertionSide-v1]
-horizon: null               # each task's registered max_episode_steps (50 / 100)
-sim_backend: cpu
-baseline: baseline.pt
-actor_hidden: [256, 256]
+horizon:                    # DEVIATION: ManiSkill registers 50 / 100; the scripted experts need ~50 / 55-120 steps
+  StackCube-v1: 80
+  PegInsertionSide-v1: 150
+sim_backend: cpu            # gpu: ManiSkill's GPU sim (many parallel envs) on a CUDA machine
+baseline: baseline_both.pt  # relative to this recipe folder (trained on both tasks by train_baseline.py)
+actor_hidden: [512, 512]

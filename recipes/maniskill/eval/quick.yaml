@@ -1,5 +1,5 @@
-is_episodes: 100
-paired_episodes: 100
-mc_episodes: 200
+is_episodes: 50
+paired_episodes: 50
+mc_episodes: 100
 routing_taus: [0.0]         # the paper's ManiSkill tau
-routing_episodes: 50
+routing_episodes: 30

@@ -1,0 +1,206 @@
+r"""Scripted experts for the ManiSkill tasks and their labels in the policy's joint-delta actions.
+
+ManiSkill's motion-planning solutions need mplib 0.1.1, whose planner segfaults on this stack
+(Python 3.12, numpy 2), so the demonstrations come from closed-loop scripted experts: functions
+of the current simulator state only (no phase memory, so that they can label any state a cloned
+policy visits, DAgger-style). Each returns a ``pd_ee_delta_pose`` action (normalised position
+delta, rotation delta, gripper); :class:`JointDeltaLabeler` turns it into the
+``pd_joint_delta_pos`` action of the policy with the end-effector controller's own IK:
+
+.. math::  a_{\text{joint}} = \operatorname{clip}\big((q_{\text{IK}}(T_{\text{ee}} \oplus \Delta) - q) / 0.1,\ -1, 1\big)
+
+(the delta controller's range is +-0.1 rad per step; the experts move at most 3 cm and a few
+hundredths of a radian per step so that the IK target stays within it; the gripper action is
+shared by both control modes).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+import torch
+
+__all__ = ["EXPERTS", "JointDeltaLabeler", "peg_insertion_expert", "stack_cube_expert"]
+
+#: ``pd_ee_delta_pose`` / ``pd_ee_delta_pos`` scale of a unit position action (metres).
+POSITION_SCALE = 0.1
+#: ``pd_ee_delta_pose`` scale of a unit rotation action (radians).
+ROTATION_SCALE = 0.1
+
+
+def _smooth(x: float, width: float) -> float:
+    """0 at ``x = 0``, 1 for ``x >= width``, smoothstep between: a continuous expert is easier to clone."""
+    t = min(max(x / width, 0.0), 1.0)
+    return t * t * (3.0 - 2.0 * t)
+
+
+def _rotation_vector(q_from: np.ndarray, q_to: np.ndarray) -> np.ndarray:
+    """Rotation vector of ``q_to * q_from^-1`` (world frame; quaternions w, x, y, z)."""
+    from scipy.spatial.transform import Rotation
+
+    return (Rotation.from_quat(q_to, scalar_first=True) * Rotation.from_quat(q_from, scalar_first=True).inv()).as_rotvec()
+
+
+def _ee_action(delta_position: np.ndarray, delta_rotation: np.ndarray | None, grip: float, *,
+               max_step: float, max_rotation: float) -> np.ndarray:
+    """Normalised ee action from world-frame deltas, each clipped by its norm."""
+    norm = float(np.linalg.norm(delta_position))
+    if norm > max_step:
+        delta_position = delta_position * (max_step / norm)
+    parts = [delta_position / POSITION_SCALE]
+    if delta_rotation is not None:
+        norm = float(np.linalg.norm(delta_rotation))
+        if norm > max_rotation:
+            delta_rotation = delta_rotation * (max_rotation / norm)
+        # the controller turns the tcp by the inverse of its rotation action (measured on
+        # ManiSkill 3.0.1: +0.05 about x, y or z turned the tcp by -0.05 about the same world axis)
+        parts.append(-delta_rotation / ROTATION_SCALE)
+    return np.concatenate([*parts, [grip]]).astype(np.float32)
+
+
+def stack_cube_expert(base: Any) -> np.ndarray:
+    """``pd_ee_delta_pos`` action (4) of the scripted StackCube expert, from the state of ``base`` alone.
+
+    Go above cube A, descend, close, carry above cube B, descend, open. Continuous in the state
+    wherever it can be: the approach height over a cube falls smoothly with the horizontal
+    distance to it (no switch between "go above" and "descend"), so that a clone does not hover.
+    """
+    tcp, cube_a, cube_b = (x.pose.p[0].cpu().numpy() for x in (base.agent.tcp, base.cubeA, base.cubeB))
+    grasped = bool(base.agent.is_grasping(base.cubeA)[0])
+    a_to_b = float(np.linalg.norm(cube_a[:2] - cube_b[:2]))
+    on_b = a_to_b < 0.01 and abs(cube_a[2] - cube_b[2] - 0.04) < 0.006
+    if on_b:  # release on top of cube B and back off upward
+        target, grip = (tcp + [0, 0, 0.03]) if not grasped else tcp, 1.0
+    elif grasped:  # carry over B at a height that falls to the stacking height as A comes over B
+        target = cube_b + [0, 0, 0.045 + 0.05 * _smooth(a_to_b, 0.04)]
+        target[:2] = tcp[:2] + (cube_b[:2] - cube_a[:2])
+        grip = -1.0
+    else:  # approach A: height falls with the horizontal distance; close once at the cube
+        horizontal = float(np.linalg.norm(tcp[:2] - cube_a[:2]))
+        target = cube_a + [0, 0, 0.08 * _smooth(horizontal, 0.03)]
+        grip = -1.0 if horizontal < 0.01 and tcp[2] - cube_a[2] < 0.01 else 1.0
+    step = np.clip((target - tcp) * 1.5, -0.03, 0.03)
+    norm = float(np.linalg.norm(step))
+    if 1e-9 < norm < 0.01 and np.linalg.norm(target - tcp) > 0.003:
+        step = step * (0.01 / norm)  # at least 1 cm per step until 3 mm away: no creeping a clone can stall in
+    return _ee_action(step, None, grip, max_step=np.inf, max_rotation=np.inf)
+
+
+def _top_down_grasp(peg_pose: Any, tcp_pose: Any, back: float) -> Any:
+    """A top-down grasp ``back`` metres behind the peg's centre, fingers closing across it.
+
+    The tcp's z axis points down, its y axis (the closing direction) is horizontal across the
+    peg, with the sign nearer the current tcp's y (the smaller turn).
+    """
+    import sapien
+
+    axis = peg_pose.to_transformation_matrix()[:3, 0].copy()
+    axis[2] = 0.0
+    axis /= np.linalg.norm(axis)
+    down = np.array([0.0, 0.0, -1.0])
+    across = np.cross(down, axis)
+    if across @ tcp_pose.to_transformation_matrix()[:3, 1] < 0:
+        across = -across
+    matrix = np.eye(4)
+    matrix[:3, :3] = np.stack([np.cross(across, down), across, down], 1)
+    matrix[:3, 3] = peg_pose.p - back * axis
+    return sapien.Pose(matrix)
+
+
+def peg_insertion_expert(base: Any, *, max_step: float = 0.03, max_rotation: float = 0.06,
+                         gain: float = 3.0) -> np.ndarray:
+    """``pd_ee_delta_pose`` action (7) of the scripted PegInsertionSide expert, from the state alone.
+
+    Not grasped: a top-down grasp behind the peg's centre (as ManiSkill's motion-planning
+    solution: ``max(5 cm, half length / 2 + 1 cm)`` towards the tail), approached from a height
+    that falls with the distance across and along the peg and the angle, closed once within
+    4 mm across (1.5 cm along, 0.1 rad); fingers closed on nothing open again and rise. Grasped: the tcp goes
+    where it must be for the peg to sit at the goal pose shifted back along the hole's axis,
+    ``T_tcp = goal * shift(-standoff) * (peg^-1 * tcp)`` with the peg-in-hand transform read live,
+    the standoff a continuous function of the peg's lateral error ``e`` to the hole's axis (head and
+    centre): ``-1 cm + (L + 2 cm) s(e / 3 mm) + 5 cm s(e / 2 cm)`` with ``s`` a smoothstep, so the peg
+    waits 1 cm before the entrance while off the axis, slides in as ``e`` goes to 0 (no switch to
+    chatter at), and is pushed through once its head is in the hole. ``gain`` amplifies the pose error: at gain 1 the arm sags ~2 mm under the peg, short of
+    the 3 mm clearance.
+    """
+    import sapien
+
+    tcp, peg = base.agent.tcp.pose.sp, base.peg.pose.sp
+    half_length = float(base.peg_half_sizes[0, 0])
+    if not bool(base.agent.is_grasping(base.peg, max_angle=20)[0]):
+        back = max(0.05, half_length / 2 + 0.01)
+        grasp = _top_down_grasp(peg, tcp, back=back)
+        offset = tcp.p - grasp.p
+        axes = grasp.to_transformation_matrix()[:3, :3]
+        along, across = abs(float(offset @ axes[:, 0])), abs(float(offset @ axes[:, 1]))
+        angle = float(np.linalg.norm(_rotation_vector(tcp.q, grasp.q)))
+        # the height falls over a wide band (a clone cannot resolve mm-scale switches: with a 1 cm
+        # band it hovered 5 cm above the peg); across the peg the fingers need ~4 mm, along it 1.5 cm
+        misalignment = max(_smooth(across, 0.03), _smooth(along, 0.05), _smooth(angle, 0.3))
+        missed = float(base.agent.robot.get_qpos()[0, -1]) < 0.005  # closed on nothing: open, rise, retry
+        target_position = grasp.p + [0, 0, 0.08 * (1.0 if missed else misalignment)]
+        target_rotation = grasp.q
+        aligned = across < 0.004 and along < 0.015 and angle < 0.1 and offset[2] < 0.01
+        grip = -1.0 if aligned and not missed else 1.0
+    else:
+        goal, hole = base.goal_pose.sp, base.box_hole_pose.sp
+        head_in_hole = (hole.inv() * peg * sapien.Pose([half_length, 0, 0])).p
+        centre_in_goal = (goal.inv() * peg).p
+        lateral = max(float(np.linalg.norm(head_in_hole[1:])), float(np.linalg.norm(centre_in_goal[1:])))
+        standoff = -0.01  # the head 1 cm past the hole's centre: push through
+        if head_in_hole[0] < -half_length + 0.002:  # not in the hole yet: back off as the peg is off the axis
+            standoff += (half_length + 0.02) * _smooth(lateral, 0.003) + 0.05 * _smooth(lateral, 0.02)
+        target = goal * sapien.Pose([-standoff, 0, 0]) * (peg.inv() * tcp)
+        target_position, target_rotation, grip = target.p, target.q, -1.0
+    return _ee_action(gain * (np.asarray(target_position) - tcp.p), _rotation_vector(tcp.q, target_rotation), grip,
+                      max_step=max_step, max_rotation=max_rotation)
+
+
+#: The scripted expert of each task and the control mode its action is in.
+EXPERTS = {
+    "StackCube-v1": (stack_cube_expert, "pd_ee_delta_pos"),
+    "PegInsertionSide-v1": (peg_insertion_expert, "pd_ee_delta_pose"),
+}
+
+
+class JointDeltaLabeler:
+    """The expert's ``pd_joint_delta_pos`` label at any state, through the IK of a twin env.
+
+    The twin (same task, the expert's ee control mode) only lends its arm controller: its robot
+    is set to the labelled env's joint positions and the controller computes the IK target of
+    the expert's action (no physics step). The expert reads the labelled env's own state.
+
+    Args:
+        task: a task of :data:`EXPERTS`.
+
+    Examples:
+        >>> labeler = JointDeltaLabeler("StackCube-v1")  # doctest: +SKIP
+        >>> labeler(env.unwrapped).shape  # doctest: +SKIP
+        (8,)
+    """
+
+    def __init__(self, task: str) -> None:
+        import gymnasium as gym
+        import mani_skill.envs  # noqa: F401  (registers the tasks)
+
+        if task not in EXPERTS:
+            raise ValueError(f"no scripted expert for {task}; experts exist for {sorted(EXPERTS)}")
+        self.expert, mode = EXPERTS[task]
+        self.twin = gym.make(task, obs_mode="state", control_mode=mode, sim_backend="cpu")
+        self.twin.reset(seed=0)
+        self.arm = self.twin.unwrapped.agent.controller.controllers["arm"]
+
+    def __call__(self, base: Any) -> np.ndarray:
+        """The 8-D label (7 joint deltas in [-1, 1], gripper) at the current state of ``base``."""
+        ee_action = self.expert(base)
+        qpos = base.agent.robot.get_qpos()
+        self.twin.unwrapped.agent.robot.set_qpos(qpos)
+        self.arm.set_action(torch.as_tensor(ee_action[None, :-1]))
+        target = self.arm._target_qpos[0, :7].cpu().numpy()
+        joint_delta = np.clip((target - qpos[0, :7].cpu().numpy()) / 0.1, -1, 1)
+        return np.concatenate([joint_delta, ee_action[-1:]]).astype(np.float32)
+
+    def close(self) -> None:
+        """Close the twin env."""
+        self.twin.close()
