@@ -175,9 +175,9 @@ class JointDeltaLabeler:
         task: a task of :data:`EXPERTS`.
 
     Examples:
-        >>> labeler = JointDeltaLabeler("StackCube-v1")  # doctest: +SKIP
-        >>> labeler(env.unwrapped).shape  # doctest: +SKIP
-        (8,)
+        >>> from torchrl_crit.domains.maniskill_experts import EXPERTS
+        >>> EXPERTS["PegInsertionSide-v1"][1]  # the twin's control mode (JointDeltaLabeler(task)(env.unwrapped): [8])
+        'pd_ee_delta_pose'
     """
 
     def __init__(self, task: str) -> None:
