@@ -6,8 +6,8 @@ scripted experts of :mod:`torchrl_crit.domains.maniskill_experts` (functions of 
 only, in end-effector space), turned into the policy's ``pd_joint_delta_pos`` actions by the ee
 controller's own IK (:class:`~torchrl_crit.domains.maniskill_experts.JointDeltaLabeler`). Round 0
 rolls each task's expert out; each DAgger round rolls the current policy out on every task (its
-mode: the states the evaluated policy visits) and labels the states it visits; the actor (one multi-task TanhNormal MLP
-over the padded obs + task one-hot) is refitted on everything. It is evaluated deterministically
+mode: the states the evaluated policy visits) and labels the states it visits; the actor (one
+multi-task TanhNormal MLP over the padded obs + task one-hot) is refitted on everything. It is evaluated deterministically
 without forces, per task.
 
 Usage: python recipes/maniskill/train_baseline.py [--tasks StackCube-v1 PegInsertionSide-v1]
@@ -123,8 +123,9 @@ def main() -> None:
     domain = ManiSkillDomain(ManiSkillConfig(force_scale=0.0, horizon=HORIZONS))
     labelers = {task: JointDeltaLabeler(task) for task in args.tasks}
 
+    exploration = ExplorationType[args.dagger_exploration.upper()]
+
     def collect(actor, seed: int, desc: str) -> tuple[list[np.ndarray], list[np.ndarray], dict[str, float]]:
-        exploration = ExplorationType.RANDOM if args.dagger_exploration == "random" else ExplorationType.DETERMINISTIC
         parts = [rollouts(domain, task, labelers[task], actor, args.episodes, seed=seed, desc=f"{desc} {task}",
                           exploration=exploration)
                  for task in args.tasks]

@@ -115,14 +115,14 @@ def peg_insertion_expert(base: Any, *, max_step: float = 0.03, max_rotation: flo
     Not grasped: a top-down grasp behind the peg's centre (as ManiSkill's motion-planning
     solution: ``max(5 cm, half length / 2 + 1 cm)`` towards the tail), approached from a height
     that falls with the distance across and along the peg and the angle, closed once within
-    4 mm across (1.5 cm along, 0.1 rad); fingers closed on nothing open again and rise. Grasped: the tcp goes
-    where it must be for the peg to sit at the goal pose shifted back along the hole's axis,
+    4 mm across (1.5 cm along, 0.1 rad); fingers closed on nothing open again and rise. Grasped:
+    the tcp goes where it must be for the peg to sit at the goal pose shifted back along the hole's axis,
     ``T_tcp = goal * shift(-standoff) * (peg^-1 * tcp)`` with the peg-in-hand transform read live,
     the standoff a continuous function of the peg's lateral error ``e`` to the hole's axis (head and
     centre): ``-1 cm + (L + 2 cm) s(e / 3 mm) + 5 cm s(e / 2 cm)`` with ``s`` a smoothstep, so the peg
     waits 1 cm before the entrance while off the axis, slides in as ``e`` goes to 0 (no switch to
-    chatter at), and is pushed through once its head is in the hole. ``gain`` amplifies the pose error: at gain 1 the arm sags ~2 mm under the peg, short of
-    the 3 mm clearance.
+    chatter at), and is pushed through once its head is in the hole. ``gain`` amplifies the pose
+    error: at gain 1 the arm sags ~2 mm under the peg, short of the 3 mm clearance.
     """
     import sapien
 

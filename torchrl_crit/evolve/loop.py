@@ -65,6 +65,11 @@ __all__ = [
 
 
 # -- builders: each gets only its config group ----------------------------------------------
+def _plain(value: Any) -> Any:
+    """A config node as plain dicts / lists (a scalar as it is), for the dataclass configs."""
+    return OmegaConf.to_container(value, resolve=True) if isinstance(value, DictConfig | ListConfig) else value
+
+
 def make_domain(env: DictConfig, perturbation: DictConfig, criticality: DictConfig) -> PerturbationDomain:
     """The domain from the ``env``, ``perturbation`` and (labeling part of) ``criticality`` groups.
 
@@ -91,8 +96,7 @@ def make_domain(env: DictConfig, perturbation: DictConfig, criticality: DictConf
         return Go2Domain(Go2Config(
             env=terrain, points_per_dim=perturbation.points_per_dim, last_k=criticality.last_k,
             negative_keep=criticality.negative_keep, parallel=bool(env.get("parallel", False)),
-            cells_per_dim=OmegaConf.to_container(perturbation.cells_per_dim)
-            if isinstance(perturbation.cells_per_dim, ListConfig) else perturbation.cells_per_dim,
+            cells_per_dim=_plain(perturbation.cells_per_dim),
         ))
     if name == "maniskill":
         from torchrl_crit.domains.maniskill import ManiSkillConfig, ManiSkillDomain
@@ -100,9 +104,8 @@ def make_domain(env: DictConfig, perturbation: DictConfig, criticality: DictConf
         scale = perturbation.force_scale
         return ManiSkillDomain(ManiSkillConfig(
             tasks=tuple(env.get("one_hot_tasks", env.tasks)), rollout_tasks=tuple(env.tasks), task=env.tasks[0],
-            horizon=OmegaConf.to_container(env.horizon) if isinstance(env.get("horizon"), DictConfig)
-            else env.get("horizon", None),
-            force_scale=OmegaConf.to_container(scale) if isinstance(scale, DictConfig) else float(scale),
+            horizon=_plain(env.get("horizon", None)),
+            force_scale=_plain(scale) if isinstance(scale, DictConfig) else float(scale),
             target=perturbation.get("target", "object"), points_per_dim=perturbation.points_per_dim,
             sim_backend=env.get("sim_backend", "cpu"), last_k=criticality.last_k,
             negative_keep=criticality.negative_keep,
