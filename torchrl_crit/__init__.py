@@ -27,6 +27,9 @@ _LAZY = {
     "ActionNoise": "torchrl_crit.appliers",
     "MujocoBodyForce": "torchrl_crit.appliers",
     "PerturbationApplier": "torchrl_crit.appliers",
+    "evaluate_failure_rate": "torchrl_crit.evolve.evaluate",
+    "fit_value_criticality": "torchrl_crit.evolve.evaluate",
+    "ValueFitConfig": "torchrl_crit.evolve.evaluate",
 }
 
 

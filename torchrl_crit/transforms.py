@@ -21,6 +21,7 @@ state is in the tensordict before the policy acts, which is what
 
 from __future__ import annotations
 
+import time
 from collections.abc import Callable, Sequence
 from typing import Literal
 
@@ -33,7 +34,12 @@ from torchrl.envs.transforms import Transform
 from torchrl_crit.appliers import PerturbationApplier
 from torchrl_crit.core import keys
 from torchrl_crit.core.criticality.scoring import CandidateScorer
-from torchrl_crit.core.proposal import ProposalConfig, draw_uniform_natural, sample_proposal
+from torchrl_crit.core.proposal import (
+    ProposalConfig,
+    draw_uniform_natural,
+    inverse_cdf_sample,
+    sample_proposal,
+)
 from torchrl_crit.core.space import PerturbationSpace
 from torchrl_crit.core.two_stage import CellPartition, TwoStageProposal
 
@@ -125,7 +131,8 @@ class CriticalPerturbation(Transform):
     Args:
         space: the candidate set and its natural distribution ``P``.
         criticality: a :class:`~torchrl_crit.CandidateScorer`, or a criticality network on
-            ``[state, perturbation]`` (a factored scorer over ``space`` is built from it).
+            ``[state, perturbation]`` (a factored scorer over ``space`` is built from it), or
+            ``None`` in uniform mode (draws from ``P`` without scoring; criticality outputs 0).
         proposal: proposal settings (default: the Go2 setting ``kappa = C``, eps 0.01).
         mode: ``"guided"`` (draw from ``q``) or ``"uniform"`` (draw from ``P``, all weights 1);
             switch later with :attr:`mode` without rebuilding the env.
@@ -157,7 +164,7 @@ class CriticalPerturbation(Transform):
     def __init__(
         self,
         space: PerturbationSpace,
-        criticality: CandidateScorer | nn.Module,
+        criticality: CandidateScorer | nn.Module | None,
         *,
         proposal: ProposalConfig | None = None,
         mode: Literal["guided", "uniform"] = "guided",
@@ -174,13 +181,18 @@ class CriticalPerturbation(Transform):
             raise ValueError(f"out_keys must list {len(DEFAULT_OUT_KEYS)} entries in the order {DEFAULT_OUT_KEYS}")
         super().__init__(in_keys=in_keys, out_keys=out_keys)
         self.space = space
-        if not isinstance(criticality, CandidateScorer):
+        if criticality is None:
+            if mode != "uniform":
+                raise ValueError("criticality=None draws from P only: pass mode='uniform', or a criticality model")
+            self.scorer = None
+        elif not isinstance(criticality, CandidateScorer):
             criticality = CandidateScorer(criticality, space.candidates)
-        if criticality.num_candidates != space.num_candidates:
-            raise ValueError(
-                f"the scorer holds {criticality.num_candidates} candidates, the space {space.num_candidates}"
-            )
-        self.scorer = criticality
+        if criticality is not None:
+            if criticality.num_candidates != space.num_candidates:
+                raise ValueError(
+                    f"the scorer holds {criticality.num_candidates} candidates, the space {space.num_candidates}"
+                )
+            self.scorer = criticality
         self.proposal = proposal if proposal is not None else ProposalConfig.go2()
         self.mode = mode
         self.state_fn = state_fn
@@ -191,8 +203,10 @@ class CriticalPerturbation(Transform):
         self._two_stage: dict[str, TwoStageProposal] = {}
         self.rep_scorer = (
             CandidateScorer(self.scorer.model, partition.representatives_for(space.candidates))
-            if partition is not None else None
+            if partition is not None and self.scorer is not None else None
         )
+        #: wall time spent scoring and drawing (seconds), for evaluators that report it.
+        self.draw_seconds = 0.0
 
     @property
     def mode(self) -> str:
@@ -203,6 +217,8 @@ class CriticalPerturbation(Transform):
     def mode(self, value: str) -> None:
         if value not in ("guided", "uniform"):
             raise ValueError(f"mode must be 'guided' or 'uniform', got {value!r}")
+        if value == "guided" and getattr(self, "scorer", True) is None:
+            raise ValueError("this transform has no criticality model (criticality=None): it can only draw from P")
         self._mode = value
 
     def manual_seed(self, seed: int) -> None:
@@ -230,7 +246,16 @@ class CriticalPerturbation(Transform):
         Returns:
             The six outputs keyed by ``out_keys``, each of batch shape ``[*B]``.
         """
+        start = time.perf_counter()
+        try:
+            return self._draw(tensordict, episode_log_weight)
+        finally:
+            self.draw_seconds += time.perf_counter() - start
+
+    def _draw(self, tensordict: TensorDictBase, episode_log_weight: torch.Tensor | None) -> dict[str, torch.Tensor]:
         batch = tensordict.batch_size
+        if self.scorer is None:  # no model: draw from P, record no criticality (nothing to score)
+            return self._draw_natural(batch, episode_log_weight)
         state = self._state(tensordict).reshape(-1, self.scorer.state_dim)
         prior = (
             torch.zeros(state.shape[0], dtype=torch.float64)
@@ -256,6 +281,16 @@ class CriticalPerturbation(Transform):
             sample.log_step_weight,
             prior + sample.log_step_weight,
         )
+        return self._pack(batch, values)
+
+    def _draw_natural(self, batch: torch.Size, episode_log_weight: torch.Tensor | None) -> dict[str, torch.Tensor]:
+        rows = batch.numel()
+        prior = (torch.zeros(rows, dtype=torch.float64) if episode_log_weight is None
+                 else episode_log_weight.reshape(-1).to(torch.float64))
+        cdf = self.space.natural_probs().cumsum(0).expand(rows, -1)
+        index = inverse_cdf_sample(cdf, generator=self.generator).squeeze(-1)  # i ~ P
+        zeros = torch.zeros(rows)
+        values = (self.space.candidates[index], index, zeros, zeros, torch.zeros(rows, dtype=torch.float64), prior)
         return self._pack(batch, values)
 
     def _two_stage_proposal(self) -> TwoStageProposal:

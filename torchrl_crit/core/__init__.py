@@ -17,9 +17,16 @@ from torchrl_crit.core.criticality import (
     make_criticality_model,
     score_candidates_naive,
 )
+from torchrl_crit.core.criticality.value import (
+    ValueTrainingSet,
+    calibration_table,
+    future_log_ratio,
+    value_training_set,
+)
 from torchrl_crit.core.estimate import (
     FailureRateEstimate,
     PairedComparison,
+    SequentialFailureRate,
     failure_rate,
     paired_outcomes,
 )
@@ -86,10 +93,13 @@ __all__ = [
     "ProposalDraw",
     "ResidualCriticalityMLP",
     "RoutingSweep",
+    "SequentialFailureRate",
+    "ValueTrainingSet",
     "TwoStageDraw",
     "TwoStageProposal",
     "accumulate_log_weight",
     "build_criticality_model",
+    "calibration_table",
     "cartesian_grid",
     "criticality_metrics",
     "draw_from_proposal",
@@ -98,6 +108,7 @@ __all__ = [
     "expected_calibration_error",
     "failure_rate",
     "fit_criticality",
+    "future_log_ratio",
     "get_preset",
     "guard_active",
     "keys",
@@ -117,4 +128,5 @@ __all__ = [
     "score_candidates_naive",
     "sweep_routing_threshold",
     "validate_natural",
+    "value_training_set",
 ]

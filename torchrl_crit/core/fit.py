@@ -13,6 +13,7 @@ paper prescribes; metrics come from scikit-learn.
 from __future__ import annotations
 
 import copy
+import math
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -52,9 +53,12 @@ class FitConfig:
         optimizer: ``"adam"`` (Go2) or ``"adamw"`` (RoboTwin, real robot).
         class_balanced: BCE ``pos_weight = N_neg / N_pos`` (RoboTwin).
         val_fraction: share of samples held out, stratified, for model selection.
-        patience: stop after this many epochs without a better validation AP (None: never).
+        patience: stop after this many epochs without a better validation score (None: never).
         seed: seed of the split, the initialisation order and the shuffling.
         progress: show a tqdm bar over epochs.
+        select_by: the validation score that picks the epoch kept: ``"average_precision"``
+            (the paper's rule, for ranking) or ``"log_loss"`` (weighted BCE, for calibrated
+            failure values used in absolute terms by importance sampling).
     """
 
     epochs: int = 100
@@ -67,10 +71,13 @@ class FitConfig:
     patience: int | None = None
     seed: int = 0
     progress: bool = True
+    select_by: Literal["average_precision", "log_loss"] = "average_precision"
 
     def __post_init__(self) -> None:
         if self.epochs < 1 or self.batch_size < 1:
             raise ValueError("epochs and batch_size must be >= 1")
+        if self.select_by not in ("average_precision", "log_loss"):
+            raise ValueError(f"select_by must be 'average_precision' or 'log_loss', got {self.select_by!r}")
         if not 0.0 < self.val_fraction < 1.0:
             raise ValueError(f"val_fraction must lie in (0, 1), got {self.val_fraction}")
         if self.optimizer not in ("adam", "adamw"):
@@ -168,6 +175,17 @@ def predict_proba(model: nn.Module, inputs: torch.Tensor, *, batch_size: int = 6
     return torch.cat(outs) if outs else torch.zeros(0)
 
 
+def _check_weights(weights: torch.Tensor | None, num: int, name: str) -> torch.Tensor:
+    if weights is None:
+        return torch.ones(num)
+    weights = torch.as_tensor(weights, dtype=torch.float32).reshape(-1)
+    if weights.numel() != num:
+        raise ValueError(f"{name} has {weights.numel()} entries for {num} samples: give one weight per sample")
+    if not bool((torch.isfinite(weights) & (weights >= 0)).all()) or float(weights.sum()) <= 0:
+        raise ValueError(f"{name} must be finite, non-negative and not all zero")
+    return weights
+
+
 def _check_training_data(inputs: torch.Tensor, labels: torch.Tensor) -> None:
     if inputs.ndim != 2 or labels.ndim != 1 or inputs.shape[0] != labels.shape[0]:
         raise ValueError(
@@ -194,8 +212,13 @@ def fit_criticality(
     config: FitConfig | None = None,
     val_inputs: torch.Tensor | None = None,
     val_labels: torch.Tensor | None = None,
+    sample_weight: torch.Tensor | None = None,
+    val_sample_weight: torch.Tensor | None = None,
 ) -> FitResult:
-    """Train ``model`` with BCE and keep the epoch with the best validation AP.
+    r"""Train ``model`` with BCE and keep the epoch with the best validation score.
+
+    With ``sample_weight`` the loss is :math:`\sum_i w_i \ell_i / \sum_i w_i`, whose minimiser
+    at an input is the weighted label mean :math:`\sum w y / \sum w` (self-normalised).
 
     Args:
         model: a criticality network returning the failure logit (trained in place).
@@ -204,6 +227,9 @@ def fit_criticality(
         config: training settings (default :class:`FitConfig`).
         val_inputs: explicit validation inputs; default: a stratified ``val_fraction`` split.
         val_labels: explicit validation labels.
+        sample_weight: non-negative per-sample weights ``[N]`` (default all 1); split with
+            the inputs when no validation set is given.
+        val_sample_weight: weights of an explicit validation set.
 
     Returns:
         :class:`FitResult` whose ``model`` holds the best epoch's weights.
@@ -218,6 +244,7 @@ def fit_criticality(
     _check_training_data(inputs, labels)
     if (val_inputs is None) != (val_labels is None):
         raise ValueError("pass both val_inputs and val_labels, or neither")
+    weights = _check_weights(sample_weight, len(labels), "sample_weight")
     if val_inputs is None:
         index = np.arange(len(labels))
         try:
@@ -230,12 +257,13 @@ def fit_criticality(
                 f"cannot split {len(labels)} samples ({int(labels.sum())} failures) into "
                 f"train/validation with both classes in each: {err}"
             ) from err
-        train_x, train_y = inputs[train_idx], labels[train_idx]
-        val_x, val_y = inputs[val_idx], labels[val_idx]
+        train_x, train_y, train_w = inputs[train_idx], labels[train_idx], weights[train_idx]
+        val_x, val_y, val_w = inputs[val_idx], labels[val_idx], weights[val_idx]
     else:
-        train_x, train_y = inputs, labels
+        train_x, train_y, train_w = inputs, labels, weights
         val_x = torch.as_tensor(val_inputs, dtype=torch.float32)
         val_y = torch.as_tensor(val_labels).float().reshape(-1)
+        val_w = _check_weights(val_sample_weight, len(val_y), "val_sample_weight")
     if torch.unique(val_y).numel() < 2:
         raise ValueError(
             "the validation set holds a single class, so average precision is undefined: "
@@ -243,31 +271,36 @@ def fit_criticality(
         )
     n_pos = float(train_y.sum())
     pos_weight = torch.tensor((len(train_y) - n_pos) / n_pos) if config.class_balanced else None
-    loss_fn = nn.BCEWithLogitsLoss(pos_weight=pos_weight)
+    loss_fn = nn.BCEWithLogitsLoss(pos_weight=pos_weight, reduction="none")
     optim_cls = torch.optim.AdamW if config.optimizer == "adamw" else torch.optim.Adam
     optimizer = optim_cls(model.parameters(), lr=config.lr, weight_decay=config.weight_decay)
     generator = torch.Generator().manual_seed(config.seed)
 
-    best_ap, best_epoch, best_state, stale = -1.0, -1, None, 0
+    best_score, best_epoch, best_state, stale = -math.inf, -1, None, 0
     history: list[dict[str, float]] = []
     bar = tqdm(range(config.epochs), desc="criticality", disable=not config.progress, leave=False)
     for epoch in bar:
         model.train()
         order = torch.randperm(len(train_y), generator=generator)
-        total, seen = 0.0, 0
+        total, seen = 0.0, 0.0
         for batch in order.split(config.batch_size):
-            loss = loss_fn(model(train_x[batch]), train_y[batch])
+            batch_w = train_w[batch]
+            loss = (loss_fn(model(train_x[batch]), train_y[batch]) * batch_w).sum() / batch_w.sum().clamp_min(1e-12)
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
             optimizer.step()
             total += loss.item() * len(batch)
             seen += len(batch)
         val_probs = predict_proba(model, val_x).numpy()
-        val_ap = float(skm.average_precision_score(val_y.numpy(), val_probs))
-        history.append({"epoch": epoch, "train_loss": total / seen, "val_average_precision": val_ap})
+        val_ap = float(skm.average_precision_score(val_y.numpy(), val_probs, sample_weight=val_w.numpy()))
+        val_log_loss = float(skm.log_loss(val_y.numpy(), val_probs.astype(np.float64), sample_weight=val_w.numpy(),
+                                          labels=[0, 1]))
+        history.append({"epoch": epoch, "train_loss": total / seen, "val_average_precision": val_ap,
+                        "val_log_loss": val_log_loss})
         bar.set_postfix(loss=f"{total / seen:.4f}", val_ap=f"{val_ap:.3f}")
-        if val_ap > best_ap:
-            best_ap, best_epoch, stale = val_ap, epoch, 0
+        score = val_ap if config.select_by == "average_precision" else -val_log_loss
+        if score > best_score:
+            best_score, best_epoch, stale = score, epoch, 0
             best_state = copy.deepcopy(model.state_dict())
         else:
             stale += 1

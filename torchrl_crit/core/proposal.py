@@ -35,8 +35,10 @@ __all__ = [
     "validate_natural",
 ]
 
-#: Names of the criticality shaping functions ``kappa``.
-KAPPAS = ("identity", "exp")
+#: Names of the criticality shaping functions ``kappa``: ``identity`` (``C / sum C``), ``exp``
+#: (``softmax(beta C)``) and ``value`` (``P V / sum P V``: the zero-variance shape when the
+#: scores are failure values ``V(s, a)``; equal to ``identity`` under a uniform ``P``).
+KAPPAS = ("identity", "exp", "value")
 
 
 def _check_epsilon(epsilon: float) -> None:
@@ -108,6 +110,7 @@ def mixture_proposal(
     beta: float = 1.0,
     natural: torch.Tensor | None = None,
     gate_threshold: float | None = None,
+    gate_ratio: float | None = None,
 ) -> torch.Tensor:
     r"""Epsilon-mixture proposal ``q`` over the last dim of ``scores``.
 
@@ -116,16 +119,20 @@ def mixture_proposal(
         q = (1-\epsilon)\,\kappa(C)/\textstyle\sum_K \kappa(C) + \epsilon P
 
     With ``gate_threshold`` set (ManiSkill: 0.5), rows whose ``max C <= gate_threshold`` get
-    ``q = P`` (the paper's wrapper samples uniformly unless some candidate is critical). Rows
+    ``q = P`` (the paper's wrapper samples uniformly unless some candidate is critical). With
+    ``gate_ratio`` set, rows whose ``max C <= gate_ratio * sum_a P(a) C(a)`` get ``q = P``: a step
+    is decisive only where the candidates' failure values differ (EVALUATION.md's gate). Rows
     whose ``kappa`` sums to zero (all-zero scores with ``kappa="identity"``) also get ``q = P``.
 
     Args:
         scores: criticality ``C(s)`` in ``[0, 1]``, shape ``[..., K]``.
         epsilon: mixture weight of ``P``, in ``(0, 1]``; ``1`` gives ``q = P``.
-        kappa: ``"identity"`` (``kappa(C) = C``, Go2) or ``"exp"`` (``exp(beta C)``, ManiSkill).
+        kappa: ``"identity"`` (``kappa(C) = C``, Go2), ``"exp"`` (``exp(beta C)``, ManiSkill) or
+            ``"value"`` (``kappa(C) = P C``: the zero-variance proposal for failure values).
         beta: temperature of ``kappa="exp"`` (ManiSkill: 3.0).
         natural: natural distribution ``P`` over the last dim (default uniform ``1/K``).
         gate_threshold: if given, use ``P`` on rows where ``max C <= gate_threshold``.
+        gate_ratio: if given, use ``P`` on rows where ``max C <= gate_ratio * E_P[C]``.
 
     Returns:
         ``q`` as a float64 tensor of the shape of ``scores``; every entry is ``>= eps * P``.
@@ -154,14 +161,19 @@ def mixture_proposal(
     if kappa == "exp":
         shaped = torch.softmax(beta * scores64, dim=-1)  # exp(beta C) / sum exp(beta C), stable
     else:
-        total = scores64.sum(-1, keepdim=True)
+        mass = scores64 * natural_q if kappa == "value" else scores64  # P V (value) or C (identity)
+        total = mass.sum(-1, keepdim=True)
         if bool((total > 0).all()):
-            shaped = scores64 / total
+            shaped = mass / total
         else:  # rows with all-zero scores: no criticality signal, use P
             use_natural = total.squeeze(-1) <= 0
-            shaped = scores64 / torch.where(total > 0, total, torch.ones_like(total))
+            shaped = mass / torch.where(total > 0, total, torch.ones_like(total))
     if gate_threshold is not None:
         gated = scores64.amax(-1) <= gate_threshold
+        use_natural = gated if use_natural is None else use_natural | gated
+    if gate_ratio is not None:
+        expected = (scores64 * natural_q).sum(-1)  # U(s) = sum_a P(a) V(s, a)
+        gated = scores64.amax(-1) <= gate_ratio * expected
         use_natural = gated if use_natural is None else use_natural | gated
     q = (1.0 - epsilon) * shaped + epsilon * natural_q
     if use_natural is None:
@@ -269,11 +281,14 @@ class ProposalConfig:
         kappa: ``"identity"`` (Go2) or ``"exp"`` (ManiSkill).
         beta: temperature of ``kappa="exp"`` (ManiSkill: 3.0).
         gate_threshold: use ``P`` when ``max C <= gate_threshold`` (ManiSkill: 0.5; Go2: none).
-        guard_threshold: cumulative-weight guard on ``W`` (ManiSkill: 1e-2; Go2: none).
+        gate_ratio: use ``P`` when ``max C <= gate_ratio * E_P[C]`` (value evaluation; none in
+            the paper, which has no value proposal).
+        guard_threshold: cumulative-weight guard on ``W`` (ManiSkill: 1e-2; Go2: none). Leave it
+            off for evaluation: under a good proposal ``W`` falls to about ``mu`` on failures.
 
     Examples:
         >>> ProposalConfig.maniskill()
-        ProposalConfig(epsilon=0.01, kappa='exp', beta=3.0, gate_threshold=0.5, guard_threshold=0.01)
+        ProposalConfig(epsilon=0.01, kappa='exp', beta=3.0, gate_threshold=0.5, guard_threshold=0.01, gate_ratio=None)
     """
 
     epsilon: float = 0.01
@@ -281,13 +296,18 @@ class ProposalConfig:
     beta: float = 1.0
     gate_threshold: float | None = None
     guard_threshold: float | None = None
+    gate_ratio: float | None = None
 
     def __post_init__(self) -> None:
         _check_epsilon(self.epsilon)
         if self.kappa not in KAPPAS:
             raise ValueError(f"kappa must be one of {KAPPAS}, got {self.kappa!r}")
-        if self.kappa == "identity" and self.beta != 1.0:
-            raise ValueError("beta only applies to kappa='exp'; leave beta=1.0 with 'identity'")
+        if self.kappa != "exp" and self.beta != 1.0:
+            raise ValueError(f"beta only applies to kappa='exp'; leave beta=1.0 with {self.kappa!r}")
+        if self.gate_ratio is not None and not (math.isfinite(self.gate_ratio) and self.gate_ratio >= 1.0):
+            raise ValueError(
+                f"gate_ratio must be a finite number >= 1 (max V / E_P[V] is never below 1), got {self.gate_ratio}"
+            )
         if self.guard_threshold is not None and not 0.0 < self.guard_threshold <= 1.0:
             raise ValueError(f"guard_threshold must lie in (0, 1], got {self.guard_threshold}")
 
@@ -300,6 +320,15 @@ class ProposalConfig:
     def maniskill(cls) -> ProposalConfig:
         """The ManiSkill wrapper: softmax(3 C), eps 0.01, gate 0.5, guard 1e-2."""
         return cls(epsilon=0.01, kappa="exp", beta=3.0, gate_threshold=0.5, guard_threshold=1e-2)
+
+    @classmethod
+    def value(cls, *, epsilon: float = 0.05, gate_ratio: float | None = 2.0) -> ProposalConfig:
+        """Evaluation with failure values ``V(s, a)``: ``q = (1 - eps) P V / U + eps P``, gated.
+
+        The defaults (eps 0.05, gate 2) are the ground-truth pendulum's measured choice
+        (``benchmarks/is_efficiency.py``); no guard (see ``guard_threshold``).
+        """
+        return cls(epsilon=epsilon, kappa="value", gate_ratio=gate_ratio)
 
     @classmethod
     def uniform(cls) -> ProposalConfig:
@@ -330,6 +359,7 @@ class ProposalConfig:
             beta=self.beta,
             natural=natural,
             gate_threshold=self.gate_threshold,
+            gate_ratio=self.gate_ratio,
         )
         if episode_log_weight is None or self.guard_threshold is None:
             return q
@@ -412,12 +442,16 @@ def draw_uniform_natural(
     if config.kappa == "exp":
         shaped = torch.softmax(config.beta * scores64, dim=-1)
         to_natural = torch.zeros(rows, dtype=torch.bool)
-    else:
+        total = None
+    else:  # identity and value coincide under a uniform P
         total = scores64.sum(-1, keepdim=True)
         to_natural = total.squeeze(-1) <= 0
         shaped = scores64 / total.clamp_min(torch.finfo(torch.float64).tiny)
     if config.gate_threshold is not None:
         to_natural = to_natural | (scores64.amax(-1) <= config.gate_threshold)
+    if config.gate_ratio is not None:
+        expected = (total.squeeze(-1) if total is not None else scores64.sum(-1)) / num_candidates  # E_P[C]
+        to_natural = to_natural | (scores64.amax(-1) <= config.gate_ratio * expected)
     if config.guard_threshold is not None:
         to_natural = to_natural | guard_active(episode_log_weight.reshape(-1).to(torch.float64), config.guard_threshold)
     eps = torch.full((rows,), config.epsilon, dtype=torch.float64).masked_fill(to_natural, 1.0).unsqueeze(-1)

@@ -154,6 +154,11 @@ class TwoStageProposal:
         self.space = space
         self.partition = partition
         self.config = config if config is not None else ProposalConfig.go2()
+        if self.config.kappa == "value" or self.config.gate_ratio is not None:
+            raise ValueError(
+                "the two-stage proposal takes kappa 'identity' or 'exp' without gate_ratio; draw value "
+                "proposals (kappa='value', gate_ratio) single-stage (partition=None)"
+            )
         self.cell_config = (
             self.config if cell_epsilon is None else ProposalConfig(
                 epsilon=cell_epsilon, kappa=self.config.kappa, beta=self.config.beta,

@@ -1,0 +1,125 @@
+"""IS vs Monte Carlo on the ground-truth pendulum: episodes to a 20% CI half-width, coverage, wall time.
+
+    python benchmarks/is_efficiency.py --failure-rate 1e-3 --replications 20 --seed 0 --out results.json
+
+1. finds the push scale of the target rate (bisection on Monte Carlo, common random numbers);
+2. computes the truth by Monte Carlo (``--truth-episodes``, no TorchRL: seconds per 10^6);
+3. fits the value criticality within the stated budget (stressed proxy + guided refits);
+4. runs the sequential IS evaluator ``--replications`` times with fresh seeds to a 20% half-width.
+
+``is_episodes_20pct_median`` counts the fitting budget: ``gain`` = MC episodes / IS episodes.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import time
+from dataclasses import asdict, replace
+from pathlib import Path
+
+import torch
+from tqdm.auto import tqdm
+
+from torchrl_crit.core.io import atomic_write_json
+from torchrl_crit.core.proposal import ProposalConfig
+from torchrl_crit.domains.pendulum import (
+    PendulumConfig,
+    PendulumDomain,
+    find_push_scale,
+    monte_carlo_failure_rate,
+)
+from torchrl_crit.evolve.evaluate import (
+    ValueFitConfig,
+    evaluate_failure_rate,
+    fit_value_criticality,
+)
+
+REGIMES = {"decisive": 8.0, "accumulating": 0.0}  # the natural distribution's tail
+
+
+def main(argv: list[str] | None = None) -> dict:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--failure-rate", type=float, required=True)
+    parser.add_argument("--replications", type=int, default=20)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--out", type=Path, required=True)
+    parser.add_argument("--regime", choices=sorted(REGIMES), default="decisive")
+    parser.add_argument("--push-scale", type=float, default=None, help="skip the search")
+    parser.add_argument("--truth-episodes", type=int, default=None, help="default max(10^6, 2000 / rate)")
+    parser.add_argument("--proxy-episodes", type=int, default=200)
+    parser.add_argument("--rounds", type=int, default=2)
+    parser.add_argument("--round-episodes", type=int, default=200)
+    parser.add_argument("--epsilon", type=float, default=0.05)
+    parser.add_argument("--gate-ratio", type=float, default=2.0)
+    parser.add_argument("--batch", type=int, default=100, help="episodes per IS batch (stopping checks)")
+    parser.add_argument("--max-episodes", type=int, default=20_000)
+    args = parser.parse_args(argv)
+    if not 0 < args.failure_rate < 1 or args.replications < 1:
+        parser.error("--failure-rate must lie in (0, 1) and --replications be >= 1")
+
+    base = PendulumConfig(tail=REGIMES[args.regime])
+    t0 = time.perf_counter()
+    scale = args.push_scale or find_push_scale(base, args.failure_rate, seed=args.seed)
+    config = replace(base, push_scale=scale)
+    truth_episodes = args.truth_episodes or max(10**6, int(2000 / args.failure_rate))
+    start = time.perf_counter()
+    failures, n = monte_carlo_failure_rate(config, truth_episodes, seed=args.seed + 1, progress=True)
+    mc_wall = time.perf_counter() - start
+    mu = failures / n
+    print(f"push_scale {scale:.3f}: truth {mu:.4g} ({failures} / {n}, {mc_wall:.1f} s)")
+
+    domain = PendulumDomain(config)
+    policy = domain.make_baseline_policy()
+
+    def make_env(seed: int):
+        return domain.make_base_env(seed, num_envs=args.batch)
+
+    proposal = ProposalConfig.value(epsilon=args.epsilon, gate_ratio=args.gate_ratio)
+    fit_config = ValueFitConfig(proxy_episodes=args.proxy_episodes, rounds=args.rounds,
+                                round_episodes=args.round_episodes, proposal=proposal)
+    start = time.perf_counter()
+    fitted = fit_value_criticality(make_env, policy, domain.make_criticality_model(), fit_config,
+                                   in_keys=domain.crit_state_keys, seed=args.seed + 2)
+    fit_wall = time.perf_counter() - start
+    for record in fitted.rounds:
+        print("fit round", record)
+
+    runs = []
+    for rep in tqdm(range(args.replications), desc="IS replications"):
+        result = evaluate_failure_rate(make_env, policy, fitted.model, proposal, in_keys=domain.crit_state_keys,
+                                       rel_half_width=0.2, max_episodes=args.max_episodes,
+                                       seed=args.seed + 1000 + rep, progress=False)
+        est = result.estimate
+        runs.append({"rate": est.rate, "low": est.low, "high": est.high, "episodes": result.episodes,
+                     "failures": result.failures, "ess": result.ess, "stopped_by": result.stopped_by,
+                     "max_weight_share": result.max_weight_share, "wall_s": result.scoring_seconds +
+                     result.simulation_seconds, "scoring_s": result.scoring_seconds})
+    z = 1.959963984540054
+    mc_20 = z**2 * (1 - mu) / (mu * 0.2**2)
+    is_20 = statistics.median(r["episodes"] for r in runs) + fitted.episodes
+    is_wall = sum(r["wall_s"] for r in runs) / sum(r["episodes"] for r in runs)
+    results = {
+        "regime": args.regime, "push_scale": scale, "config": asdict(config),
+        "truth_rate": mu, "truth_failures": failures, "truth_episodes": n,
+        "mc_episodes_20pct": mc_20,
+        "fit_budget_episodes": fitted.episodes, "fit_rounds": fitted.rounds, "fit_wall_s": fit_wall,
+        "is_episodes_20pct_median": is_20, "gain": mc_20 / is_20,
+        "coverage": sum(r["low"] <= mu <= r["high"] for r in runs) / len(runs),
+        "replications": len(runs),
+        "wall_s_mc_per_episode": mc_wall / n, "wall_s_is_per_episode": is_wall,
+        "mean_is_estimate": statistics.fmean(r["rate"] for r in runs),
+        "proposal": asdict(proposal), "seed": args.seed, "runs": runs, "total_wall_s": time.perf_counter() - t0,
+    }
+    # wall-clock gain: MC's time for its 20% episodes vs the median IS run plus the fit
+    results["wall_gain"] = (mc_20 * results["wall_s_mc_per_episode"]) / (
+        statistics.median(r["episodes"] for r in runs) * is_wall + fit_wall)
+    atomic_write_json(args.out, results)
+    print(json.dumps({k: v for k, v in results.items() if k not in ("runs", "fit_rounds", "config")}, indent=1))
+    return results
+
+
+if __name__ == "__main__":
+    torch.set_num_threads(1)
+    main()

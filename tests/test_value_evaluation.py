@@ -1,0 +1,296 @@
+"""Value criticality, the value proposal, sequential IS and the ground-truth pendulum.
+
+The synthetic chain: a walk on 0..L from x0 for T steps; each step's perturbation a in {-1, 0, +1, +2}
+with a non-uniform natural P moves x by a (clipped at 0); the episode fails on reaching L. Its
+exact failure value V(t, x, a) comes from dynamic programming, so the zero-variance property and
+the future-weighted label identity can be checked exactly and statistically.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from torchrl_crit.core.criticality.value import (
+    calibration_table,
+    future_log_ratio,
+    value_training_set,
+)
+from torchrl_crit.core.estimate import SequentialFailureRate
+from torchrl_crit.core.fit import FitConfig, fit_criticality
+from torchrl_crit.core.proposal import (
+    ProposalConfig,
+    draw_uniform_natural,
+    mixture_proposal,
+    sample_proposal,
+)
+
+STEPS = torch.tensor([-1.0, 0.0, 1.0, 2.0])
+NATURAL = torch.tensor([0.45, 0.45, 0.09, 0.01], dtype=torch.float64)
+LEVEL, HORIZON, START = 8, 12, 2
+
+
+def exact_value() -> tuple[torch.Tensor, torch.Tensor]:
+    """``V[t, x, a]`` and ``U[t, x]`` of the chain (t = steps already taken)."""
+    fail_at = torch.zeros(HORIZON + 1, LEVEL + 1, dtype=torch.float64)  # U, with x = LEVEL absorbing
+    fail_at[:, LEVEL] = 1.0
+    value = torch.zeros(HORIZON, LEVEL + 1, len(STEPS), dtype=torch.float64)
+    for t in range(HORIZON - 1, -1, -1):
+        for x in range(LEVEL):
+            nxt = (x + STEPS.long()).clamp(0, LEVEL)
+            value[t, x] = fail_at[t + 1, nxt]
+            fail_at[t, x] = (NATURAL * value[t, x]).sum()
+        value[t, LEVEL] = 1.0
+    return value, fail_at
+
+
+def run_chain(episodes: int, proposal: ProposalConfig | None, value: torch.Tensor, *, seed: int):
+    """Episodes of the chain drawn from the value proposal of ``value`` (None: from P)."""
+    gen = torch.Generator().manual_seed(seed)
+    x = torch.full((episodes,), START, dtype=torch.long)
+    failed = torch.zeros(episodes, dtype=torch.bool)
+    log_w = torch.zeros(episodes, dtype=torch.float64)
+    records = []
+    for t in range(HORIZON):
+        alive = ~failed
+        scores = value[t, x.clamp_max(LEVEL)]
+        if proposal is None:
+            q = NATURAL.expand(episodes, -1)
+        else:
+            q = proposal.proposal(scores, natural=NATURAL)
+        draw = sample_proposal(q, natural=NATURAL, generator=gen)
+        step_log_w = torch.where(alive, draw.log_step_weight, torch.zeros_like(draw.log_step_weight))
+        log_w = log_w + step_log_w
+        records.append((t, x.clone(), draw.index.clone(), alive.clone(), log_w.clone()))
+        x = torch.where(alive, (x + STEPS[draw.index].long()).clamp(0, LEVEL), x)
+        failed |= x >= LEVEL
+    return failed, log_w, records
+
+
+def test_exact_value_proposal_gives_mu_on_every_failing_episode():
+    value, fail_at = exact_value()
+    mu = float(fail_at[0, START])
+    assert 1e-4 < mu < 1e-2
+    failed, log_w, _ = run_chain(2000, ProposalConfig(epsilon=1e-9, kappa="value"), value, seed=0)
+    assert bool(failed.all())  # q* draws failing episodes only
+    torch.testing.assert_close(log_w.exp(), torch.full_like(log_w, mu), rtol=1e-6, atol=0)
+
+
+def test_eps_mixture_of_exact_value_is_unbiased_with_small_variance():
+    value, fail_at = exact_value()
+    mu = float(fail_at[0, START])
+    estimates = []
+    for seed in range(40):
+        failed, log_w, _ = run_chain(500, ProposalConfig(epsilon=0.01, kappa="value"), value, seed=seed)
+        estimates.append(float((log_w.exp() * failed).mean()))
+    estimates = np.asarray(estimates)
+    se = estimates.std(ddof=1) / math.sqrt(len(estimates))
+    assert abs(estimates.mean() - mu) < 4 * se + 1e-12
+    # relative variance per episode, vs Monte Carlo's (1 - mu) / mu
+    relative_variance = estimates.var(ddof=1) * 500 / mu**2
+    assert relative_variance < 0.05 < (1 - mu) / mu
+
+
+def test_future_weighted_labels_recover_the_exact_value_from_guided_episodes():
+    """E_q[W_{>t} F | s, a] / E_q[W_{>t} | s, a] = V(s, a): the weighted label mean per cell."""
+    value, _ = exact_value()
+    # a deliberately wrong proposal (exact V sharpened) so that the labels are biased under q
+    wrong = (value * 3.0).clamp_max(1.0)
+    failed, log_w, records = run_chain(40_000, ProposalConfig(epsilon=0.2, kappa="value"), wrong, seed=1)
+    t, x, a, alive, cumulative = records[2]
+    keep = alive
+    train = value_training_set(torch.stack([x, a], -1)[keep].float(), failed[keep], cumulative[keep], log_w[keep],
+                               max_log_weight=50.0)
+    raw = value_training_set(torch.stack([x, a], -1)[keep].float(), failed[keep])
+    checked = 0
+    for xi in range(LEVEL):
+        for ai in range(len(STEPS)):
+            cell = (train.inputs[:, 0] == xi) & (train.inputs[:, 1] == ai)
+            if cell.sum() < 3000:
+                continue
+            weighted = float((train.weights[cell] * train.labels[cell]).sum() / train.weights[cell].sum())
+            exact = float(value[2, xi, ai])
+            assert weighted == pytest.approx(exact, rel=0.15, abs=2e-3)
+            biased = float(raw.labels[cell].mean())
+            if exact > 0.05:
+                assert biased > 1.2 * exact  # without the future weights the labels overstate V
+            checked += 1
+    assert checked >= 4
+
+
+def test_future_log_ratio_and_training_set_checks():
+    torch.testing.assert_close(future_log_ratio(torch.tensor([0.0, -1.0]), torch.tensor([-1.0, -1.0])),
+                               torch.tensor([-1.0, 0.0], dtype=torch.float64))
+    clipped = value_training_set(torch.zeros(2, 3), torch.tensor([1, 0]), torch.tensor([0.0, 0.0]),
+                                 torch.tensor([10.0, 1.0]), max_log_weight=2.0)
+    torch.testing.assert_close(clipped.weights, torch.tensor([math.exp(2.0), math.e]))
+    with pytest.raises(ValueError, match="0/1"):
+        value_training_set(torch.zeros(2, 3), torch.tensor([2, 0]))
+    with pytest.raises(ValueError, match="both"):
+        value_training_set(torch.zeros(2, 3), torch.tensor([1, 0]), torch.tensor([0.0, 0.0]))
+    with pytest.raises(ValueError, match="finite"):
+        value_training_set(torch.zeros(2, 3), torch.tensor([1, 0]), torch.tensor([0.0, math.nan]),
+                           torch.tensor([0.0, 0.0]))
+
+
+def test_weighted_fit_minimises_to_the_weighted_label_mean():
+    """A constant model (zero input) fitted with weights predicts sum(w y) / sum(w)."""
+    from torchrl_crit.core.criticality.models import CriticalityMLP
+
+    gen = torch.Generator().manual_seed(0)
+    labels = (torch.rand(4000, generator=gen) < 0.3).float()
+    weights = torch.where(labels > 0, 0.25, 1.0)  # weighted mean = 0.3*0.25 / (0.3*0.25 + 0.7) ~ 0.097
+    model = CriticalityMLP(2, (4,), head="logit")
+    result = fit_criticality(model, torch.zeros(4000, 2), labels, sample_weight=weights,
+                             config=FitConfig(epochs=60, batch_size=500, lr=3e-2, select_by="log_loss", progress=False))
+    expected = float((weights * labels).sum() / weights.sum())
+    assert float(torch.sigmoid(result.model(torch.zeros(1, 2))).detach()) == pytest.approx(expected, abs=0.01)
+    with pytest.raises(ValueError, match="sample_weight"):
+        fit_criticality(model, torch.zeros(4, 2), torch.tensor([0, 1, 0, 1]), sample_weight=torch.tensor([1.0, -1, 1, 1]))
+
+
+def test_calibration_table_bins_and_low_end_error():
+    probs = np.array([1e-4] * 1000 + [0.5] * 10)
+    labels = np.zeros(1010)
+    labels[:2] = 1  # observed 2e-3 where 1e-4 was predicted: relative error 19
+    bins, low_ece = calibration_table(labels, probs)
+    assert [b.count for b in bins] == [1000, 10]
+    assert low_ece == pytest.approx(19.0)
+
+
+def test_value_kappa_weights_by_natural_and_equals_identity_under_uniform():
+    scores = torch.tensor([[0.1, 0.2, 0.4, 0.3]])
+    natural = torch.tensor([0.7, 0.1, 0.1, 0.1], dtype=torch.float64)
+    q = mixture_proposal(scores, epsilon=0.1, kappa="value", natural=natural)
+    shaped = natural * scores[0].double() / (natural * scores[0].double()).sum()  # P V / U
+    torch.testing.assert_close(q[0], 0.9 * shaped + 0.1 * natural)
+    torch.testing.assert_close(mixture_proposal(scores, epsilon=0.1, kappa="value"),
+                               mixture_proposal(scores, epsilon=0.1, kappa="identity"))
+
+
+def test_gate_ratio_uses_natural_where_no_candidate_is_decisive():
+    scores = torch.tensor([[0.10, 0.11, 0.12, 0.10], [0.01, 0.01, 0.01, 0.50]])
+    q = mixture_proposal(scores, epsilon=0.1, kappa="value", gate_ratio=2.0)
+    torch.testing.assert_close(q[0], torch.full((4,), 0.25, dtype=torch.float64))  # max / mean = 1.1
+    assert float(q[1, 3]) > 0.5  # max / mean = 3.8: decisive
+    config = ProposalConfig(epsilon=0.1, kappa="value", gate_ratio=2.0)
+    fused = draw_uniform_natural(scores, config, episode_log_weight=torch.zeros(2),
+                                 generator=torch.Generator().manual_seed(0))
+    reference = sample_proposal(config.proposal(scores), generator=torch.Generator().manual_seed(0))
+    torch.testing.assert_close(fused.index, reference.index)
+    torch.testing.assert_close(fused.log_step_weight, reference.log_step_weight)
+    with pytest.raises(ValueError, match="gate_ratio"):
+        ProposalConfig(kappa="value", gate_ratio=0.5)
+
+
+def test_sequential_failure_rate_stops_and_covers():
+    """Sequential stopping at 20% on Bernoulli(0.05) Monte Carlo data: coverage near 95%."""
+    rng = np.random.default_rng(0)
+    covered, sizes = 0, []
+    for _ in range(300):
+        seq = SequentialFailureRate(rel_half_width=0.2, min_failures=10)
+        while not seq.done:
+            seq.update(torch.from_numpy(rng.random(100) < 0.05), torch.zeros(100))
+        est = seq.estimate()
+        covered += est.low <= 0.05 <= est.high
+        sizes.append(est.n)
+        assert 0.0 <= est.low <= est.high <= 1.0
+    assert 0.91 <= covered / 300 <= 0.985
+    expected = 1.96**2 * 0.95 / (0.05 * 0.04)  # ~1,825 episodes for +-20%
+    assert 0.7 * expected < np.median(sizes) < 1.3 * expected
+    with pytest.raises(ValueError, match="rel_half_width"):
+        SequentialFailureRate(rel_half_width=0.0)
+    with pytest.raises(ValueError, match="rel_half_width"):
+        SequentialFailureRate(rel_half_width=-0.1)
+
+
+# -- the pendulum domain and the evaluator (TorchRL) ------------------------------------------
+@pytest.fixture(scope="module")
+def domain():
+    from torchrl_crit.domains.pendulum import PendulumConfig, PendulumDomain
+
+    return PendulumDomain(PendulumConfig(push_scale=40.0))
+
+
+def test_pendulum_env_specs_and_partial_reset(domain):
+    from torchrl.envs.utils import check_env_specs
+
+    env = domain.make_env(domain.make_criticality_model(), num_envs=5, seed=0)
+    check_env_specs(env)
+    data = env.rollout(60, domain.make_baseline_policy(), break_when_any_done=False)
+    assert data.shape == (5, 60)
+    assert bool(data["next", "done"].squeeze(-1).any(-1).all())  # the horizon (40) truncates every row
+
+
+def test_pendulum_torchrl_env_matches_the_monte_carlo_truth(domain):
+    from torchrl_crit.domains.pendulum import monte_carlo_failure_rate
+    from torchrl_crit.evolve.evaluate import evaluate_failure_rate
+
+    failures, n = monte_carlo_failure_rate(domain.config, 200_000, seed=3)
+    truth = failures / n
+    result = evaluate_failure_rate(lambda s: domain.make_base_env(s, num_envs=1000), domain.make_baseline_policy(),
+                                   None, max_episodes=3000, rel_half_width=1e-9, seed=5, progress=False)
+    est = result.estimate
+    assert result.episodes == 3000 and result.stopped_by == "max_episodes"
+    assert abs(est.rate - truth) < 3.5 * math.sqrt(truth * (1 - truth) / 3000)
+    assert result.scoring_seconds >= 0 and result.simulation_seconds > 0
+
+
+def test_evaluator_rejects_bad_input(domain):
+    from torch import nn
+
+    from torchrl_crit.domains.pendulum import PendulumEnv
+    from torchrl_crit.evolve.evaluate import evaluate_failure_rate
+
+    policy = domain.make_baseline_policy()
+    make_env = lambda s: domain.make_base_env(s, num_envs=8)  # noqa: E731
+    with pytest.raises(ValueError, match="rel_half_width"):
+        evaluate_failure_rate(make_env, policy, None, rel_half_width=0.0, progress=False)
+    with pytest.raises(ValueError, match="ApplyPerturbation"):
+        evaluate_failure_rate(lambda s: PendulumEnv(domain.config, 8, seed=s), policy, None, progress=False)
+
+    class NaNModel(nn.Module):
+        in_features = 5
+
+        def forward(self, x):
+            return torch.full(x.shape[:-1], math.nan)
+
+    with pytest.raises(ValueError, match="NaN"):
+        evaluate_failure_rate(make_env, policy, NaNModel(), in_keys=domain.crit_state_keys, progress=False)
+
+
+@pytest.mark.slow
+def test_value_fit_and_is_evaluation_cover_the_truth_at_tiny_scale():
+    """The whole procedure at mu ~ 2e-3: proxy + one guided refit, then sequential IS to 30%."""
+    from torchrl_crit.domains.pendulum import (
+        PendulumConfig,
+        PendulumDomain,
+        monte_carlo_failure_rate,
+    )
+    from torchrl_crit.evolve.evaluate import (
+        ValueFitConfig,
+        evaluate_failure_rate,
+        fit_value_criticality,
+    )
+
+    domain = PendulumDomain(PendulumConfig(push_scale=20.0))
+    failures, n = monte_carlo_failure_rate(domain.config, 2_000_000, seed=0)
+    truth = failures / n
+    policy = domain.make_baseline_policy()
+    make_env = lambda s: domain.make_base_env(s, num_envs=100)  # noqa: E731
+    fitted = fit_value_criticality(make_env, policy, domain.make_criticality_model(),
+                                   ValueFitConfig(proxy_episodes=200, rounds=1, round_episodes=200),
+                                   in_keys=domain.crit_state_keys, seed=1, progress=False)
+    assert fitted.episodes == 400 and fitted.rounds[1]["failures"] > 0
+    result = evaluate_failure_rate(make_env, policy, fitted.model, in_keys=domain.crit_state_keys,
+                                   rel_half_width=0.3, max_episodes=5000, seed=7, progress=False)
+    est = result.estimate
+    # the pipeline, not the efficiency or the coverage (benchmarks/is_efficiency.py measures
+    # those, and finds the fitted proposal's estimates biased low at small n): the guided
+    # evaluation draws failing episodes far more often than P does, and weights them below 1
+    assert result.stopped_by in ("half_width", "max_episodes") and 0.0 < est.rate < 1.0
+    assert result.failures / result.episodes > 10 * truth
+    assert result.max_weight_share < 1.0

@@ -1,0 +1,386 @@
+r"""Importance-sampled evaluation of a policy's failure rate, and fitting the value criticality for it.
+
+:func:`evaluate_failure_rate` is the standalone evaluator: it wraps any TorchRL env that carries
+an :class:`~torchrl_crit.transforms.ApplyPerturbation` in a
+:class:`~torchrl_crit.transforms.CriticalPerturbation` drawing from the value proposal
+
+.. math::
+
+    q(a \mid s) = (1 - \epsilon)\, P(a) V(s, a) / U(s) + \epsilon P(a)
+    \quad (P \text{ where } \max_a V \le g\, U(s)),
+
+rolls out batches of episodes and stops once the confidence interval's relative half-width is
+reached (:class:`~torchrl_crit.core.estimate.SequentialFailureRate`). Without a criticality model
+it is plain Monte Carlo on the same code path.
+
+:func:`fit_value_criticality` learns ``V`` within a stated episode budget, as a
+cross-entropy-style adaptive IS: a proxy round under a stressed natural distribution
+``P' \propto P^{T}`` (failures common, same dynamics) gives a first ``V``; each guided round then
+draws from the proposal of the current ``V`` and refits it on all guided rounds with
+future-likelihood-ratio weights (:mod:`torchrl_crit.core.criticality.value`), so that the
+estimate it serves stays unbiased whatever ``V`` is, and ``V`` moves toward the zero-variance one.
+Every episode spent here counts in the evaluation's budget.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import asdict, dataclass, field, replace
+from typing import Any
+
+import torch
+from tensordict import TensorDictBase
+from torch import nn
+from tqdm.auto import tqdm
+
+from torchrl_crit.core import keys
+from torchrl_crit.core.criticality.value import calibration_table, value_training_set
+from torchrl_crit.core.estimate import FailureRateEstimate, SequentialFailureRate
+from torchrl_crit.core.fit import FitConfig, fit_criticality, predict_proba
+from torchrl_crit.core.proposal import ProposalConfig
+from torchrl_crit.core.space import PerturbationSpace
+
+__all__ = [
+    "EpisodeBatch",
+    "EvaluationResult",
+    "ValueFitConfig",
+    "ValueFitResult",
+    "evaluate_failure_rate",
+    "fit_value_criticality",
+    "run_episodes",
+]
+
+EnvFactory = Callable[[int], Any]
+
+
+def _find_transform(env: Any, cls: type) -> Any:
+    transform = getattr(env, "transform", None)
+    if transform is None:
+        base = getattr(env, "base_env", None)
+        return None if base is None or base is env else _find_transform(base, cls)
+    parts = list(transform) if hasattr(transform, "__iter__") else [transform]
+    for part in parts:
+        if isinstance(part, cls):
+            return part
+    return _find_transform(env.base_env, cls) if getattr(env, "base_env", env) is not env else None
+
+
+def _wrap(env: Any, space: PerturbationSpace | None, criticality: nn.Module | None, proposal: ProposalConfig,
+          *, in_keys: Sequence[str] | None, seed: int) -> tuple[Any, Any]:
+    """``TransformedEnv(env, CriticalPerturbation(...))`` over the env's perturbation space."""
+    from torchrl.envs import TransformedEnv
+
+    from torchrl_crit.transforms import ApplyPerturbation, CriticalPerturbation
+
+    if _find_transform(env, CriticalPerturbation) is not None:
+        raise ValueError("the env already holds a CriticalPerturbation: give the env with ApplyPerturbation only "
+                         "(e.g. domain.make_base_env), the evaluator adds the proposal")
+    applier = _find_transform(env, ApplyPerturbation)
+    if applier is None:
+        raise ValueError(
+            "the env has no ApplyPerturbation transform, so it has no 'perturbation' to draw: wrap it as "
+            "TransformedEnv(env, ApplyPerturbation(applier, space)) (domains: domain.make_base_env(seed))"
+        )
+    space = space if space is not None else applier.space
+    mode = "uniform" if criticality is None else "guided"
+    transform = CriticalPerturbation(space, criticality, proposal=proposal, mode=mode, seed=seed,
+                                     in_keys=list(in_keys) if in_keys is not None else None)
+    return TransformedEnv(env, transform), transform
+
+
+@dataclass
+class EpisodeBatch:
+    """The first episode of every sub-env of one rollout: outcomes, ``log W`` and (optionally) steps."""
+
+    failed: torch.Tensor
+    log_weight: torch.Tensor
+    steps: TensorDictBase | None = None
+
+
+def run_episodes(env: Any, policy: Any, *, max_steps: int, keep_steps: bool = False,
+                 failed_key: tuple[str, ...] = ("next", "terminated")) -> EpisodeBatch:
+    """One ``env.rollout`` and the first episode of each sub-env (no bias toward short episodes).
+
+    Raises:
+        RuntimeError: if an episode does not end within ``max_steps`` (set a horizon).
+    """
+    with torch.no_grad():
+        data = env.rollout(max_steps, policy, break_when_any_done=False, break_when_all_done=True)
+    if data.ndim == 1:
+        data = data.unsqueeze(0)
+    data = data.reshape(-1, data.shape[-1])
+    done = data["next", "done"].reshape(data.shape)
+    if not bool(done.any(-1).all()):
+        raise RuntimeError(f"an episode did not end within max_steps={max_steps}: give the env a horizon "
+                           "(e.g. torchrl.envs.StepCounter) or raise max_steps")
+    first = done.float().argmax(-1)  # index of each row's first done
+    rows = torch.arange(data.shape[0])
+    failed = data[failed_key].reshape(data.shape)[rows, first].bool()
+    log_weight = data["next", keys.EPISODE_LOG_WEIGHT].reshape(data.shape)[rows, first].to(torch.float64)
+    steps = None
+    if keep_steps:
+        valid = torch.arange(data.shape[1])[None, :] <= first[:, None]
+        episode = rows[:, None].expand_as(valid)
+        steps = data[valid].clone()
+        steps.set("episode", episode[valid])
+        steps.set(keys.EPISODE_FINAL_LOG_WEIGHT, log_weight[episode[valid]])
+        steps.set(keys.FAILED, failed[episode[valid]])
+    return EpisodeBatch(failed=failed, log_weight=log_weight, steps=steps)
+
+
+@dataclass
+class EvaluationResult:
+    """What :func:`evaluate_failure_rate` measured."""
+
+    estimate: FailureRateEstimate
+    episodes: int
+    failures: int
+    ess: float
+    max_weight_share: float
+    stopped_by: str
+    scoring_seconds: float
+    simulation_seconds: float
+    batches: list[dict[str, float]] = field(default_factory=list)
+
+    def as_dict(self) -> dict[str, Any]:
+        """Plain data (for JSON)."""
+        out = asdict(self)
+        out["estimate"] = self.estimate.as_dict()
+        return out
+
+
+def evaluate_failure_rate(
+    make_env: EnvFactory,
+    policy: Any,
+    criticality: nn.Module | None = None,
+    proposal: ProposalConfig | None = None,
+    *,
+    in_keys: Sequence[str] | None = None,
+    rel_half_width: float = 0.2,
+    confidence: float = 0.95,
+    min_failures: int = 10,
+    max_episodes: int = 100_000,
+    max_steps: int = 1000,
+    seed: int = 0,
+    progress: bool = True,
+) -> EvaluationResult:
+    r"""Failure rate of ``policy`` under the env's natural perturbations, to a relative CI half-width.
+
+    Episodes are drawn from the value proposal of ``criticality`` (or from ``P`` when it is None)
+    in batches of the env's batch size, until :math:`z s_n / \sqrt n \le d \hat\mu_n` with at
+    least ``min_failures`` failures, or ``max_episodes``.
+
+    Args:
+        make_env: ``seed -> env`` with an :class:`~torchrl_crit.transforms.ApplyPerturbation` (and a
+            horizon); batched (``batch_size [B]``) or not.
+        policy: a TorchRL policy (deterministic for the zero-variance construction).
+        criticality: the value model on ``[state, perturbation]`` (None: Monte Carlo).
+        proposal: default :meth:`ProposalConfig.value`.
+        in_keys: observation entries of the criticality state (default ``["observation"]``).
+        rel_half_width: target ``d`` (> 0).
+        confidence: CI level.
+        min_failures: failures needed before stopping.
+        max_episodes: episode cap.
+        max_steps: steps per rollout (at least the horizon).
+        seed: seed of the env and of the draws.
+        progress: a tqdm bar with the estimate, CI and ESS.
+
+    Returns:
+        :class:`EvaluationResult`.
+
+    Raises:
+        ValueError: on ``rel_half_width <= 0``, an env without ``ApplyPerturbation``, or a
+            criticality model whose scores are NaN (raised at the first draw).
+
+    Examples:
+        >>> from torchrl_crit.domains.pendulum import PendulumConfig, PendulumDomain
+        >>> domain = PendulumDomain(PendulumConfig(push_scale=60.0))
+        >>> result = evaluate_failure_rate(lambda s: domain.make_base_env(s, num_envs=200),
+        ...     domain.make_baseline_policy(), None, max_episodes=400, progress=False)
+        >>> result.episodes, result.stopped_by, 0.3 < result.estimate.rate < 0.7
+        (200, 'half_width', True)
+    """
+    sequential = SequentialFailureRate(rel_half_width=rel_half_width, confidence=confidence,
+                                       min_failures=min_failures, max_episodes=max_episodes)
+    proposal = proposal if proposal is not None else ProposalConfig.value()
+    env, transform = _wrap(make_env(seed), None, criticality, proposal, in_keys=in_keys, seed=seed)
+    bar = tqdm(total=max_episodes, desc="IS evaluation" if criticality is not None else "MC evaluation",
+               disable=not progress, leave=False)
+    batches: list[dict[str, float]] = []
+    start = time.perf_counter()
+    try:
+        while not sequential.done:
+            episodes = run_episodes(env, policy, max_steps=max_steps)
+            sequential.update(episodes.failed, episodes.log_weight)
+            est = sequential.estimate()
+            batches.append({"episodes": est.n, "rate": est.rate, "low": est.low, "high": est.high, "ess": est.ess})
+            bar.update(int(episodes.failed.numel()))
+            bar.set_postfix(rate=f"{est.rate:.3g}", ci=f"[{est.low:.3g}, {est.high:.3g}]", ess=f"{est.ess:.0f}")
+    finally:
+        bar.close()
+        env.close()
+    total = time.perf_counter() - start
+    estimate = sequential.estimate()
+    reached = sequential.n_failures >= min_failures and sequential.half_width <= rel_half_width * sequential.rate
+    return EvaluationResult(
+        estimate=estimate, episodes=estimate.n, failures=estimate.n_failures, ess=estimate.ess,
+        max_weight_share=sequential.max_weight_share(), stopped_by="half_width" if reached else "max_episodes",
+        scoring_seconds=transform.draw_seconds, simulation_seconds=total - transform.draw_seconds, batches=batches,
+    )
+
+
+@dataclass
+class ValueFitConfig:
+    r"""The budget and settings of :func:`fit_value_criticality` (defaults: the pendulum's, measured).
+
+    Args:
+        proxy_episodes: episodes of the stressed proxy round.
+        proxy_temperature: ``P' \propto P^T`` (``T < 1`` flattens ``P``: rare perturbations common).
+        rounds: guided collect -> refit rounds.
+        round_episodes: episodes per guided round.
+        max_log_weight: clip of the future log likelihood ratio in the labels' weights.
+        proposal: the value proposal of the guided rounds (and of the evaluation).
+        fit: BCE settings (epochs per refit; the epoch kept has the best validation log loss).
+    """
+
+    proxy_episodes: int = 200
+    proxy_temperature: float = 0.5
+    rounds: int = 2
+    round_episodes: int = 200
+    max_log_weight: float = 5.0
+    proposal: ProposalConfig = field(default_factory=ProposalConfig.value)
+    fit: FitConfig = field(default_factory=lambda: FitConfig(
+        epochs=60, batch_size=256, lr=3e-3, select_by="log_loss", val_fraction=0.2, progress=False))
+
+    def __post_init__(self) -> None:
+        if self.proxy_episodes < 1 or self.rounds < 0 or (self.rounds and self.round_episodes < 1):
+            raise ValueError("proxy_episodes must be >= 1, rounds >= 0 and round_episodes >= 1")
+        if not 0.0 < self.proxy_temperature <= 1.0:
+            raise ValueError(f"proxy_temperature must lie in (0, 1], got {self.proxy_temperature}")
+        if self.fit.select_by != "log_loss":
+            raise ValueError("a value model is used in absolute terms: fit.select_by must be 'log_loss'")
+
+    @property
+    def budget(self) -> int:
+        """Episodes spent fitting: ``proxy_episodes + rounds * round_episodes``."""
+        return self.proxy_episodes + self.rounds * self.round_episodes
+
+
+@dataclass
+class ValueFitResult:
+    """The fitted value model, the episodes it cost and per-round diagnostics."""
+
+    model: nn.Module
+    episodes: int
+    rounds: list[dict[str, Any]]
+
+
+def _stressed(space: PerturbationSpace, temperature: float) -> PerturbationSpace:
+    tempered = space.natural_probs().pow(temperature)  # P' ~ P^T
+    return PerturbationSpace(space.candidates, natural=tempered / tempered.sum(), grid_shape=space.grid_shape)
+
+
+def _inputs(steps: TensorDictBase, in_keys: Sequence[str]) -> torch.Tensor:
+    parts = [steps[key].float().reshape(steps.shape[0], -1) for key in in_keys]
+    return torch.cat([*parts, steps[keys.PERTURBATION].float()], -1)
+
+
+def _collect(env: Any, policy: Any, episodes: int, *, max_steps: int) -> tuple[TensorDictBase, torch.Tensor,
+                                                                              torch.Tensor]:
+    parts, failed, log_w, offset = [], [], [], 0
+    while offset < episodes:
+        batch = run_episodes(env, policy, max_steps=max_steps, keep_steps=True)
+        batch.steps.set("episode", batch.steps["episode"] + offset)
+        parts.append(batch.steps)
+        failed.append(batch.failed)
+        log_w.append(batch.log_weight)
+        offset += batch.failed.numel()
+    return torch.cat(parts), torch.cat(failed), torch.cat(log_w)
+
+
+def fit_value_criticality(
+    make_env: EnvFactory,
+    policy: Any,
+    model: nn.Module,
+    config: ValueFitConfig | None = None,
+    *,
+    in_keys: Sequence[str] | None = None,
+    max_steps: int = 1000,
+    seed: int = 0,
+    progress: bool = True,
+) -> ValueFitResult:
+    """Fit the failure value ``V(s, a)`` by a stressed proxy round and guided refits (in place).
+
+    Args:
+        make_env: ``seed -> env`` with an ``ApplyPerturbation`` (as for :func:`evaluate_failure_rate`).
+        policy: the policy being evaluated.
+        model: a fresh criticality network on ``[state, perturbation]`` (trained in place).
+        config: budget and settings.
+        in_keys: observation entries of the criticality state.
+        max_steps: steps per rollout.
+        seed: base seed; round ``r`` uses ``seed + r`` for its env and draws.
+        progress: a tqdm bar over rounds.
+
+    Returns:
+        :class:`ValueFitResult` (``episodes`` = ``config.budget``, or a little more when the
+        env's batch size does not divide the round sizes).
+    """
+    config = config or ValueFitConfig()
+    in_keys = list(in_keys) if in_keys is not None else ["observation"]
+    probe = make_env(seed)
+    from torchrl_crit.transforms import ApplyPerturbation
+
+    applier = _find_transform(probe, ApplyPerturbation)
+    if applier is None:
+        raise ValueError("the env has no ApplyPerturbation transform: wrap it as TransformedEnv(env, "
+                         "ApplyPerturbation(applier, space))")
+    space = applier.space
+    probe.close()
+    rounds: list[dict[str, Any]] = []
+    used = 0
+    bar = tqdm(total=config.rounds + 1, desc="value criticality", disable=not progress, leave=False)
+    # round 0: the stressed proxy, labels unweighted (V under P': the right shape, too large)
+    env, _ = _wrap(make_env(seed), _stressed(space, config.proxy_temperature), None, ProposalConfig.uniform(),
+                   in_keys=in_keys, seed=seed)
+    steps, failed, _ = _collect(env, policy, config.proxy_episodes, max_steps=max_steps)
+    env.close()
+    used += failed.numel()
+    train = value_training_set(_inputs(steps, in_keys), steps[keys.FAILED])
+    _refit(model, train, config.fit, seed)
+    rounds.append({"round": 0, "kind": "stressed proxy", "episodes": int(failed.numel()),
+                   "failures": int(failed.sum())})
+    bar.update(1)
+    guided_inputs, guided_labels, guided_weights = [], [], []
+    for rnd in range(1, config.rounds + 1):
+        env, _ = _wrap(make_env(seed + rnd), None, model, config.proposal, in_keys=in_keys, seed=seed + rnd)
+        steps, failed, log_w = _collect(env, policy, config.round_episodes, max_steps=max_steps)
+        env.close()
+        used += failed.numel()
+        part = value_training_set(_inputs(steps, in_keys), steps[keys.FAILED], steps[keys.EPISODE_LOG_WEIGHT],
+                                  steps[keys.EPISODE_FINAL_LOG_WEIGHT], max_log_weight=config.max_log_weight)
+        guided_inputs.append(part.inputs)
+        guided_labels.append(part.labels)
+        guided_weights.append(part.weights)
+        sequential = SequentialFailureRate()
+        sequential.update(failed, log_w)
+        est = sequential.estimate()
+        record = {"round": rnd, "kind": "guided", "episodes": int(failed.numel()), "failures": int(failed.sum()),
+                  "rate": est.rate, "low": est.low, "high": est.high, "ess": est.ess,
+                  "ess_per_100": 100.0 * est.ess / est.n,
+                  "relative_variance": (est.std_error ** 2 * est.n / est.rate ** 2) if est.rate > 0 else math.inf}
+        train = value_training_set(torch.cat(guided_inputs), torch.cat(guided_labels))._replace(
+            weights=torch.cat(guided_weights))
+        if torch.unique(train.labels).numel() == 2:
+            _refit(model, train, config.fit, seed + rnd)
+            probs = predict_proba(model, train.inputs).numpy()
+            _, record["low_end_relative_ece"] = calibration_table(train.labels.numpy(), probs, train.weights.numpy())
+        rounds.append(record)
+        bar.update(1)
+    bar.close()
+    return ValueFitResult(model=model, episodes=used, rounds=rounds)
+
+
+def _refit(model: nn.Module, train: Any, fit: FitConfig, seed: int) -> None:
+    fit_criticality(model, train.inputs, train.labels, config=replace(fit, seed=seed), sample_weight=train.weights)
