@@ -181,23 +181,21 @@ class CriticalPerturbation(Transform):
             raise ValueError(f"out_keys must list {len(DEFAULT_OUT_KEYS)} entries in the order {DEFAULT_OUT_KEYS}")
         super().__init__(in_keys=in_keys, out_keys=out_keys)
         self.space = space
-        if criticality is None:
-            if mode != "uniform":
-                raise ValueError("criticality=None draws from P only: pass mode='uniform', or a criticality model")
-            self.scorer = None
-        elif not isinstance(criticality, CandidateScorer):
+        if criticality is None and mode != "uniform":
+            raise ValueError("criticality=None draws from P only: pass mode='uniform', or a criticality model")
+        if criticality is not None and not isinstance(criticality, CandidateScorer):
             criticality = CandidateScorer(criticality, space.candidates)
-        if criticality is not None:
-            if criticality.num_candidates != space.num_candidates:
-                raise ValueError(
-                    f"the scorer holds {criticality.num_candidates} candidates, the space {space.num_candidates}"
-                )
-            self.scorer = criticality
+        if criticality is not None and criticality.num_candidates != space.num_candidates:
+            raise ValueError(
+                f"the scorer holds {criticality.num_candidates} candidates, the space {space.num_candidates}"
+            )
+        self.scorer = criticality
         self.proposal = proposal if proposal is not None else ProposalConfig.go2()
         self.mode = mode
         self.state_fn = state_fn
         self.generator = torch.Generator().manual_seed(seed) if seed is not None else None
         self._natural = space.natural  # None = uniform (skips per-step validation of P)
+        self._natural_cdf = space.natural_probs().cumsum(0)  # for draws without a model
         self.partition = partition
         self.cell_epsilon = cell_epsilon
         self._two_stage: dict[str, TwoStageProposal] = {}
@@ -287,8 +285,7 @@ class CriticalPerturbation(Transform):
         rows = batch.numel()
         prior = (torch.zeros(rows, dtype=torch.float64) if episode_log_weight is None
                  else episode_log_weight.reshape(-1).to(torch.float64))
-        cdf = self.space.natural_probs().cumsum(0).expand(rows, -1)
-        index = inverse_cdf_sample(cdf, generator=self.generator).squeeze(-1)  # i ~ P
+        index = inverse_cdf_sample(self._natural_cdf.expand(rows, -1), generator=self.generator).squeeze(-1)  # i ~ P
         zeros = torch.zeros(rows)
         values = (self.space.candidates[index], index, zeros, zeros, torch.zeros(rows, dtype=torch.float64), prior)
         return self._pack(batch, values)

@@ -208,6 +208,7 @@ class SequentialFailureRate:
         self.confidence = float(confidence)
         self.min_failures = int(min_failures)
         self.max_episodes = max_episodes
+        self._z = float(stats.norm.ppf(0.5 + self.confidence / 2))
         self.values: list[np.ndarray] = []
         self.log_weights: list[np.ndarray] = []
         self.failed: list[np.ndarray] = []
@@ -240,15 +241,17 @@ class SequentialFailureRate:
     def half_width(self) -> float:
         if self.n < 2:
             return math.inf
-        z = stats.norm.ppf(0.5 + self.confidence / 2)
-        return float(z * np.concatenate(self.values).std(ddof=1) / math.sqrt(self.n))
+        return float(self._z * np.concatenate(self.values).std(ddof=1) / math.sqrt(self.n))
+
+    @property
+    def target_reached(self) -> bool:
+        """Whether the relative half-width target is met with at least ``min_failures`` failures."""
+        return self.n_failures >= self.min_failures and self.half_width <= self.rel_half_width * self.rate
 
     @property
     def done(self) -> bool:
-        """Whether the target half-width is reached (with ``min_failures``) or the cap is hit."""
-        if self.max_episodes is not None and self.n >= self.max_episodes:
-            return True
-        return self.n_failures >= self.min_failures and self.half_width <= self.rel_half_width * self.rate
+        """Whether the target is reached or the episode cap is hit."""
+        return (self.max_episodes is not None and self.n >= self.max_episodes) or self.target_reached
 
     def estimate(self) -> FailureRateEstimate:
         """The current estimate with its normal interval clipped to ``[0, 1]``."""
@@ -259,7 +262,7 @@ class SequentialFailureRate:
         return FailureRateEstimate(
             rate=rate, low=max(0.0, rate - half), high=min(1.0, rate + half), n=self.n,
             ess=effective_sample_size(torch.from_numpy(log_w)), n_failures=self.n_failures,
-            std_error=half / stats.norm.ppf(0.5 + self.confidence / 2), confidence=self.confidence,
+            std_error=half / self._z, confidence=self.confidence,
             method="importance_sampling",
         )
 

@@ -442,7 +442,6 @@ def draw_uniform_natural(
     if config.kappa == "exp":
         shaped = torch.softmax(config.beta * scores64, dim=-1)
         to_natural = torch.zeros(rows, dtype=torch.bool)
-        total = None
     else:  # identity and value coincide under a uniform P
         total = scores64.sum(-1, keepdim=True)
         to_natural = total.squeeze(-1) <= 0
@@ -450,8 +449,7 @@ def draw_uniform_natural(
     if config.gate_threshold is not None:
         to_natural = to_natural | (scores64.amax(-1) <= config.gate_threshold)
     if config.gate_ratio is not None:
-        expected = (total.squeeze(-1) if total is not None else scores64.sum(-1)) / num_candidates  # E_P[C]
-        to_natural = to_natural | (scores64.amax(-1) <= config.gate_ratio * expected)
+        to_natural = to_natural | (scores64.amax(-1) <= config.gate_ratio * scores64.mean(-1))  # E_P[C], P uniform
     if config.guard_threshold is not None:
         to_natural = to_natural | guard_active(episode_log_weight.reshape(-1).to(torch.float64), config.guard_threshold)
     eps = torch.full((rows,), config.epsilon, dtype=torch.float64).masked_fill(to_natural, 1.0).unsqueeze(-1)

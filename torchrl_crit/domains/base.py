@@ -11,19 +11,20 @@ from __future__ import annotations
 
 import abc
 import functools
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from typing import Any, Literal
 
 import torch
 from tensordict import TensorDictBase
 from torch import nn
 
+from torchrl_crit.core import keys
 from torchrl_crit.core.labels import LastKLabeling
 from torchrl_crit.core.proposal import ProposalConfig
 from torchrl_crit.core.space import PerturbationSpace
 from torchrl_crit.core.two_stage import CellPartition
 
-__all__ = ["InputStandardizer", "PerturbationDomain"]
+__all__ = ["InputStandardizer", "PerturbationDomain", "criticality_inputs"]
 
 
 class InputStandardizer(nn.Module):
@@ -169,5 +170,10 @@ class PerturbationDomain(abc.ABC):
 
     def criticality_inputs(self, steps: TensorDictBase) -> torch.Tensor:
         """``[crit_state, perturbation]`` of every stored step."""
-        parts = [steps[key].float().reshape(steps.shape[0], -1) for key in self.crit_state_keys]
-        return torch.cat([*parts, steps["perturbation"].float()], -1)
+        return criticality_inputs(steps, self.crit_state_keys)
+
+
+def criticality_inputs(steps: TensorDictBase, state_keys: Sequence[str]) -> torch.Tensor:
+    """``[crit_state, perturbation]`` of every stored step ``[N]``: the ``state_keys`` entries, flattened."""
+    parts = [steps[key].float().reshape(steps.shape[0], -1) for key in state_keys]
+    return torch.cat([*parts, steps[keys.PERTURBATION].float()], -1)

@@ -36,11 +36,16 @@ from torch import nn
 from tqdm.auto import tqdm
 
 from torchrl_crit.core import keys
-from torchrl_crit.core.criticality.value import calibration_table, value_training_set
+from torchrl_crit.core.criticality.value import (
+    ValueTrainingSet,
+    calibration_table,
+    value_training_set,
+)
 from torchrl_crit.core.estimate import FailureRateEstimate, SequentialFailureRate
 from torchrl_crit.core.fit import FitConfig, fit_criticality, predict_proba
 from torchrl_crit.core.proposal import ProposalConfig
 from torchrl_crit.core.space import PerturbationSpace
+from torchrl_crit.domains.base import criticality_inputs
 
 __all__ = [
     "EpisodeBatch",
@@ -56,34 +61,43 @@ EnvFactory = Callable[[int], Any]
 
 
 def _find_transform(env: Any, cls: type) -> Any:
-    transform = getattr(env, "transform", None)
-    if transform is None:
-        base = getattr(env, "base_env", None)
-        return None if base is None or base is env else _find_transform(base, cls)
-    parts = list(transform) if hasattr(transform, "__iter__") else [transform]
-    for part in parts:
-        if isinstance(part, cls):
-            return part
-    return _find_transform(env.base_env, cls) if getattr(env, "base_env", env) is not env else None
+    """The first ``cls`` transform of ``env`` or of the envs it wraps (None if there is none)."""
+    from torchrl.envs import Compose
+
+    while hasattr(env, "transform"):
+        parts = list(env.transform) if isinstance(env.transform, Compose) else [env.transform]
+        found = next((part for part in parts if isinstance(part, cls)), None)
+        if found is not None:
+            return found
+        env = env.base_env
+    return None
 
 
-def _wrap(env: Any, space: PerturbationSpace | None, criticality: nn.Module | None, proposal: ProposalConfig,
-          *, in_keys: Sequence[str] | None, seed: int) -> tuple[Any, Any]:
-    """``TransformedEnv(env, CriticalPerturbation(...))`` over the env's perturbation space."""
-    from torchrl.envs import TransformedEnv
+def _perturbation_space(env: Any) -> PerturbationSpace:
+    """The space of the env's ``ApplyPerturbation`` (a clear error where there is none)."""
+    from torchrl_crit.transforms import ApplyPerturbation
 
-    from torchrl_crit.transforms import ApplyPerturbation, CriticalPerturbation
-
-    if _find_transform(env, CriticalPerturbation) is not None:
-        raise ValueError("the env already holds a CriticalPerturbation: give the env with ApplyPerturbation only "
-                         "(e.g. domain.make_base_env), the evaluator adds the proposal")
     applier = _find_transform(env, ApplyPerturbation)
     if applier is None:
         raise ValueError(
             "the env has no ApplyPerturbation transform, so it has no 'perturbation' to draw: wrap it as "
             "TransformedEnv(env, ApplyPerturbation(applier, space)) (domains: domain.make_base_env(seed))"
         )
-    space = space if space is not None else applier.space
+    return applier.space
+
+
+def _wrap(env: Any, space: PerturbationSpace | None, criticality: nn.Module | None, proposal: ProposalConfig,
+          *, in_keys: Sequence[str] | None, seed: int) -> tuple[Any, Any]:
+    """``TransformedEnv(env, CriticalPerturbation(...))`` over ``space`` (default: the env's)."""
+    from torchrl.envs import TransformedEnv
+
+    from torchrl_crit.transforms import CriticalPerturbation
+
+    if _find_transform(env, CriticalPerturbation) is not None:
+        raise ValueError("the env already holds a CriticalPerturbation: give the env with ApplyPerturbation only "
+                         "(e.g. domain.make_base_env), the evaluator adds the proposal")
+    env_space = _perturbation_space(env)
+    space = space if space is not None else env_space
     mode = "uniform" if criticality is None else "guided"
     transform = CriticalPerturbation(space, criticality, proposal=proposal, mode=mode, seed=seed,
                                      in_keys=list(in_keys) if in_keys is not None else None)
@@ -223,10 +237,9 @@ def evaluate_failure_rate(
         env.close()
     total = time.perf_counter() - start
     estimate = sequential.estimate()
-    reached = sequential.n_failures >= min_failures and sequential.half_width <= rel_half_width * sequential.rate
     return EvaluationResult(
         estimate=estimate, episodes=estimate.n, failures=estimate.n_failures, ess=estimate.ess,
-        max_weight_share=sequential.max_weight_share(), stopped_by="half_width" if reached else "max_episodes",
+        max_weight_share=sequential.max_weight_share(), stopped_by="half_width" if sequential.target_reached else "max_episodes",
         scoring_seconds=transform.draw_seconds, simulation_seconds=total - transform.draw_seconds, batches=batches,
     )
 
@@ -282,11 +295,6 @@ def _stressed(space: PerturbationSpace, temperature: float) -> PerturbationSpace
     return PerturbationSpace(space.candidates, natural=tempered / tempered.sum(), grid_shape=space.grid_shape)
 
 
-def _inputs(steps: TensorDictBase, in_keys: Sequence[str]) -> torch.Tensor:
-    parts = [steps[key].float().reshape(steps.shape[0], -1) for key in in_keys]
-    return torch.cat([*parts, steps[keys.PERTURBATION].float()], -1)
-
-
 def _collect(env: Any, policy: Any, episodes: int, *, max_steps: int) -> tuple[TensorDictBase, torch.Tensor,
                                                                               torch.Tensor]:
     parts, failed, log_w, offset = [], [], [], 0
@@ -329,40 +337,31 @@ def fit_value_criticality(
     """
     config = config or ValueFitConfig()
     in_keys = list(in_keys) if in_keys is not None else ["observation"]
-    probe = make_env(seed)
-    from torchrl_crit.transforms import ApplyPerturbation
-
-    applier = _find_transform(probe, ApplyPerturbation)
-    if applier is None:
-        raise ValueError("the env has no ApplyPerturbation transform: wrap it as TransformedEnv(env, "
-                         "ApplyPerturbation(applier, space))")
-    space = applier.space
-    probe.close()
     rounds: list[dict[str, Any]] = []
     used = 0
     bar = tqdm(total=config.rounds + 1, desc="value criticality", disable=not progress, leave=False)
     # round 0: the stressed proxy, labels unweighted (V under P': the right shape, too large)
-    env, _ = _wrap(make_env(seed), _stressed(space, config.proxy_temperature), None, ProposalConfig.uniform(),
+    base = make_env(seed)
+    space = _perturbation_space(base)
+    env, _ = _wrap(base, _stressed(space, config.proxy_temperature), None, ProposalConfig.uniform(),
                    in_keys=in_keys, seed=seed)
     steps, failed, _ = _collect(env, policy, config.proxy_episodes, max_steps=max_steps)
     env.close()
     used += failed.numel()
-    train = value_training_set(_inputs(steps, in_keys), steps[keys.FAILED])
+    train = value_training_set(criticality_inputs(steps, in_keys), steps[keys.FAILED])
     _refit(model, train, config.fit, seed)
     rounds.append({"round": 0, "kind": "stressed proxy", "episodes": int(failed.numel()),
                    "failures": int(failed.sum())})
     bar.update(1)
-    guided_inputs, guided_labels, guided_weights = [], [], []
+    guided: list[ValueTrainingSet] = []
     for rnd in range(1, config.rounds + 1):
         env, _ = _wrap(make_env(seed + rnd), None, model, config.proposal, in_keys=in_keys, seed=seed + rnd)
         steps, failed, log_w = _collect(env, policy, config.round_episodes, max_steps=max_steps)
         env.close()
         used += failed.numel()
-        part = value_training_set(_inputs(steps, in_keys), steps[keys.FAILED], steps[keys.EPISODE_LOG_WEIGHT],
-                                  steps[keys.EPISODE_FINAL_LOG_WEIGHT], max_log_weight=config.max_log_weight)
-        guided_inputs.append(part.inputs)
-        guided_labels.append(part.labels)
-        guided_weights.append(part.weights)
+        guided.append(value_training_set(
+            criticality_inputs(steps, in_keys), steps[keys.FAILED], steps[keys.EPISODE_LOG_WEIGHT],
+            steps[keys.EPISODE_FINAL_LOG_WEIGHT], max_log_weight=config.max_log_weight))
         sequential = SequentialFailureRate()
         sequential.update(failed, log_w)
         est = sequential.estimate()
@@ -370,8 +369,7 @@ def fit_value_criticality(
                   "rate": est.rate, "low": est.low, "high": est.high, "ess": est.ess,
                   "ess_per_100": 100.0 * est.ess / est.n,
                   "relative_variance": (est.std_error ** 2 * est.n / est.rate ** 2) if est.rate > 0 else math.inf}
-        train = value_training_set(torch.cat(guided_inputs), torch.cat(guided_labels))._replace(
-            weights=torch.cat(guided_weights))
+        train = ValueTrainingSet(*(torch.cat(column) for column in zip(*guided, strict=True)))  # all guided rounds
         if torch.unique(train.labels).numel() == 2:
             _refit(model, train, config.fit, seed + rnd)
             probs = predict_proba(model, train.inputs).numpy()
