@@ -59,6 +59,7 @@ def main(argv: list[str] | None = None) -> dict:
     if not 0 < args.failure_rate < 1 or args.replications < 1:
         parser.error("--failure-rate must lie in (0, 1) and --replications be >= 1")
 
+    torch.manual_seed(args.seed)  # the value model's initial weights
     base = PendulumConfig(tail=REGIMES[args.regime])
     t0 = time.perf_counter()
     scale = args.push_scale or find_push_scale(base, args.failure_rate, seed=args.seed)
@@ -98,7 +99,8 @@ def main(argv: list[str] | None = None) -> dict:
                      result.simulation_seconds, "scoring_s": result.scoring_seconds})
     z = 1.959963984540054
     mc_20 = z**2 * (1 - mu) / (mu * 0.2**2)
-    is_20 = statistics.median(r["episodes"] for r in runs) + fitted.episodes
+    is_eval_median = statistics.median(r["episodes"] for r in runs)
+    is_20 = is_eval_median + fitted.episodes
     is_wall = sum(r["wall_s"] for r in runs) / sum(r["episodes"] for r in runs)
     results = {
         "regime": args.regime, "push_scale": scale, "config": asdict(config),
@@ -113,8 +115,7 @@ def main(argv: list[str] | None = None) -> dict:
         "proposal": asdict(proposal), "seed": args.seed, "runs": runs, "total_wall_s": time.perf_counter() - t0,
     }
     # wall-clock gain: MC's time for its 20% episodes vs the median IS run plus the fit
-    results["wall_gain"] = (mc_20 * results["wall_s_mc_per_episode"]) / (
-        statistics.median(r["episodes"] for r in runs) * is_wall + fit_wall)
+    results["wall_gain"] = (mc_20 * results["wall_s_mc_per_episode"]) / (is_eval_median * is_wall + fit_wall)
     atomic_write_json(args.out, results)
     print(json.dumps({k: v for k, v in results.items() if k not in ("runs", "fit_rounds", "config")}, indent=1))
     return results
