@@ -180,6 +180,21 @@ def test_both_tasks_reset_step_and_fail_at_the_horizon_through_torchrl(domain, t
     assert short.failed(td)
 
 
+def test_episodes_are_a_function_of_the_env_seed_not_of_torchs_global_rng(domain):
+    """Two envs seeded alike start every episode alike, whatever torch's global RNG did in between."""
+    starts = []
+    for global_seed in (1, 2):
+        torch.manual_seed(global_seed)  # ManiSkill's seedless reset used to draw the cubes from here
+        env = domain.make_base_env(seed=3)
+        first = env.reset()["observation"].clone()
+        torch.rand(10)
+        second = env.reset()["observation"].clone()
+        env.close()
+        starts.append((first, second))
+    assert torch.equal(starts[0][0], starts[1][0]) and torch.equal(starts[0][1], starts[1][1])
+    assert not torch.equal(starts[0][0], starts[0][1])  # successive episodes still differ
+
+
 def test_stackcube_success_is_reported_as_a_successful_end(domain):
     from mani_skill.utils.structs.pose import Pose
 

@@ -273,8 +273,11 @@ class ManiSkillDomain(PerturbationDomain):
         from mani_skill.utils.wrappers.gymnasium import CPUGymWrapper
 
         task = task or self.config.task
+        # enhanced_determinism: every reset draws its episode seed from the env's seeded main RNG;
+        # without it a seedless reset initialises the objects from torch's global RNG, so the
+        # episodes of env.set_seed(s) depended on whatever had drawn from torch before
         env = gym.make(task, obs_mode="state", sim_backend=self.config.sim_backend, num_envs=1,
-                       control_mode="pd_joint_delta_pos", render_mode=None)
+                       control_mode="pd_joint_delta_pos", render_mode=None, enhanced_determinism=True)
         return ManiSkillTask(CPUGymWrapper(env), self.config.tasks.index(task), len(self.config.tasks),
                              self.horizon(task))
 
