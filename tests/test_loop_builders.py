@@ -5,7 +5,7 @@ from pathlib import Path
 import pytest
 from omegaconf import OmegaConf
 
-from torchrl_crit.evolve.loop import make_collector, make_domain, make_proposal
+from torchrl_crit.evolve.builders import DOMAINS, make_collector, make_domain, make_proposal, register_domain
 
 pytest.importorskip("mujoco")
 RECIPES = Path(__file__).resolve().parents[1] / "recipes"
@@ -14,6 +14,17 @@ RECIPES = Path(__file__).resolve().parents[1] / "recipes"
 def test_make_domain_rejects_an_unknown_domain():
     with pytest.raises(ValueError, match="not a known domain"):
         make_domain(OmegaConf.create({"domain": "atari"}), OmegaConf.create({}), OmegaConf.create({}))
+
+
+def test_domains_are_found_by_name_and_a_name_registers_once():
+    assert {"gym_force", "go2", "maniskill"} <= set(DOMAINS)
+    with pytest.raises(ValueError, match="already registered"):
+        register_domain("go2")(lambda env, perturbation, criticality: None)
+    register_domain("test_only_domain")(lambda env, perturbation, criticality: ("built", env.x))
+    try:
+        assert make_domain(OmegaConf.create({"domain": "test_only_domain", "x": 3}), None, None) == ("built", 3)
+    finally:
+        DOMAINS.pop("test_only_domain")
 
 
 def test_make_collector_rejects_an_unknown_backend():
@@ -44,7 +55,7 @@ def test_make_loss_offline_ppo_writes_behaviour_log_prob_task_ids_and_task_weigh
     from tensordict import TensorDict
 
     from torchrl_crit.domains.maniskill import ManiSkillConfig, ManiSkillDomain
-    from torchrl_crit.evolve.loop import make_loss
+    from torchrl_crit.evolve.builders import make_loss
     from torchrl_crit.objectives import AWACBCLoss, OfflinePPOLoss
 
     domain = ManiSkillDomain(ManiSkillConfig(force_scale=0.0))
@@ -56,8 +67,10 @@ def test_make_loss_offline_ppo_writes_behaviour_log_prob_task_ids_and_task_weigh
                        ("next", "terminated"): torch.tensor([0, 0, 1, 0, 0, 0]).bool().unsqueeze(-1)}, [6])
     episode_id = torch.tensor([0, 0, 0, 1, 1, 1])
     cfg = OmegaConf.load(RECIPES / "maniskill/loss/offline_ppo.yaml")
-    loss, meta = make_loss(cfg, actor, value, domain, data, actor, episode_id=episode_id)
+    given = data.clone()
+    loss, data, meta = make_loss(cfg, actor, value, domain, given, actor, episode_id=episode_id)
     assert isinstance(loss, OfflinePPOLoss)
+    assert "task_id" not in given.keys() and "action_log_prob" not in given.keys()  # the input is not written
     assert data["task_id"].tolist() == [0, 0, 0, 1, 1, 1]
     expected = actor.get_dist(data.clone()).log_prob(data["action"]).detach()
     torch.testing.assert_close(data["action_log_prob"], expected.reshape(-1))
@@ -65,7 +78,7 @@ def test_make_loss_offline_ppo_writes_behaviour_log_prob_task_ids_and_task_weigh
     torch.testing.assert_close(torch.tensor(meta["task_weights"]), torch.tensor([2 / 1.1, 0.2 / 1.1]))
     out = loss(data.clone())
     assert torch.isfinite(out["loss_policy"] + out["loss_bc"] + out["loss_value"])
-    awac, _ = make_loss(OmegaConf.load(RECIPES / "maniskill/loss/awac_bc.yaml"), actor, value, domain, data, actor,
+    awac, _, _ = make_loss(OmegaConf.load(RECIPES / "maniskill/loss/awac_bc.yaml"), actor, value, domain, data, actor,
                         episode_id=episode_id)
     assert isinstance(awac, AWACBCLoss)
     with pytest.raises(ValueError, match="loss.type must be"):

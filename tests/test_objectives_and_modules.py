@@ -185,14 +185,34 @@ def test_filter_crashes_drops_crash_transitions_from_imitation():
     assert AWACBCLoss(actor, value).policy_loss(td)[0].item() != 0.0
 
 
-def test_loop_flags_the_last_steps_of_failed_episodes():
-    from torchrl_crit.evolve.loop import Evolve
+def test_crash_steps_flags_the_last_steps_of_failed_episodes():
+    from torchrl_crit.objectives import crash_steps
 
     episode = torch.tensor([0, 0, 0, 0, 0, 1, 1, 2, 2, 2, 3])
     terminated = torch.tensor([0, 0, 0, 0, 1, 0, 0, 0, 0, 1, 1.0])
-    crash = Evolve._crash_steps(episode, terminated, 2)
+    crash = crash_steps(episode, terminated, 2)
     assert crash.tolist() == [False, False, False, True, True, False, False, False, True, True, True]
-    assert not Evolve._crash_steps(episode, terminated, 0).any()
+    assert not crash_steps(episode, terminated, 0).any()
+
+
+def test_episode_returns_restart_at_every_episode_and_match_a_direct_sum():
+    from torchrl_crit.evolve.finetune import episode_returns
+
+    episode = torch.tensor([0, 0, 0, 1, 1, 2])
+    reward = torch.tensor([0.0, 0.0, -1.0, 0.0, 0.0, -1.0])
+    gamma = 0.9
+    expected = torch.tensor([-(gamma**2), -gamma, -1.0, 0.0, 0.0, -1.0])
+    torch.testing.assert_close(episode_returns(episode, reward, gamma), expected)
+
+
+def test_episode_failed_is_any_terminated_step_per_episode():
+    from torchrl_crit.core.labels import episode_failed
+
+    failed = episode_failed(torch.tensor([0, 0, 1, 1, 3]), torch.tensor([[0], [1], [0], [0], [1]]).bool())
+    assert failed.tolist() == [True, False, False, True]  # episode 2 has no steps: not failed
+    assert episode_failed(torch.tensor([0, 0]), torch.tensor([1, 0]), num_episodes=3).tolist() == [True, False, False]
+    with pytest.raises(ValueError, match="one flag per step"):
+        episode_failed(torch.tensor([0, 1]), torch.tensor([1]))
 
 
 # -- offline PPO (ManiSkill objective) -----------------------------------------------------------

@@ -26,7 +26,14 @@ from tensordict.utils import NestedKey
 from torchrl.objectives import LossModule
 from torchrl.objectives.value.functional import reward2go
 
-__all__ = ["AWACBCLoss", "CrashHingeRepulsion", "OfflinePPOLoss", "monte_carlo_return", "task_weights_from_failures"]
+__all__ = [
+    "AWACBCLoss",
+    "CrashHingeRepulsion",
+    "OfflinePPOLoss",
+    "crash_steps",
+    "monte_carlo_return",
+    "task_weights_from_failures",
+]
 
 
 def monte_carlo_return(
@@ -60,6 +67,32 @@ def _value_and_return(loss: LossModule, tensordict: TensorDictBase) -> tuple[tor
     """``V(s)`` from the loss's value network and the stored return ``R``, both flat ``[N]``."""
     value = loss.value_network(tensordict.copy()).get(loss.tensor_keys.value).reshape(-1)
     return value, tensordict.get(loss.tensor_keys.value_target).reshape(-1).to(value.dtype)
+
+
+def crash_steps(episode_id: torch.Tensor, terminated: torch.Tensor, k: int) -> torch.Tensor:
+    """Flag the last ``k`` transitions of every failed episode (those that led to the crash).
+
+    Args:
+        episode_id: episode id of every transition of time-ordered episodes, ``[N]``.
+        terminated: the per-transition failure flag, ``[N]`` (any dtype; non-zero is a failure).
+        k: transitions flagged per failure (``k <= 0``: none).
+
+    Returns:
+        ``[N]`` bool, the ``crash`` key :class:`AWACBCLoss` reads with ``filter_crashes``.
+
+    Examples:
+        >>> crash_steps(torch.tensor([0, 0, 0, 1, 1]), torch.tensor([0, 0, 1, 0, 0]), 2).tolist()
+        [False, True, True, False, False]
+    """
+    crash = torch.zeros(episode_id.numel(), dtype=torch.bool)
+    if k <= 0:
+        return crash
+    for end in torch.nonzero(terminated.reshape(-1) > 0).reshape(-1).tolist():
+        start = end
+        while start > 0 and end - start + 1 < k and episode_id[start - 1] == episode_id[end]:
+            start -= 1
+        crash[start:end + 1] = True
+    return crash
 
 
 class AWACBCLoss(LossModule):

@@ -14,3 +14,6 @@ defaults:
   - logger: csv
   - _self_
 seed: 0
+hydra:
+  searchpath:             # collector/ray, logger/csv, optim/adam live once, in recipes/shared
+    - pkg://torchrl_crit.recipes.shared

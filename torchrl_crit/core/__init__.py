@@ -43,6 +43,7 @@ from torchrl_crit.core.fit import (
 from torchrl_crit.core.labels import (
     LabeledSteps,
     LastKLabeling,
+    episode_failed,
     label_episode_outcome,
     label_initial_states,
     label_last_k,
@@ -112,6 +113,7 @@ __all__ = [
     "get_preset",
     "guard_active",
     "keys",
+    "episode_failed",
     "label_episode_outcome",
     "label_initial_states",
     "label_last_k",

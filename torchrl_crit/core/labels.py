@@ -18,6 +18,7 @@ import torch
 
 __all__ = [
     "LabeledSteps",
+    "episode_failed",
     "LastKLabeling",
     "label_episode_outcome",
     "label_initial_states",
@@ -41,6 +42,32 @@ def _check_episode_arrays(episode_index: torch.Tensor, failed: torch.Tensor) -> 
             f"episode_index must lie in [0, {failed.numel()}) to index `failed`; got range "
             f"[{int(episode_index.min())}, {int(episode_index.max())}]"
         )
+
+
+def episode_failed(episode_index: torch.Tensor, terminated: torch.Tensor, num_episodes: int | None = None
+                   ) -> torch.Tensor:
+    """Whether each episode failed: ``f_e = 1[any step t of episode e is terminated]``.
+
+    Args:
+        episode_index: episode id of every step, ``[N]`` (ids in ``[0, E)``).
+        terminated: the per-step failure flag (``("next", "terminated")``), ``[N]`` or ``[N, 1]``.
+        num_episodes: ``E`` (default: the largest id + 1).
+
+    Returns:
+        ``[E]`` bool.
+
+    Examples:
+        >>> episode_failed(torch.tensor([0, 0, 1, 1, 2]), torch.tensor([0, 1, 0, 0, 1]).bool())
+        tensor([ True, False,  True])
+    """
+    episode_index = episode_index.reshape(-1).long()
+    terminated = terminated.reshape(-1)
+    if terminated.numel() != episode_index.numel():
+        raise ValueError(f"terminated has {terminated.numel()} steps but episode_index {episode_index.numel()}; "
+                         "pass one flag per step")
+    if num_episodes is None:
+        num_episodes = int(episode_index.max()) + 1 if episode_index.numel() else 0
+    return torch.zeros(num_episodes).index_add_(0, episode_index, terminated.float()) > 0
 
 
 def label_episode_outcome(episode_index: torch.Tensor, failed: torch.Tensor) -> torch.Tensor:

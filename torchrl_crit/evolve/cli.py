@@ -12,20 +12,31 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-__all__ = ["main", "recipe_path"]
+__all__ = ["main", "recipe_path", "shipped_recipes"]
+
+
+def _recipes_root() -> Path:
+    """The recipes the package ships (``torchrl_crit.recipes``: the repo's ``recipes/`` or a wheel's copy)."""
+    from importlib.resources import files
+
+    return Path(str(files("torchrl_crit.recipes")))
+
+
+def shipped_recipes() -> list[str]:
+    """Names of the shipped ``crit-evolve`` recipes (folders with a ``config.yaml``)."""
+    return sorted(p.parent.name for p in _recipes_root().glob("*/config.yaml"))
 
 
 def recipe_path(recipe: str) -> Path:
-    """A recipe folder: a path, or a name under the repository's ``recipes/``."""
+    """A recipe folder: a path, or the name of a shipped recipe (:func:`shipped_recipes`)."""
     candidate = Path(recipe)
     if (candidate / "config.yaml").exists():
         return candidate.resolve()
-    import torchrl_crit
-
-    shipped = Path(torchrl_crit.__file__).resolve().parents[1] / "recipes" / recipe
+    shipped = _recipes_root() / recipe
     if (shipped / "config.yaml").exists():
-        return shipped
-    raise SystemExit(f"crit-evolve: no recipe {recipe!r} (a folder with config.yaml, or a name under recipes/)")
+        return shipped.resolve()
+    raise SystemExit(f"crit-evolve: no recipe {recipe!r}: pass a folder with a config.yaml or one of the shipped "
+                     f"recipes {shipped_recipes()} (crit-evolve --list)")
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -33,12 +44,17 @@ def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(prog="crit-evolve", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--recipe", default=None,
-                        help="recipe folder or name under recipes/ (default go2; --resume: the run's own)")
+                        help="recipe folder or shipped recipe name (--list; default go2; --resume: the run's own)")
     parser.add_argument("--run-dir", type=Path, help="run directory (default runs/<recipe>)")
     parser.add_argument("--resume", action="store_true", help="continue the run in --run-dir")
     parser.add_argument("--no-progress", action="store_true")
+    parser.add_argument("--list", action="store_true", help="print the shipped recipes and exit")
     parser.add_argument("overrides", nargs="*", help="Hydra overrides, e.g. loop=paper eval.is_episodes=500")
     args = parser.parse_args(argv)
+    if args.list:
+        for name in shipped_recipes():
+            print(f"{name}\t{_recipes_root() / name}")
+        return
     from hydra import compose, initialize_config_dir
     from omegaconf import OmegaConf
 

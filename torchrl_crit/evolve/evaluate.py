@@ -41,7 +41,12 @@ from torchrl_crit.core.criticality.value import (
     calibration_table,
     value_training_set,
 )
-from torchrl_crit.core.estimate import FailureRateEstimate, SequentialFailureRate
+from torchrl_crit.core.estimate import (
+    FailureRateEstimate,
+    SequentialFailureRate,
+    failure_rate,
+    paired_outcomes,
+)
 from torchrl_crit.core.fit import FitConfig, fit_criticality, predict_proba
 from torchrl_crit.core.proposal import ProposalConfig
 from torchrl_crit.core.space import PerturbationSpace
@@ -53,6 +58,7 @@ __all__ = [
     "ValueFitConfig",
     "ValueFitResult",
     "evaluate_failure_rate",
+    "evaluation_metrics",
     "fit_value_criticality",
     "run_episodes",
 ]
@@ -142,6 +148,35 @@ def run_episodes(env: Any, policy: Any, *, max_steps: int, keep_steps: bool = Fa
         steps.set(keys.EPISODE_FINAL_LOG_WEIGHT, log_weight[episode[valid]])
         steps.set(keys.FAILED, failed[episode[valid]])
     return EpisodeBatch(failed=failed, log_weight=log_weight, steps=steps)
+
+
+def evaluation_metrics(guided: Any, paired: Any, *, seed: int, task_ids: torch.Tensor | None = None,
+                       task_names: Sequence[str] = (), baseline_failed: torch.Tensor | None = None) -> dict[str, Any]:
+    """The loop's evaluation of one policy: IS on guided episodes beside MC on shared-seed uniform ones.
+
+    Args:
+        guided: episodes from the guided proposal (``failed``, ``log_weight``).
+        paired: uniform episodes on the shared evaluation seeds (``failed``).
+
+    Keyword Args:
+        seed: seeds the IS estimate's bootstrap.
+        task_ids: the task of each paired episode (multi-task domains): adds ``mc_per_task``.
+        task_names: the name of each task id.
+        baseline_failed: the baseline's paired outcomes on the same seeds: adds
+            ``paired_vs_baseline`` (McNemar on the first ``min(n_a, n_b)`` pairs).
+
+    Returns:
+        ``{"is", "mc"[, "mc_per_task"][, "paired_vs_baseline"]}`` as plain dicts.
+    """
+    out = {"is": failure_rate(guided.failed, guided.log_weight, seed=seed).as_dict(),
+           "mc": failure_rate(paired.failed).as_dict()}
+    if task_ids is not None:
+        out["mc_per_task"] = {name: failure_rate(paired.failed[task_ids == k]).as_dict()
+                              for k, name in enumerate(task_names) if bool((task_ids == k).any())}
+    if baseline_failed is not None:
+        n = min(len(baseline_failed), len(paired.failed))
+        out["paired_vs_baseline"] = paired_outcomes(baseline_failed[:n], paired.failed[:n]).as_dict()
+    return out
 
 
 @dataclass

@@ -1,1 +1,0 @@
-backend: csv                # torchrl.record.loggers: csv | tensorboard | wandb

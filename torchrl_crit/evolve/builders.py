@@ -1,0 +1,227 @@
+"""The loop's builders: each ``make_*`` gets only its config group (Hydra ``DictConfig``).
+
+Domains are found by name in :data:`DOMAINS` (``env.domain`` of a recipe); a new domain registers
+its builder with :func:`register_domain`::
+
+    @register_domain("my_domain")
+    def _my_domain(env, perturbation, criticality) -> PerturbationDomain: ...
+"""
+
+from __future__ import annotations
+
+import functools
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any, NamedTuple
+
+import torch
+from omegaconf import DictConfig, ListConfig, OmegaConf
+from tensordict import TensorDictBase
+from torch import nn
+from torchrl.collectors import Collector
+from torchrl.envs.utils import ExplorationType
+
+from torchrl_crit.core.fit import FitConfig
+from torchrl_crit.core.labels import episode_failed
+from torchrl_crit.core.proposal import ProposalConfig
+from torchrl_crit.domains.base import PerturbationDomain
+from torchrl_crit.objectives import (
+    AWACBCLoss,
+    CrashHingeRepulsion,
+    OfflinePPOLoss,
+    task_weights_from_failures,
+)
+
+__all__ = [
+    "DOMAINS",
+    "LossSetup",
+    "hidden_widths",
+    "make_collector",
+    "make_domain",
+    "make_fit_config",
+    "make_logger",
+    "make_loss",
+    "make_proposal",
+    "register_domain",
+]
+
+DomainBuilder = Callable[[DictConfig, DictConfig, DictConfig], PerturbationDomain]
+
+#: ``env.domain`` name -> builder ``(env, perturbation, criticality) -> PerturbationDomain``.
+DOMAINS: dict[str, DomainBuilder] = {}
+
+
+def register_domain(name: str) -> Callable[[DomainBuilder], DomainBuilder]:
+    """Register a domain builder under ``name`` (the recipe's ``env.domain``)."""
+
+    def decorator(builder: DomainBuilder) -> DomainBuilder:
+        if name in DOMAINS:
+            raise ValueError(f"a domain named {name!r} is already registered")
+        DOMAINS[name] = builder
+        return builder
+
+    return decorator
+
+
+def _plain(value: Any) -> Any:
+    """A config node as plain dicts / lists (a scalar as it is), for the dataclass configs."""
+    return OmegaConf.to_container(value, resolve=True) if isinstance(value, DictConfig | ListConfig) else value
+
+
+@register_domain("gym_force")
+def _gym_force(env: DictConfig, perturbation: DictConfig, criticality: DictConfig) -> PerturbationDomain:
+    """Push forces on a gymnasium MuJoCo env."""
+    from torchrl_crit.domains.gym_force import GymForceConfig, GymForceDomain
+
+    return GymForceDomain(GymForceConfig(
+        env_id=env.env_id, body=env.body, force_scale=perturbation.force_scale,
+        points_per_dim=perturbation.points_per_dim, horizon=env.horizon, last_k=criticality.last_k,
+        negative_keep=criticality.negative_keep, cells_per_dim=perturbation.cells_per_dim,
+    ))
+
+
+@register_domain("go2")
+def _go2(env: DictConfig, perturbation: DictConfig, criticality: DictConfig) -> PerturbationDomain:
+    """Go2 on terrain bumps; ``env.terrain`` overrides its env settings."""
+    from torchrl_crit.domains.go2 import Go2Config, Go2Domain
+
+    terrain = OmegaConf.to_container(env.get("terrain", {}), resolve=True)
+    for key in ("forward_range", "lateral_range", "radius_range", "height_range"):
+        if key in perturbation:
+            terrain[key] = list(perturbation[key])
+    return Go2Domain(Go2Config(
+        env=terrain, points_per_dim=perturbation.points_per_dim, last_k=criticality.last_k,
+        negative_keep=criticality.negative_keep, parallel=bool(env.get("parallel", False)),
+        cells_per_dim=_plain(perturbation.cells_per_dim),
+    ))
+
+
+@register_domain("maniskill")
+def _maniskill(env: DictConfig, perturbation: DictConfig, criticality: DictConfig) -> PerturbationDomain:
+    """StackCube / PegInsertionSide under 3-D forces."""
+    from torchrl_crit.domains.maniskill import ManiSkillConfig, ManiSkillDomain
+
+    scale = perturbation.force_scale
+    return ManiSkillDomain(ManiSkillConfig(
+        tasks=tuple(env.get("one_hot_tasks", env.tasks)), rollout_tasks=tuple(env.tasks), task=env.tasks[0],
+        horizon=_plain(env.get("horizon", None)),
+        force_scale=_plain(scale) if isinstance(scale, DictConfig) else float(scale),
+        target=perturbation.get("target", "object"), points_per_dim=perturbation.points_per_dim,
+        sim_backend=env.get("sim_backend", "cpu"), last_k=criticality.last_k,
+        negative_keep=criticality.negative_keep,
+    ))
+
+
+def make_domain(env: DictConfig, perturbation: DictConfig, criticality: DictConfig) -> PerturbationDomain:
+    """The domain from the ``env``, ``perturbation`` and (labeling part of) ``criticality`` groups.
+
+    ``env.domain`` (default ``"gym_force"``) names a builder of :data:`DOMAINS`.
+    """
+    name = env.get("domain", "gym_force")
+    if name not in DOMAINS:
+        raise ValueError(f"env.domain={name!r} is not a known domain; use one of {sorted(DOMAINS)} "
+                         "(or register yours with torchrl_crit.evolve.builders.register_domain)")
+    return DOMAINS[name](env, perturbation, criticality)
+
+
+def make_collector(collector: DictConfig, make_env: Callable[[int], Any], policy: nn.Module, *,
+                   total_frames: int, exploration_type: ExplorationType) -> Any:
+    """A TorchRL collector for the ``collector`` group.
+
+    ``backend: local`` -> ``torchrl.collectors.Collector`` over ``make_env(0)`` (a batched env of
+    ``num_envs`` sub-envs); ``backend: ray`` -> ``torchrl.collectors.distributed.RayCollector``
+    with ``ray.num_collectors`` remote collectors, collector ``i`` on ``make_env(i)`` (its own
+    seed), batches stacked in a fixed collector order (``sync=True``) so that episodes can be
+    stitched per env. Ray is started with ``ray.init_config`` unless it already runs (or
+    connects to a cluster through ``ray.init_config.address``).
+    """
+    if collector.backend == "local":
+        return Collector(make_env(0), policy, frames_per_batch=collector.frames_per_batch, total_frames=total_frames,
+                         exploration_type=exploration_type)
+    if collector.backend == "ray":
+        import ray
+        from torchrl.collectors.distributed import RayCollector
+
+        ray_cfg = collector.ray
+        init_config = OmegaConf.to_container(ray_cfg.init_config, resolve=True)
+        if not ray.is_initialized():
+            ray.init(**init_config)
+        num = int(ray_cfg.num_collectors)
+        return RayCollector(
+            [functools.partial(make_env, i) for i in range(num)], policy,
+            # RayCollector reads total_frames=-1 as "nothing to collect": use an unbounded count
+            frames_per_batch=collector.frames_per_batch * num, total_frames=total_frames if total_frames > 0 else 2**62,
+            num_collectors=num,
+            sync=True, ray_init_config=init_config,
+            remote_configs=OmegaConf.to_container(ray_cfg.remote_config, resolve=True),
+            exploration_type=exploration_type, collector_kwargs={"device": "cpu", "storing_device": "cpu"},
+        )
+    raise ValueError(f"collector.backend={collector.backend!r}: use 'local' or 'ray'")
+
+
+class LossSetup(NamedTuple):
+    """What :func:`make_loss` builds: the loss, the data it reads, and metadata for the log."""
+
+    loss: nn.Module
+    data: TensorDictBase
+    metadata: dict[str, Any]
+
+
+def make_loss(loss: DictConfig, actor: nn.Module, value: nn.Module, domain: PerturbationDomain,
+              data: TensorDictBase, start: nn.Module, *, episode_id: torch.Tensor) -> LossSetup:
+    """The finetuning objective of the ``loss`` group: ``type`` awac_bc (default) or offline_ppo.
+
+    ``episode_id`` numbers the (time-ordered) episodes of ``data``. ``data`` is not changed:
+    ``offline_ppo`` returns a shallow copy with the keys it reads added (``action_log_prob``,
+    ``log pi_old`` of the starting policy, and ``task_id``) and sets per-task weights from the
+    episodes' failure rates (in the metadata).
+    """
+    kind = loss.get("type", "awac_bc")
+    if kind == "awac_bc":
+        lambda_aux = float(loss.get("lambda_aux", 0.0))
+        return LossSetup(AWACBCLoss(
+            actor, value, lambda_aw=loss.lambda_aw, lambda_bc=loss.lambda_bc, lambda_v=loss.lambda_v,
+            beta=loss.beta, filter_crashes=bool(loss.get("filter_crashes", False)), lambda_aux=lambda_aux,
+            aux_loss=CrashHingeRepulsion(actor, margin=float(loss.get("hinge_margin", 0.5))) if lambda_aux > 0 else None,
+        ), data, {})
+    if kind != "offline_ppo":
+        raise ValueError(f"loss.type must be 'awac_bc' or 'offline_ppo', got {kind!r}")
+    data = data.copy()
+    with torch.no_grad():
+        log_prob = torch.cat([start.get_dist(chunk.copy()).log_prob(chunk["action"]).reshape(chunk.numel(), -1).sum(-1)
+                              for chunk in data.split(65536)])
+    data["action_log_prob"] = log_prob
+    data["task_id"] = domain.task_ids(data["observation"])
+    episode_start = torch.ones(data.numel(), dtype=torch.bool)
+    episode_start[1:] = episode_id[1:] != episode_id[:-1]  # time-ordered episodes: a new id starts one
+    episode_index = torch.cumsum(episode_start.long(), 0) - 1
+    failed = episode_failed(episode_index, data["next", "terminated"]).float()
+    weights = (task_weights_from_failures(failed, data["task_id"][episode_start], domain.num_tasks,
+                                          floor=float(loss.get("task_weight_floor", 0.1)))
+               if loss.get("task_weights", True) else torch.ones(domain.num_tasks))
+    loss_fn = OfflinePPOLoss(actor, value, clip_epsilon=float(loss.get("clip_epsilon", 0.2)),
+                             lambda_bc=float(loss.lambda_bc), lambda_v=float(loss.lambda_v), task_weights=weights)
+    return LossSetup(loss_fn, data, {"task_weights": weights.tolist()})
+
+
+def make_proposal(perturbation: DictConfig) -> ProposalConfig:
+    """The guided proposal of the ``perturbation`` group."""
+    return ProposalConfig(**OmegaConf.to_container(perturbation.proposal))
+
+
+def make_fit_config(criticality: DictConfig, seed: int) -> FitConfig:
+    """Criticality training settings of the ``criticality`` group."""
+    return FitConfig(**OmegaConf.to_container(criticality.fit), seed=seed, progress=False)
+
+
+def hidden_widths(criticality: DictConfig) -> tuple[int, ...] | None:
+    """Hidden widths of the ``criticality`` group (``null``: the domain's preset)."""
+    hidden = criticality.get("hidden", None)
+    return tuple(hidden) if hidden is not None else None
+
+
+def make_logger(logger: DictConfig, run_dir: Path) -> Any:
+    """A TorchRL logger (``csv`` by default) writing under the run directory."""
+    from torchrl.record.loggers import get_logger
+
+    return get_logger(logger.backend, logger_name=str(run_dir / "logs"), experiment_name="evolve")

@@ -1,0 +1,97 @@
+r"""Offline finetuning of a policy on merged rollouts, transitions drawn by episode weight.
+
+The data are time-ordered episodes (all rounds of an arm merged). The sparse reward is
+``r_t = failure_reward * 1[t is a failure]``; the value target is its discounted return-to-go
+(:func:`~torchrl_crit.objectives.monte_carlo_return`), the ``crash`` flag marks the last
+``crash_steps`` transitions of each failure (:func:`~torchrl_crit.objectives.crash_steps`).
+Minibatches come from a TorchRL replay buffer whose
+:class:`~torchrl_crit.samplers.EpisodeWeightSampler` draws transition ``i`` with probability
+``w_e(i) / sum_j w_e(j)`` (``w_e = exp(episode_final_log_weight)``), so the loss itself is unweighted.
+"""
+
+from __future__ import annotations
+
+import copy
+import shutil
+from pathlib import Path
+from typing import Any
+
+import torch
+from omegaconf import DictConfig
+from tensordict import TensorDict, TensorDictBase
+from torch import nn
+from torchrl.data import LazyMemmapStorage, TensorDictReplayBuffer
+from tqdm.auto import tqdm
+
+from torchrl_crit.domains.base import PerturbationDomain
+from torchrl_crit.evolve.builders import make_loss
+from torchrl_crit.objectives import crash_steps, monte_carlo_return
+from torchrl_crit.samplers import EpisodeWeightSampler
+
+__all__ = ["episode_returns", "finetune"]
+
+
+def episode_returns(episode_id: torch.Tensor, reward: torch.Tensor, gamma: float) -> torch.Tensor:
+    """Discounted return-to-go per step of time-ordered episodes ``[N]`` (an episode ends where the id changes)."""
+    last = torch.ones_like(episode_id, dtype=torch.bool)
+    last[:-1] = episode_id[1:] != episode_id[:-1]
+    steps = TensorDict({("next", "reward"): reward.unsqueeze(-1), ("next", "done"): last.unsqueeze(-1)},
+                       [episode_id.numel()])
+    return monte_carlo_return(steps, gamma=gamma)["value_target"].reshape(-1)
+
+
+def finetune(start: nn.Module, data: TensorDictBase, *, episode_id: torch.Tensor, domain: PerturbationDomain,
+             loss: DictConfig, optim: DictConfig, value_hidden: tuple[int, ...], seed: int, scratch_dir: Path,
+             logger: Any = None, tag: str = "finetune", progress: bool = False) -> tuple[nn.Module, dict[str, Any]]:
+    """Finetune a copy of ``start`` on ``data`` with the objective of the ``loss`` group.
+
+    Args:
+        start: the policy to start from (not changed).
+        data: time-ordered transitions with ``observation``, ``action``, ``("next", "terminated")``
+            and ``episode_final_log_weight``.
+
+    Keyword Args:
+        episode_id: a distinct id per episode of ``data``, ``[N]``.
+        domain: gives the value network, the action bounds and (offline PPO) the task ids.
+        loss: the ``loss`` group (``failure_reward``, ``gamma``, ``crash_steps`` and the objective's own).
+        optim: the ``optim`` group (``lr``, ``steps``, ``batch_size``).
+        value_hidden: hidden widths of the value network.
+        seed: seeds the value network's initialisation and the minibatch draws.
+        scratch_dir: the replay buffer's memory-mapped storage (removed before and after).
+        logger: a TorchRL logger for ``{tag}/loss_policy`` (optional).
+        tag: the log's prefix and the progress bar's label.
+        progress: show a progress bar.
+
+    Returns:
+        The finetuned policy and ``{"transitions", "history", **loss metadata}``.
+    """
+    data = data.copy()
+    terminated = data["next", "terminated"].reshape(-1).float()
+    data["value_target"] = episode_returns(episode_id, terminated * loss.failure_reward, loss.gamma).unsqueeze(-1)
+    data["crash"] = crash_steps(episode_id, terminated, int(loss.get("crash_steps", 0)))
+    low, high = domain.action_low, domain.action_high  # TanhNormal log-prob is -inf at the bounds
+    data["action"] = data["action"].clamp(low + 1e-3 * (high - low), high - 1e-3 * (high - low))
+    torch.manual_seed(seed)
+    actor = copy.deepcopy(start)
+    value = domain.make_value(value_hidden)
+    loss_fn, data, metadata = make_loss(loss, actor, value, domain, data, start, episode_id=episode_id)
+    shutil.rmtree(scratch_dir, ignore_errors=True)  # left over by a run killed mid-training
+    rb = TensorDictReplayBuffer(storage=LazyMemmapStorage(data.numel(), scratch_dir=scratch_dir),
+                                sampler=EpisodeWeightSampler(), batch_size=optim.batch_size,
+                                generator=torch.Generator().manual_seed(seed))
+    rb.extend(data)
+    optimizer = torch.optim.Adam(loss_fn.parameters(), lr=optim.lr)
+    history = []
+    for step in tqdm(range(optim.steps), desc=tag, disable=not progress, leave=False):
+        out = loss_fn(rb.sample())
+        total = sum(v for k, v in out.items() if k.startswith("loss_"))
+        optimizer.zero_grad()
+        total.backward()
+        optimizer.step()
+        if step % 50 == 0 or step == optim.steps - 1:
+            history.append({"step": step, "loss_policy": out["loss_policy"].item(),
+                            "loss_value": out["loss_value"].item()})
+            if logger is not None:
+                logger.log_scalar(f"{tag}/loss_policy", out["loss_policy"].item(), step=step)
+    shutil.rmtree(scratch_dir, ignore_errors=True)
+    return actor, {"transitions": int(data.numel()), "history": history, **metadata}
