@@ -99,11 +99,25 @@ def test_transform_compose():
 
 
 def test_out_keys_overridable():
-    names = ["p", "i", "c", "m", "lw", "lW"]
+    names = {"perturbation": "p", "perturbation_index": "i", "criticality": "c", "max_criticality": "m",
+             "log_step_weight": "lw", "episode_log_weight": "lW"}
     env = _inner()
     env.append_transform(_crit(out_keys=names))
     check_env_specs(env)
-    assert set(names) <= set(env.observation_spec.keys())
+    assert set(names.values()) <= set(env.observation_spec.keys())
+    td = env.rollout(5, break_when_any_done=False)
+    torch.testing.assert_close(td["next", "lW"], td["lw"].cumsum(0) + td["next", "lw"])  # log W accumulates
+
+
+def test_set_keys_renames_one_entry_and_keeps_the_others():
+    transform = _crit()
+    transform.set_keys(episode_log_weight=("crit", "log_W"))
+    env = _inner()
+    env.append_transform(transform)
+    check_env_specs(env)
+    td = env.rollout(3)
+    assert ("next", "crit", "log_W") in td.keys(True) and keys.LOG_STEP_WEIGHT in td.keys()
+    assert keys.EPISODE_LOG_WEIGHT not in td.keys()
 
 
 # -- behaviour ---------------------------------------------------------------------------------
@@ -225,7 +239,9 @@ def test_collector_and_multiprocess_collector():
 def test_bad_construction():
     with pytest.raises(ValueError, match="candidates"):
         CriticalPerturbation(SPACE, CandidateScorer(_model(), torch.rand(5, 3)))
-    with pytest.raises(ValueError, match="out_keys"):
+    with pytest.raises(ValueError, match="out_keys must map"):
         CriticalPerturbation(SPACE, _model(), out_keys=["a"])
+    with pytest.raises(ValueError, match="unknown out key names"):
+        CriticalPerturbation(SPACE, _model(), out_keys={"log_W": "x"})
     with pytest.raises(TypeError, match="applier"):
         ApplyPerturbation(object(), SPACE)

@@ -21,12 +21,14 @@ state is in the tensordict before the policy acts, which is what
 
 from __future__ import annotations
 
+import dataclasses
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from typing import Literal
 
 import torch
 from tensordict import TensorDictBase
+from tensordict.utils import NestedKey
 from torch import nn
 from torchrl.data import Bounded, Composite, Unbounded
 from torchrl.envs.transforms import Transform
@@ -34,29 +36,14 @@ from torchrl.envs.transforms import Transform
 from torchrl_crit.appliers import PerturbationApplier
 from torchrl_crit.core import keys
 from torchrl_crit.core.criticality.scoring import CandidateScorer
-from torchrl_crit.core.proposal import (
-    ProposalConfig,
-    draw_uniform_natural,
-    inverse_cdf_sample,
-    sample_proposal,
-)
+from torchrl_crit.core.draw import PerturbationDraw, PerturbationSampler
+from torchrl_crit.core.proposal import ProposalConfig
 from torchrl_crit.core.space import PerturbationSpace
-from torchrl_crit.core.two_stage import CellPartition, TwoStageProposal
+from torchrl_crit.core.two_stage import CellPartition
 
 __all__ = ["ApplyPerturbation", "CriticalPerturbation"]
 
 _UNIFORM = ProposalConfig.uniform()
-
-#: Order of :class:`CriticalPerturbation`'s ``out_keys``.
-DEFAULT_OUT_KEYS = (
-    keys.PERTURBATION,
-    keys.PERTURBATION_INDEX,
-    keys.CRITICALITY,
-    keys.MAX_CRITICALITY,
-    keys.LOG_STEP_WEIGHT,
-    keys.EPISODE_LOG_WEIGHT,
-)
-
 
 class ApplyPerturbation(Transform):
     """Apply the perturbation found in the step's input through a domain applier.
@@ -128,17 +115,21 @@ class CriticalPerturbation(Transform):
         q_t = (1 - \epsilon)\, \kappa(C(s_t, \cdot)) / \textstyle\sum \kappa + \epsilon P,
         \qquad \log W_t = \log W_{t-1} + \log P(i_t) - \log q_t(i_t)
 
+    The draw itself is :class:`~torchrl_crit.core.draw.PerturbationSampler`'s; this transform
+    reads the state, writes the six entries of :class:`_AcceptedKeys` and declares their specs.
+
     Args:
         space: the candidate set and its natural distribution ``P``.
         criticality: a :class:`~torchrl_crit.CandidateScorer`, or a criticality network on
             ``[state, perturbation]`` (a factored scorer over ``space`` is built from it), or
             ``None`` in uniform mode (draws from ``P`` without scoring; criticality outputs 0).
-        proposal: proposal settings (default: the Go2 setting ``kappa = C``, eps 0.01).
+        proposal: proposal settings (default: ``ProposalConfig()``, the Go2 setting).
         mode: ``"guided"`` (draw from ``q``) or ``"uniform"`` (draw from ``P``, all weights 1);
             switch later with :attr:`mode` without rebuilding the env.
         in_keys: observation entries concatenated into the criticality state
             (default ``["observation"]``).
-        out_keys: the six entries written, in the order of ``DEFAULT_OUT_KEYS``.
+        out_keys: the entries written, by name (fields of :class:`_AcceptedKeys`, e.g.
+            ``{"episode_log_weight": "log_W"}``); later with :meth:`set_keys`.
         state_fn: optional map from the concatenated observation to the criticality state.
         seed: seed of the transform's own generator; ``None`` uses torch's global RNG (seed it,
             or give each collector worker its own seed).
@@ -161,6 +152,26 @@ class CriticalPerturbation(Transform):
         torch.Size([3])
     """
 
+    @dataclasses.dataclass
+    class _AcceptedKeys:
+        """Entries the transform writes; change them with ``transform.set_keys(...)``.
+
+        Attributes:
+            perturbation: the drawn perturbation. Defaults to ``"perturbation"``.
+            perturbation_index: its index in the candidate set. Defaults to ``"perturbation_index"``.
+            criticality: its criticality. Defaults to ``"criticality"``.
+            max_criticality: the max over candidates (read by routing). Defaults to ``"max_criticality"``.
+            log_step_weight: ``log w_t``. Defaults to ``"log_step_weight"``.
+            episode_log_weight: the running ``log W_t``. Defaults to ``"episode_log_weight"``.
+        """
+
+        perturbation: NestedKey = keys.PERTURBATION
+        perturbation_index: NestedKey = keys.PERTURBATION_INDEX
+        criticality: NestedKey = keys.CRITICALITY
+        max_criticality: NestedKey = keys.MAX_CRITICALITY
+        log_step_weight: NestedKey = keys.LOG_STEP_WEIGHT
+        episode_log_weight: NestedKey = keys.EPISODE_LOG_WEIGHT
+
     def __init__(
         self,
         space: PerturbationSpace,
@@ -168,43 +179,45 @@ class CriticalPerturbation(Transform):
         *,
         proposal: ProposalConfig | None = None,
         mode: Literal["guided", "uniform"] = "guided",
-        in_keys: Sequence[str] | None = None,
-        out_keys: Sequence[str] | None = None,
+        in_keys: Sequence[NestedKey] | None = None,
+        out_keys: Mapping[str, NestedKey] | None = None,
         state_fn: Callable[[torch.Tensor], torch.Tensor] | None = None,
         seed: int | None = None,
         partition: CellPartition | None = None,
         cell_epsilon: float | None = None,
     ) -> None:
-        in_keys = list(in_keys) if in_keys is not None else ["observation"]
-        out_keys = list(out_keys) if out_keys is not None else list(DEFAULT_OUT_KEYS)
-        if len(out_keys) != len(DEFAULT_OUT_KEYS):
-            raise ValueError(f"out_keys must list {len(DEFAULT_OUT_KEYS)} entries in the order {DEFAULT_OUT_KEYS}")
-        super().__init__(in_keys=in_keys, out_keys=out_keys)
-        self.space = space
+        if out_keys is not None and not isinstance(out_keys, Mapping):
+            raise ValueError(f"out_keys must map entry names to keys, e.g. {{'episode_log_weight': 'log_W'}} "
+                             f"(names: {[f.name for f in dataclasses.fields(self._AcceptedKeys)]}); got {out_keys!r}")
+        self._out = self._AcceptedKeys()
+        super().__init__(in_keys=list(in_keys) if in_keys is not None else ["observation"],
+                         out_keys=list(dataclasses.astuple(self._out)))
+        if out_keys:
+            self.set_keys(**out_keys)
         if criticality is None and mode != "uniform":
             raise ValueError("criticality=None draws from P only: pass mode='uniform', or a criticality model")
-        if criticality is not None and not isinstance(criticality, CandidateScorer):
-            criticality = CandidateScorer(criticality, space.candidates)
-        if criticality is not None and criticality.num_candidates != space.num_candidates:
-            raise ValueError(
-                f"the scorer holds {criticality.num_candidates} candidates, the space {space.num_candidates}"
-            )
-        self.scorer = criticality
-        self.proposal = proposal if proposal is not None else ProposalConfig.go2()
+        self.sampler = PerturbationSampler(space, criticality, partition=partition, cell_epsilon=cell_epsilon)
+        self.space = space
+        self.proposal = proposal if proposal is not None else ProposalConfig()
         self.mode = mode
         self.state_fn = state_fn
         self.generator = torch.Generator().manual_seed(seed) if seed is not None else None
-        self._natural = space.natural  # None = uniform (skips per-step validation of P)
-        self._natural_cdf = space.natural_probs().cumsum(0)  # for draws without a model
-        self.partition = partition
-        self.cell_epsilon = cell_epsilon
-        self._two_stage: dict[str, TwoStageProposal] = {}
-        self.rep_scorer = (
-            CandidateScorer(self.scorer.model, partition.representatives_for(space.candidates))
-            if partition is not None and self.scorer is not None else None
-        )
         #: wall time spent scoring and drawing (seconds), for evaluators that report it.
         self.draw_seconds = 0.0
+
+    def set_keys(self, **names: NestedKey) -> None:
+        """Rename written entries, e.g. ``set_keys(episode_log_weight="log_W")``."""
+        fields = {f.name for f in dataclasses.fields(self._AcceptedKeys)}
+        unknown = sorted(set(names) - fields)
+        if unknown:
+            raise ValueError(f"unknown out key names {unknown}; the transform writes {sorted(fields)}")
+        self._out = dataclasses.replace(self._out, **names)
+        self.out_keys = list(dataclasses.astuple(self._out))
+
+    @property
+    def scorer(self) -> CandidateScorer | None:
+        """The candidate scorer (``None``: draws from ``P`` only)."""
+        return self.sampler.scorer
 
     @property
     def mode(self) -> str:
@@ -215,7 +228,7 @@ class CriticalPerturbation(Transform):
     def mode(self, value: str) -> None:
         if value not in ("guided", "uniform"):
             raise ValueError(f"mode must be 'guided' or 'uniform', got {value!r}")
-        if value == "guided" and getattr(self, "scorer", True) is None:
+        if value == "guided" and self.sampler.scorer is None:
             raise ValueError("this transform has no criticality model (criticality=None): it can only draw from P")
         self._mode = value
 
@@ -234,7 +247,7 @@ class CriticalPerturbation(Transform):
         state = (parts[0] if len(parts) == 1 else torch.cat(parts, -1)).to(torch.float32)
         return self.state_fn(state) if self.state_fn is not None else state
 
-    def draw(self, tensordict: TensorDictBase, episode_log_weight: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
+    def draw(self, tensordict: TensorDictBase, episode_log_weight: torch.Tensor | None = None) -> dict[NestedKey, torch.Tensor]:
         """Score all candidates for ``tensordict``'s state and draw one per env.
 
         Args:
@@ -242,104 +255,39 @@ class CriticalPerturbation(Transform):
             episode_log_weight: ``log W`` before this draw, ``[*B]`` (default zeros).
 
         Returns:
-            The six outputs keyed by ``out_keys``, each of batch shape ``[*B]``.
+            The six outputs keyed by the transform's out keys, each of batch shape ``[*B]``.
         """
+        return self._entries(tensordict.batch_size, self._sample(tensordict, episode_log_weight))
+
+    def _sample(self, tensordict: TensorDictBase, episode_log_weight: torch.Tensor | None) -> PerturbationDraw:
         start = time.perf_counter()
-        try:
-            return self._draw(tensordict, episode_log_weight)
-        finally:
-            self.draw_seconds += time.perf_counter() - start
+        state = None
+        if self.sampler.scorer is not None:
+            state = self._state(tensordict).reshape(-1, self.sampler.state_dim)
+        drawn = self.sampler.draw(state, self.active_proposal, rows=tensordict.batch_size.numel(),
+                                  episode_log_weight=episode_log_weight, generator=self.generator,
+                                  guided=self._mode == "guided")
+        self.draw_seconds += time.perf_counter() - start
+        return drawn
 
-    def _draw(self, tensordict: TensorDictBase, episode_log_weight: torch.Tensor | None) -> dict[str, torch.Tensor]:
-        batch = tensordict.batch_size
-        if self.scorer is None:  # no model: draw from P, record no criticality (nothing to score)
-            return self._draw_natural(batch, episode_log_weight)
-        state = self._state(tensordict).reshape(-1, self.scorer.state_dim)
-        prior = (
-            torch.zeros(state.shape[0], dtype=torch.float64)
-            if episode_log_weight is None
-            else episode_log_weight.reshape(-1).to(torch.float64)
-        )
-        if self.partition is not None:
-            return self._draw_two_stage(batch, state, prior)
-        scores32 = self.scorer(state)  # [N, K]
-        if self._natural is None:  # uniform P: the fused draw (same q and weights, fewer ops)
-            sample = draw_uniform_natural(scores32, self.active_proposal, episode_log_weight=prior,
-                                          generator=self.generator)
-        else:
-            q = self.active_proposal.proposal(scores32.to(torch.float64), natural=self._natural,
-                                              episode_log_weight=prior)
-            sample = sample_proposal(q, natural=self._natural, generator=self.generator)
-        index = sample.index
-        values = (
-            self.space.candidates[index],
-            index,
-            scores32.gather(-1, index[:, None]).squeeze(-1),
-            scores32.amax(-1),
-            sample.log_step_weight,
-            prior + sample.log_step_weight,
-        )
-        return self._pack(batch, values)
-
-    def _draw_natural(self, batch: torch.Size, episode_log_weight: torch.Tensor | None) -> dict[str, torch.Tensor]:
-        rows = batch.numel()
-        prior = (torch.zeros(rows, dtype=torch.float64) if episode_log_weight is None
-                 else episode_log_weight.reshape(-1).to(torch.float64))
-        index = inverse_cdf_sample(self._natural_cdf.expand(rows, -1), generator=self.generator).squeeze(-1)  # i ~ P
-        zeros = torch.zeros(rows)
-        values = (self.space.candidates[index], index, zeros, zeros, torch.zeros(rows, dtype=torch.float64), prior)
-        return self._pack(batch, values)
-
-    def _two_stage_proposal(self) -> TwoStageProposal:
-        if self._mode not in self._two_stage:
-            config = self.active_proposal
-            cell_eps = self.cell_epsilon if self._mode == "guided" else None
-            self._two_stage[self._mode] = TwoStageProposal(self.space, self.partition, config, cell_epsilon=cell_eps)
-        return self._two_stage[self._mode]
-
-    def _draw_two_stage(self, batch: torch.Size, state: torch.Tensor, prior: torch.Tensor) -> dict[str, torch.Tensor]:
-        out = self._two_stage_proposal().draw(
-            self.rep_scorer, self.scorer, state, episode_log_weight=prior, generator=self.generator
-        )
-        values = (
-            self.space.candidates[out.index],
-            out.index,
-            out.criticality,
-            torch.maximum(out.max_criticality_stage1, out.max_criticality_cell),
-            out.log_step_weight,
-            prior + out.log_step_weight,
-        )
-        return self._pack(batch, values)
-
-    def _pack(self, batch: torch.Size, values: tuple) -> dict[str, torch.Tensor]:
-        return {
-            key: value.reshape(batch + value.shape[1:])
-            for key, value in zip(self.out_keys, values, strict=True)
-        }
-
-    def _null_draw(self, batch: torch.Size, episode_log_weight: torch.Tensor) -> dict[str, torch.Tensor]:
-        values = (
-            torch.zeros(*batch, self.space.dim),
-            torch.full(batch, -1, dtype=torch.long),
-            torch.zeros(batch),
-            torch.zeros(batch),
-            torch.zeros(batch, dtype=torch.float64),
-            episode_log_weight.reshape(batch).to(torch.float64),
-        )
-        return dict(zip(self.out_keys, values, strict=True))
-
-    @staticmethod
-    def _where(mask: torch.Tensor, a: dict[str, torch.Tensor], b: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
-        out = {}
-        for key, value in a.items():
-            m = mask.reshape(mask.shape + (1,) * (value.ndim - mask.ndim))
-            out[key] = torch.where(m, value, b[key])
-        return out
+    def _entries(self, batch: torch.Size, drawn: PerturbationDraw) -> dict[NestedKey, torch.Tensor]:
+        return {getattr(self._out, name): value.reshape(batch + value.shape[1:])
+                for name, value in drawn._asdict().items()}
 
     # -- TorchRL hooks --------------------------------------------------------------------
+    def _done_key(self) -> NestedKey:
+        parent = self.parent
+        for key in parent.done_keys if parent is not None else ():
+            if (key if isinstance(key, str) else key[-1]) == "done":
+                return key
+        return "done"
+
+    def _reset_key(self) -> NestedKey:
+        parent = self.parent
+        return parent.reset_keys[0] if parent is not None and parent.reset_keys else "_reset"
+
     def _call(self, next_tensordict: TensorDictBase) -> TensorDictBase:
-        prior = next_tensordict.get(self.out_keys[5], None)
-        next_tensordict.update(self.draw(next_tensordict, prior))
+        next_tensordict.update(self.draw(next_tensordict, next_tensordict.get(self._out.episode_log_weight, None)))
         return next_tensordict
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
@@ -348,25 +296,26 @@ class CriticalPerturbation(Transform):
 
     def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
         batch = next_tensordict.batch_size
-        prior = tensordict.get(self.out_keys[5], None)
+        prior = tensordict.get(self._out.episode_log_weight, None)
         if prior is None:
-            prior = torch.zeros(batch, dtype=torch.float64)
-        drawn = self.draw(next_tensordict, prior)
-        done = next_tensordict.get("done", None)
-        if done is not None and done.any():
-            done = done.reshape(batch)
-            drawn = self._where(~done, drawn, self._null_draw(batch, prior))
-        next_tensordict.update(drawn)
+            prior = torch.zeros(batch, dtype=torch.float64, device=next_tensordict.device)
+        drawn = self._sample(next_tensordict, prior)
+        done = next_tensordict.get(self._done_key(), None)
+        if done is not None and done.any():  # no draw for a terminal state: log W stays the episode's
+            drawn = drawn.where(~done.reshape(-1), self.sampler.null(prior))
+        next_tensordict.update(self._entries(batch, drawn))
         return next_tensordict
 
     def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
         batch = tensordict_reset.batch_size
-        drawn = self.draw(tensordict_reset, torch.zeros(batch, dtype=torch.float64))
-        reset = tensordict.get("_reset", None) if tensordict is not None else None
-        if reset is not None and all(k in tensordict.keys() for k in self.out_keys):
-            previous = {k: tensordict.get(k) for k in self.out_keys}
-            drawn = self._where(reset.reshape(batch), drawn, previous)
-        tensordict_reset.update(drawn)
+        drawn = self._sample(tensordict_reset, None)
+        reset = tensordict.get(self._reset_key(), None) if tensordict is not None else None
+        if reset is not None and all(key in tensordict.keys(True) for key in self.out_keys):
+            # a partial reset: the envs that go on keep the draw they had
+            drawn = drawn.where(reset.reshape(-1), PerturbationDraw(
+                *(tensordict.get(getattr(self._out, name)).reshape(batch.numel(), *value.shape[1:])
+                  for name, value in drawn._asdict().items())))
+        tensordict_reset.update(self._entries(batch, drawn))
         return tensordict_reset
 
     def transform_observation_spec(self, observation_spec: Composite) -> Composite:
@@ -374,15 +323,16 @@ class CriticalPerturbation(Transform):
         batch = observation_spec.shape
         device = observation_spec.device
         shape = (*batch, self.space.dim)
-        specs = (
-            Bounded(low=self.space.low.expand(shape), high=self.space.high.expand(shape), shape=shape,
-                    dtype=torch.float32, device=device),
-            Unbounded(shape=batch, dtype=torch.long, device=device),
-            Bounded(low=0.0, high=1.0, shape=batch, dtype=torch.float32, device=device),
-            Bounded(low=0.0, high=1.0, shape=batch, dtype=torch.float32, device=device),
-            Unbounded(shape=batch, dtype=torch.float64, device=device),
-            Unbounded(shape=batch, dtype=torch.float64, device=device),
-        )
-        for key, spec in zip(self.out_keys, specs, strict=True):
-            observation_spec[key] = spec
+        unit = {"low": 0.0, "high": 1.0, "shape": batch, "dtype": torch.float32, "device": device}
+        specs = {
+            "perturbation": Bounded(low=self.space.low.expand(shape), high=self.space.high.expand(shape), shape=shape,
+                                    dtype=torch.float32, device=device),
+            "perturbation_index": Unbounded(shape=batch, dtype=torch.long, device=device),
+            "criticality": Bounded(**unit),
+            "max_criticality": Bounded(**unit),
+            "log_step_weight": Unbounded(shape=batch, dtype=torch.float64, device=device),
+            "episode_log_weight": Unbounded(shape=batch, dtype=torch.float64, device=device),
+        }
+        for name, spec in specs.items():
+            observation_spec[getattr(self._out, name)] = spec
         return observation_spec

@@ -153,7 +153,7 @@ class TwoStageProposal:
             )
         self.space = space
         self.partition = partition
-        self.config = config if config is not None else ProposalConfig.go2()
+        self.config = config if config is not None else ProposalConfig()
         if self.config.kappa == "value" or self.config.gate_ratio is not None:
             raise ValueError(
                 "the two-stage proposal takes kappa 'identity' or 'exp' without gate_ratio; draw value "

@@ -143,22 +143,28 @@ class PerturbationDomain(abc.ABC):
         """The perturbed env: ``num_envs`` sub-envs (``SerialEnv``, or ``ParallelEnv`` when
         :attr:`parallel`) under one ``CriticalPerturbation`` that scores them in one batch.
         """
-        from torchrl.envs import ParallelEnv, SerialEnv, TransformedEnv
+        from torchrl.envs import TransformedEnv
 
         from torchrl_crit.transforms import CriticalPerturbation
 
-        factories = self.sub_env_factories(num_envs, seed)
-        if num_envs == 1:
-            base = factories[0]()
-        else:
-            batched = ParallelEnv if self.parallel else SerialEnv
-            base = batched(num_envs, factories)
-        env = TransformedEnv(base, CriticalPerturbation(
-            self.space, criticality, proposal=proposal or ProposalConfig.maniskill(), mode=mode, seed=seed,
+        env = TransformedEnv(self.make_batched_env(seed, num_envs), CriticalPerturbation(
+            self.space, criticality, proposal=proposal or ProposalConfig(), mode=mode, seed=seed,
             partition=self.partition, in_keys=list(self.crit_state_keys)))
         if num_envs > 1:
             env.set_seed(seed)
         return env
+
+    def make_batched_env(self, seed: int, num_envs: int) -> Any:
+        """``num_envs`` sub-envs as one env: ``SerialEnv`` (or ``ParallelEnv``
+        when :attr:`parallel`) of :meth:`sub_env_factories`; one env as it is. Natively batched
+        domains override this.
+        """
+        from torchrl.envs import ParallelEnv, SerialEnv
+
+        factories = self.sub_env_factories(num_envs, seed)
+        if num_envs == 1:
+            return factories[0]()
+        return (ParallelEnv if self.parallel else SerialEnv)(num_envs, factories)
 
     def sub_env_factories(self, num_envs: int, seed: int) -> list[Callable[[], Any]]:
         """One factory per sub-env (the same env by default; multi-task domains cycle tasks)."""

@@ -370,14 +370,6 @@ class PendulumDomain(PerturbationDomain):
         return TensorDictModule(net if net is not None else ResidualPolicyNet(), in_keys=["observation"],
                                 out_keys=["action"])
 
-    def make_env(self, criticality: nn.Module, *, mode: str = "guided", proposal: Any = None, seed: int = 0,
-                 num_envs: int = 1) -> Any:
-        """The perturbed env: one batched pendulum env under one ``CriticalPerturbation``."""
-        from torchrl.envs import TransformedEnv
-
-        from torchrl_crit.core.proposal import ProposalConfig
-        from torchrl_crit.transforms import CriticalPerturbation
-
-        return TransformedEnv(self.make_base_env(seed, num_envs), CriticalPerturbation(
-            self.space, criticality, proposal=proposal or ProposalConfig.value(), mode=mode, seed=seed,
-            in_keys=list(self.crit_state_keys)))
+    def make_batched_env(self, seed: int, num_envs: int) -> Any:
+        """The natively batched pendulum (:meth:`make_base_env`): no ``SerialEnv`` around it."""
+        return self.make_base_env(seed, num_envs)
