@@ -10,11 +10,15 @@ PYTHON312 := $(shell if python3.12 -c 'import sys' >/dev/null 2>&1; then command
 
 .PHONY: venv test test-fast run toy bench lint clean-venv
 
-$(VENV)/.installed: pyproject.toml constraints.txt
+# The LeRobot plugin (plugins/lerobot_policy_crit_routed) is a second distribution: LeRobot imports
+# policy plugins by distribution name, so stock lerobot-eval resolves policy type crit_routed.
+PLUGIN := plugins/lerobot_policy_crit_routed
+
+$(VENV)/.installed: pyproject.toml setup.py constraints.txt $(PLUGIN)/pyproject.toml
 	@if [ -z "$(PYTHON312)" ]; then echo "error: Python 3.12 not found (install python3.12 or 'pyenv install 3.12')" >&2; exit 1; fi
 	@[ -x "$(PY)" ] || "$(PYTHON312)" -m venv "$(VENV)"
 	$(PY) -m pip install -q --upgrade pip wheel
-	$(PY) -m pip install -c constraints.txt -e ".[$(EXTRAS)]"
+	$(PY) -m pip install -c constraints.txt -e ".[$(EXTRAS)]" -e $(PLUGIN)
 	$(PY) -m pip check
 	@touch $@
 
@@ -44,7 +48,7 @@ bench: venv
 	$(PY) benchmarks/go2.py
 
 lint: venv
-	$(PY) -m ruff check torchrl_crit lerobot_ext tests benchmarks recipes
+	$(PY) -m ruff check torchrl_crit lerobot_ext tests benchmarks recipes plugins
 
 clean-venv:
 	rm -rf $(VENV)

@@ -25,8 +25,8 @@ def main() -> None:
     """Time both variants and print a table."""
     import torch
 
-    from lerobot_ext.libero_env import official_initial_states
-    from lerobot_ext.libero_rollout import (
+    from lerobot_ext.libero.env import official_initial_states
+    from lerobot_ext.libero.rollout import (
         LiberoRolloutRunner,
         jobs_for_states,
         load_policy_with_processors,

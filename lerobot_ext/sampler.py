@@ -23,6 +23,7 @@ import torch
 from lerobot.datasets.sampler import EpisodeAwareSampler
 
 from lerobot_ext.selection import Selection
+from torchrl_crit.core.weights import frame_probabilities
 
 __all__ = ["WeightedEpisodeSampler", "episode_weights_for"]
 
@@ -91,34 +92,38 @@ class WeightedEpisodeSampler(EpisodeAwareSampler):
         if episode_indices_to_use is not None:
             used = np.zeros(len(from_i), dtype=bool)
             used[np.asarray(episode_indices_to_use, dtype=np.int64)] = True
-        lengths = to_i - drop_n_last_frames - (from_i + drop_n_first_frames)
-        used &= lengths > 0
-        self.used_episodes = np.flatnonzero(used)  # episode ids, aligned with self._starts
-        self._lengths = lengths[used]
+        starts = from_i + drop_n_first_frames
+        lengths = to_i - drop_n_last_frames - starts
+        used &= lengths > 0  # the parent's rule (it warns about and skips the others)
+        self.used_episodes = np.flatnonzero(used)  # episode ids of the frames drawn from
+        self.episode_starts = torch.as_tensor(starts[used])
+        self.episode_lengths = torch.as_tensor(lengths[used])
+        self.absolute_to_relative_idx = absolute_to_relative_idx
         weights = episode_weights or {}
         unknown = sorted(set(int(k) for k in weights) - set(range(len(from_i))))
         if unknown:
             raise ValueError(f"episode_weights name episodes {unknown[:10]} the dataset does not have")
-        w = np.asarray([float(weights.get(int(e), 0.0)) for e in self.used_episodes])
+        w = torch.as_tensor([float(weights.get(int(e), 0.0)) for e in self.used_episodes], dtype=torch.float64)
         if (w < 0).any():
             raise ValueError("episode weights must be >= 0")
-        frame_mass = w * self._lengths  # every frame of e weighs m_e
-        if frame_mass.sum() <= 0 and replay_fraction == 0.0:
+        if not bool((w > 0).any()) and replay_fraction == 0.0:
             raise ValueError("all episode weights are 0 and there is no replay: nothing to sample")
-        weighted = frame_mass / frame_mass.sum() if frame_mass.sum() > 0 else np.zeros_like(frame_mass)
-        uniform = self._lengths / self._lengths.sum()
-        self.episode_probs = torch.as_tensor((1 - replay_fraction) * weighted + replay_fraction * uniform)
+        # every frame of e weighs m_e, mixed with uniform replay (the core formula of both samplers)
+        self.episode_probs = frame_probabilities(w.log(), self.episode_lengths, replay_fraction=replay_fraction)
         self.replay_fraction = replay_fraction
 
     def _epoch_draws(self, epoch: int) -> torch.Tensor:
+        # the parent's (seed, epoch) generator: the one hook it offers for epoch-pure draws
         generator = self._epoch_generator(epoch)
-        episode = torch.multinomial(self.episode_probs, self._num_frames, replacement=True, generator=generator)
-        offset = (torch.rand(self._num_frames, dtype=torch.float64, generator=generator)
-                  * torch.as_tensor(self._lengths, dtype=torch.float64)[episode]).long()
-        return torch.as_tensor(self._starts)[episode] + offset
+        draws = len(self)  # as many draws as usable frames, like the parent
+        episode = torch.multinomial(self.episode_probs, draws, replacement=True, generator=generator)
+        offset = (torch.rand(draws, dtype=torch.float64, generator=generator)
+                  * self.episode_lengths.to(torch.float64)[episode]).long()
+        return self.episode_starts[episode] + offset
 
-    def _iter_epoch(self, epoch: int, start: int) -> Iterator[int]:
+    def _iter_epoch(self, epoch: int, start: int) -> Iterator[int]:  # the parent's per-epoch iteration hook
         frames = self._epoch_draws(epoch)
-        for k in range(start, self._num_frames):
+        mapping = self.absolute_to_relative_idx
+        for k in range(start, len(frames)):
             absolute = int(frames[k])
-            yield self._absolute_to_relative[absolute] if self._absolute_to_relative is not None else absolute
+            yield mapping[absolute] if mapping is not None else absolute

@@ -25,14 +25,14 @@ from collections.abc import Callable, Iterable, Sequence
 from dataclasses import asdict, dataclass, field
 from datetime import UTC, datetime
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any
 
 import numpy as np
 import torch
 
 from lerobot_ext.initial_state import EpisodeInitialStates
 from torchrl_crit.core.io import atomic_write_json
-from torchrl_crit.core.proposal import mixture_proposal
+from torchrl_crit.core.proposal import ProposalConfig, mixture_proposal
 
 __all__ = [
     "MANIFEST_NAME",
@@ -58,19 +58,17 @@ class SelectionConfig:
 
     Args:
         num_demos: demonstrations to draw (LIBERO: ~1,000).
-        epsilon: uniform floor of ``q`` (the paper gives 0.1 for its real-robot pool; LIBERO
-            does not state one, so the same value is used).
-        kappa: ``"identity"`` or ``"exp"``.
-        beta: temperature of ``kappa="exp"``.
+        proposal: ``epsilon`` (uniform floor of ``q``), ``kappa`` and ``beta`` of the mixture;
+            the gate, guard and value settings are per-step and do not apply to a one-shot draw.
         stratify: allocate draws per task in proportion to its demos.
         replacement: draw with replacement (multiplicities > 1 possible).
         seed: seed of the draws.
     """
 
     num_demos: int = 1000
-    epsilon: float = 0.1
-    kappa: Literal["identity", "exp"] = "identity"
-    beta: float = 1.0
+    # epsilon 0.1, not ProposalConfig's per-step 0.01: the paper gives 0.1 for its real-robot pool;
+    # LIBERO does not state one, so the same value is used
+    proposal: ProposalConfig = field(default_factory=lambda: ProposalConfig(epsilon=0.1))
     stratify: bool = True
     replacement: bool = True
     seed: int = 0
@@ -78,8 +76,10 @@ class SelectionConfig:
     def __post_init__(self) -> None:
         if self.num_demos < 1:
             raise ValueError("num_demos must be >= 1")
-        if not 0.0 < self.epsilon <= 1.0:
-            raise ValueError(f"epsilon must lie in (0, 1], got {self.epsilon}")
+        p = self.proposal
+        if p.kappa == "value" or any(v is not None for v in (p.gate_threshold, p.gate_ratio, p.guard_threshold)):
+            raise ValueError("demonstration selection uses only epsilon, kappa ('identity'/'exp') and beta of the "
+                             f"proposal; drop the per-step settings from {p}")
 
 
 @dataclass
@@ -230,17 +230,14 @@ def _allocate(total: int, sizes: Sequence[int]) -> np.ndarray:
 
 
 def demonstration_proposal(
-    scores: torch.Tensor, tasks: Sequence[str], *, epsilon: float, kappa: str = "identity",
-    beta: float = 1.0, stratify: bool = True,
+    scores: torch.Tensor, tasks: Sequence[str], *, proposal: ProposalConfig, stratify: bool = True,
 ) -> torch.Tensor:
     """``q(i)`` over all demos: per task ``(N_t / N) q_t(i)`` (stratified) or one mixture.
 
     Args:
         scores: ``C(s0)`` per demo, ``[N]``.
         tasks: task of each demo.
-        epsilon: uniform floor.
-        kappa: ``"identity"`` or ``"exp"``.
-        beta: temperature of ``"exp"``.
+        proposal: the mixture's ``epsilon`` (uniform floor), ``kappa`` and ``beta``.
         stratify: per-task stratification.
 
     Returns:
@@ -249,13 +246,14 @@ def demonstration_proposal(
     scores = torch.as_tensor(scores, dtype=torch.float64).reshape(-1)
     if len(tasks) != scores.numel():
         raise ValueError(f"{len(tasks)} tasks for {scores.numel()} scores: one task per demonstration")
+    mixture = {"epsilon": proposal.epsilon, "kappa": proposal.kappa, "beta": proposal.beta}
     if not stratify:
-        return mixture_proposal(scores, epsilon=epsilon, kappa=kappa, beta=beta)
+        return mixture_proposal(scores, **mixture)
     q = torch.zeros_like(scores)
     n = scores.numel()
     for members in _task_groups(tasks).values():
         idx = torch.as_tensor(members)
-        q_t = mixture_proposal(scores[idx], epsilon=epsilon, kappa=kappa, beta=beta)
+        q_t = mixture_proposal(scores[idx], **mixture)
         q[idx] = (len(members) / n) * q_t  # q(i) = (N_t / N) q_t(i)
     return q
 
@@ -341,8 +339,7 @@ def select_demonstrations(
     scores = torch.as_tensor(scores, dtype=torch.float64).reshape(-1).detach()
     if scores.numel() != len(pool):
         raise ValueError(f"{scores.numel()} scores for {len(pool)} demonstrations")
-    q = demonstration_proposal(scores, pool.task, epsilon=config.epsilon, kappa=config.kappa,
-                               beta=config.beta, stratify=config.stratify)
+    q = demonstration_proposal(scores, pool.task, proposal=config.proposal, stratify=config.stratify)
     generator = torch.Generator().manual_seed(config.seed)
     if config.stratify:
         within = {t: q[torch.as_tensor(m)] / q[torch.as_tensor(m)].sum() for t, m in _task_groups(pool.task).items()}

@@ -1,5 +1,5 @@
 """End to end on a real MuJoCo env: collect guided and uniform rollouts with TorchRL collectors,
-store them, sample by episode weight, take AWAC+BC steps, and route between two policies."""
+store them, sample by episode weight, take AWR-BC steps, and route between two policies."""
 
 import copy
 
@@ -15,7 +15,7 @@ from torchrl.modules import ProbabilisticActor, TanhNormal
 
 from torchrl_crit import (
     ApplyPerturbation,
-    AWACBCLoss,
+    AWRBCLoss,
     CriticalityMLP,
     CriticalPerturbation,
     EpisodeWeightSampler,
@@ -114,9 +114,9 @@ def test_collect_store_sample_finetune_route(tmp_path):
     heavy, light = stored > stored.median(), stored < stored.median()
     assert counts[heavy.numpy()].sum() > counts[light.numpy()].sum()
 
-    # AWAC + BC steps on W-sampled batches lower the loss on a held-out batch
+    # AWR-BC steps on W-sampled batches lower the loss on a held-out batch
     base_actor = copy.deepcopy(actor)
-    loss_fn = AWACBCLoss(actor, value, lambda_aw=1.0, lambda_bc=1.0, lambda_v=1.0, beta=1.0)
+    loss_fn = AWRBCLoss(actor, value, lambda_aw=1.0, lambda_bc=1.0, lambda_v=1.0, beta=1.0)
     optim = torch.optim.Adam(loss_fn.parameters(), lr=3e-3)
     held_out = rb.sample(512)
 

@@ -31,6 +31,7 @@ from lerobot_ext.selection import (  # noqa: E402
     select_demonstrations,
 )
 from lerobot_ext.weighting import CritSampleWeighter  # noqa: E402
+from torchrl_crit.core.proposal import ProposalConfig  # noqa: E402
 
 TASKS = ["pick the cube", "place the cube", "push the button"]
 FRAMES = 6
@@ -98,20 +99,20 @@ def test_initial_states_errors_and_table(dataset):
 def test_q_matches_formula_with_stratification():
     scores = torch.tensor([0.1, 0.9, 0.5, 0.2, 0.2, 0.8], dtype=torch.float64)
     tasks = ["a", "a", "a", "b", "b", "b"]
-    q = demonstration_proposal(scores, tasks, epsilon=0.2)
+    q = demonstration_proposal(scores, tasks, proposal=ProposalConfig(epsilon=0.2))
     # task a: q_a = 0.2/3 + 0.8 * c / 1.5 ; weight N_a / N = 1/2
     expected_a = 0.5 * (0.2 / 3 + 0.8 * scores[:3] / 1.5)
     expected_b = 0.5 * (0.2 / 3 + 0.8 * scores[3:] / 1.2)
     torch.testing.assert_close(q, torch.cat([expected_a, expected_b]))
-    flat = demonstration_proposal(scores, tasks, epsilon=0.2, stratify=False)
+    flat = demonstration_proposal(scores, tasks, proposal=ProposalConfig(epsilon=0.2), stratify=False)
     torch.testing.assert_close(flat, 0.2 / 6 + 0.8 * scores / scores.sum())
 
 
 def test_selection_frequencies_and_task_shares(dataset):
     pool = extract_initial_states(dataset)
     scores = torch.linspace(0.05, 0.95, 12, dtype=torch.float64)
-    sel = select_demonstrations(pool, scores, SelectionConfig(num_demos=30_000, epsilon=0.1, seed=1))
-    q = demonstration_proposal(scores, pool.task, epsilon=0.1)
+    sel = select_demonstrations(pool, scores, SelectionConfig(num_demos=30_000, seed=1))
+    q = demonstration_proposal(scores, pool.task, proposal=ProposalConfig(epsilon=0.1))
     counts = np.zeros(12)
     counts[sel.episode_index] = sel.multiplicity
     # stratification: every task gets its share (1/3) of the draws exactly
@@ -121,7 +122,7 @@ def test_selection_frequencies_and_task_shares(dataset):
         assert stats.chisquare(counts[t::3], expected).pvalue > 0.001
     torch.testing.assert_close(torch.as_tensor(sel.q), q[sel.episode_index])
     torch.testing.assert_close(torch.as_tensor(sel.weight), (1 / 12) / q[sel.episode_index])
-    again = select_demonstrations(pool, scores, SelectionConfig(num_demos=30_000, epsilon=0.1, seed=1))
+    again = select_demonstrations(pool, scores, SelectionConfig(num_demos=30_000, seed=1))
     assert np.array_equal(again.multiplicity, sel.multiplicity)
 
 
@@ -327,7 +328,10 @@ def _threshold_model():
 
 
 def test_routed_policy_decisions_queues_and_round_trip(tmp_path):
-    from lerobot_ext.routed_policy import CritRoutedConfig, CritRoutedPolicy
+    from lerobot_ext.policies.crit_routed.modeling_crit_routed import (
+        CritRoutedConfig,
+        CritRoutedPolicy,
+    )
 
     base, fine = _tiny_act(0), _tiny_act(1)
     policy = CritRoutedPolicy(CritRoutedConfig(tau=0.5, state_feature="observation.environment_state"),
@@ -360,8 +364,41 @@ def test_routed_policy_decisions_queues_and_round_trip(tmp_path):
     torch.testing.assert_close(loaded.select_action(batch), policy.select_action(batch))
 
 
+_STOCK_FACTORY = """
+import sys
+from lerobot.utils.import_utils import register_third_party_plugins
+from lerobot.configs.policies import PreTrainedConfig
+from lerobot.policies.factory import get_policy_class
+assert not any(m.startswith("lerobot_ext") for m in sys.modules)  # nothing of ours imported by hand
+register_third_party_plugins()  # what lerobot-eval / lerobot-train do first
+config = PreTrainedConfig.from_pretrained(sys.argv[1])  # what --policy.path=<dir> does
+policy = get_policy_class(config.type).from_pretrained(sys.argv[1], config=config)
+print("RESOLVED", type(policy).__module__, type(policy).__name__, config.tau, config.base_type)
+"""
+
+
+def test_stock_lerobot_factory_resolves_a_saved_crit_routed_policy(tmp_path):
+    """LeRobot's own plugin discovery and factory, in a fresh process, load ``crit_routed``."""
+    import subprocess
+    import sys
+
+    from lerobot_ext.policies.crit_routed.modeling_crit_routed import (
+        CritRoutedConfig,
+        CritRoutedPolicy,
+    )
+
+    policy = CritRoutedPolicy(CritRoutedConfig(tau=0.3, state_feature="observation.environment_state"),
+                              base_policy=_tiny_act(0), finetuned_policy=_tiny_act(1), criticality=_threshold_model())
+    policy.save_pretrained(tmp_path / "routed")
+    result = subprocess.run([sys.executable, "-c", _STOCK_FACTORY, str(tmp_path / "routed")], capture_output=True,
+                            text=True, timeout=300)
+    assert result.returncode == 0, result.stderr[-3000:]
+    resolved = [line.split()[1:] for line in result.stdout.splitlines() if line.startswith("RESOLVED")]
+    assert resolved == [["lerobot_ext.policies.crit_routed.modeling_crit_routed", "CritRoutedPolicy", "0.3", "act"]]
+
+
 def test_tau_per_suite():
-    from lerobot_ext.routed_policy import tau_per_suite
+    from lerobot_ext.policies.crit_routed.modeling_crit_routed import tau_per_suite
 
     sweeps = tau_per_suite({
         "libero_10": {"criticality": [0.95, 0.2], "base_failed": [1, 0], "finetuned_failed": [0, 1]},
@@ -380,7 +417,7 @@ def test_lerobot_crit_train_with_act_follows_manifest_weights(tmp_path):
     source = build_dataset(tmp_path / "src", episodes=6, repo_id="local/crit_src", image=False)
     pool = extract_initial_states(source)
     sel = select_demonstrations(pool, torch.tensor([0.01, 0.01, 0.9, 0.9, 0.5, 0.01]),
-                                SelectionConfig(num_demos=40, epsilon=0.05, stratify=False, seed=0), dataset=source)
+                                SelectionConfig(num_demos=40, proposal=ProposalConfig(epsilon=0.05), stratify=False, seed=0), dataset=source)
     curated_root = tmp_path / "curated"
     write_curated_dataset(source, sel, curated_root, repo_id="local/crit_curated")
     trace = tmp_path / "trace.txt"

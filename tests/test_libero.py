@@ -15,10 +15,10 @@ pytest.importorskip("libero.libero")
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 from lerobot_ext.initial_state import extract_initial_states  # noqa: E402
-from lerobot_ext.libero_demos import ScriptedPickPlace, record_demonstrations  # noqa: E402
-from lerobot_ext.libero_env import CritLiberoEnv, official_initial_states  # noqa: E402
-from lerobot_ext.libero_pool import InitialStatePool, audit_pool, generate_initial_state_pool  # noqa: E402
-from lerobot_ext.libero_rollout import (  # noqa: E402
+from lerobot_ext.libero.demos import ScriptedPickPlace, record_demonstrations  # noqa: E402
+from lerobot_ext.libero.env import CritLiberoEnv, official_initial_states  # noqa: E402
+from lerobot_ext.libero.pool import InitialStatePool, audit_pool, generate_initial_state_pool  # noqa: E402
+from lerobot_ext.libero.rollout import (  # noqa: E402
     LiberoRolloutRunner,
     jobs_for_states,
     load_policy_with_processors,
@@ -129,7 +129,7 @@ def test_rollout_runner_records_two_tasks_and_resumes(tmp_path):
 @pytest.mark.skipif(not BASELINE.exists(), reason="recipes/libero/baseline not built")
 def test_tiny_libero_recipe_end_to_end(tmp_path):
     out = tmp_path / "run"
-    cmd = [sys.executable, "-m", "lerobot_ext.libero_recipe", f"--config_path={REPO / 'recipes/libero/tiny.yaml'}",
+    cmd = [sys.executable, "-m", "lerobot_ext.libero.recipe", f"--config_path={REPO / 'recipes/libero/tiny.yaml'}",
            f"--output_dir={out}", f"--policy.path={BASELINE}", f"--demos.root={REPO / 'recipes/libero/baseline_demos'}"]
     env = {**os.environ, "HF_HUB_OFFLINE": "1", "HF_DATASETS_OFFLINE": "1", "OMP_NUM_THREADS": "1"}
     result = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=1800, cwd=REPO)

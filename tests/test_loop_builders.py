@@ -5,7 +5,13 @@ from pathlib import Path
 import pytest
 from omegaconf import OmegaConf
 
-from torchrl_crit.evolve.builders import DOMAINS, make_collector, make_domain, make_proposal, register_domain
+from torchrl_crit.evolve.builders import (
+    DOMAINS,
+    make_collector,
+    make_domain,
+    make_proposal,
+    register_domain,
+)
 
 pytest.importorskip("mujoco")
 RECIPES = Path(__file__).resolve().parents[1] / "recipes"
@@ -56,7 +62,7 @@ def test_make_loss_offline_ppo_writes_behaviour_log_prob_task_ids_and_task_weigh
 
     from torchrl_crit.domains.maniskill import ManiSkillConfig, ManiSkillDomain
     from torchrl_crit.evolve.builders import make_loss
-    from torchrl_crit.objectives import AWACBCLoss, OfflinePPOLoss
+    from torchrl_crit.objectives import AWRBCLoss, OfflinePPOLoss
 
     domain = ManiSkillDomain(ManiSkillConfig(force_scale=0.0))
     actor, value = domain.make_actor((16,)), domain.make_value((16,))
@@ -78,8 +84,8 @@ def test_make_loss_offline_ppo_writes_behaviour_log_prob_task_ids_and_task_weigh
     torch.testing.assert_close(torch.tensor(meta["task_weights"]), torch.tensor([2 / 1.1, 0.2 / 1.1]))
     out = loss(data.clone())
     assert torch.isfinite(out["loss_policy"] + out["loss_bc"] + out["loss_value"])
-    awac, _, _ = make_loss(OmegaConf.load(RECIPES / "maniskill/loss/awac_bc.yaml"), actor, value, domain, data, actor,
+    awac, _, _ = make_loss(OmegaConf.load(RECIPES / "maniskill/loss/awr_bc.yaml"), actor, value, domain, data, actor,
                         episode_id=episode_id)
-    assert isinstance(awac, AWACBCLoss)
+    assert isinstance(awac, AWRBCLoss)
     with pytest.raises(ValueError, match="loss.type must be"):
         make_loss(OmegaConf.create({"type": "sac"}), actor, value, domain, data, actor, episode_id=episode_id)

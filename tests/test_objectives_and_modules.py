@@ -1,4 +1,4 @@
-"""AWACBCLoss values and gradients; RoutedPolicy decisions."""
+"""AWRBCLoss values and gradients; RoutedPolicy decisions."""
 
 import math
 
@@ -9,7 +9,7 @@ from tensordict.nn import NormalParamExtractor, TensorDictModule
 from torch import nn
 from torchrl.modules import ProbabilisticActor, TanhNormal
 
-from torchrl_crit import AWACBCLoss, RoutedPolicy, keys, monte_carlo_return
+from torchrl_crit import AWRBCLoss, RoutedPolicy, keys, monte_carlo_return
 
 
 class _Affine(nn.Module):
@@ -49,7 +49,7 @@ def _batch():
 
 
 def test_loss_matches_hand_computation():
-    loss = AWACBCLoss(_normal_actor(), _value(), lambda_aw=0.7, lambda_bc=0.3, lambda_v=2.0, beta=0.5)
+    loss = AWRBCLoss(_normal_actor(), _value(), lambda_aw=0.7, lambda_bc=0.3, lambda_v=2.0, beta=0.5)
     out = loss(_batch())
     obs = torch.tensor([1.0, 0.0, -1.0])
     act = torch.tensor([1.5, 0.5, -2.0])
@@ -68,7 +68,7 @@ def test_loss_matches_hand_computation():
 
 def test_gradients_flow_only_where_intended():
     actor, value = _normal_actor(), _value()
-    loss = AWACBCLoss(actor, value)
+    loss = AWRBCLoss(actor, value)
     out = loss(_batch())
     out["loss_policy"].backward()
     assert all(p.grad is not None for p in actor.parameters())
@@ -81,8 +81,8 @@ def test_gradients_flow_only_where_intended():
 
 def test_large_beta_reduces_to_bc():
     batch = _batch()
-    awac = AWACBCLoss(_normal_actor(), _value(), lambda_aw=0.6, lambda_bc=0.4, beta=1e9)(batch)
-    bc = AWACBCLoss(_normal_actor(), _value(), lambda_aw=0.0, lambda_bc=1.0)(batch)
+    awac = AWRBCLoss(_normal_actor(), _value(), lambda_aw=0.6, lambda_bc=0.4, beta=1e9)(batch)
+    bc = AWRBCLoss(_normal_actor(), _value(), lambda_aw=0.0, lambda_bc=1.0)(batch)
     assert awac["loss_policy"].item() == pytest.approx(bc["loss_policy"].item(), rel=1e-6)
 
 
@@ -97,7 +97,7 @@ def test_tanh_normal_actor_and_aux_term():
         aux_calls.append(1)
         return td["observation"].pow(2).mean(), {"aux_metric": torch.tensor(1.0)}
 
-    loss = AWACBCLoss(actor, value, lambda_aux=0.5, aux_loss=aux)
+    loss = AWRBCLoss(actor, value, lambda_aux=0.5, aux_loss=aux)
     td = TensorDict({"observation": torch.randn(8, 3), "action": torch.rand(8, 2) * 1.8 - 0.9,
                      "value_target": torch.randn(8, 1)}, [8])
     out = loss(td)
@@ -105,11 +105,11 @@ def test_tanh_normal_actor_and_aux_term():
     with pytest.raises(ValueError, match="not finite"):
         loss(td.set("action", torch.full((8, 2), float("nan"))))
     with pytest.raises(ValueError, match="aux_loss"):
-        AWACBCLoss(actor, value, lambda_aux=1.0)
+        AWRBCLoss(actor, value, lambda_aux=1.0)
 
 
 def test_set_keys():
-    loss = AWACBCLoss(_normal_actor(), _value())
+    loss = AWRBCLoss(_normal_actor(), _value())
     loss.set_keys(value_target="return")
     td = _batch().rename_key_("value_target", "return")
     assert torch.isfinite(loss(td)["loss_value"])
@@ -181,8 +181,8 @@ def test_filter_crashes_drops_crash_transitions_from_imitation():
     actor, value = _tanh_actor(), TensorDictModule(nn.Linear(3, 1), in_keys=["observation"], out_keys=["state_value"])
     td = TensorDict({"observation": torch.randn(8, 3), "action": torch.rand(8, 2) * 1.8 - 0.9,
                      "value_target": torch.zeros(8, 1), "crash": torch.ones(8, dtype=torch.bool)}, [8])
-    assert AWACBCLoss(actor, value, filter_crashes=True).policy_loss(td)[0].item() == 0.0
-    assert AWACBCLoss(actor, value).policy_loss(td)[0].item() != 0.0
+    assert AWRBCLoss(actor, value, filter_crashes=True).policy_loss(td)[0].item() == 0.0
+    assert AWRBCLoss(actor, value).policy_loss(td)[0].item() != 0.0
 
 
 def test_crash_steps_flags_the_last_steps_of_failed_episodes():

@@ -17,7 +17,7 @@ _LAZY = {
     "CriticalPerturbation": "torchrl_crit.transforms",
     "EpisodeWeightSampler": "torchrl_crit.samplers",
     "assign_episode_log_weight": "torchrl_crit.samplers",
-    "AWACBCLoss": "torchrl_crit.objectives",
+    "AWRBCLoss": "torchrl_crit.objectives",
     "CrashHingeRepulsion": "torchrl_crit.objectives",
     "OfflinePPOLoss": "torchrl_crit.objectives",
     "task_weights_from_failures": "torchrl_crit.objectives",

@@ -18,6 +18,7 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
 from torchrl_crit.core import keys
+from torchrl_crit.core.routing import route
 
 __all__ = ["RoutedPolicy"]
 
@@ -84,7 +85,7 @@ class RoutedPolicy(TensorDictModuleBase):
                 f"RoutedPolicy needs {self.criticality_key!r} in the tensordict: wrap the env with "
                 "CriticalPerturbation (which writes the max criticality of each state)"
             )
-        use_finetuned = (criticality >= self.tau).reshape(tensordict.batch_size)
+        use_finetuned = route(criticality, self.tau).reshape(tensordict.batch_size)
         base_out = self.base_policy(tensordict.copy())
         fine_out = self.finetuned_policy(tensordict.copy())
         for key in self.merge_keys:

@@ -1,4 +1,4 @@
-r"""The paper's offline finetuning objectives: AWAC + BC + value (Go2), offline PPO (ManiSkill).
+r"""The paper's offline finetuning objectives: advantage-weighted BC + value (Go2), offline PPO (ManiSkill).
 
 .. math::
 
@@ -7,8 +7,11 @@ r"""The paper's offline finetuning objectives: AWAC + BC + value (Go2), offline 
         + \lambda_{aux} \mathcal{L}_{aux},
     \qquad \omega(A)_i = N \frac{\exp(A_i / \beta)}{\sum_j \exp(A_j / \beta)}
 
-with ``A = R - V(s)`` (value detached) and ``R`` the return. ``omega`` is the AWAC weight
-normalised over the batch; the factor ``N`` makes its batch mean 1, so ``lambda_aw`` and
+with ``A = R - V(s)`` (value detached) and ``R`` the Monte-Carlo return. The paper calls this
+"AWAC + BC", but no Q function is learned: the advantage comes from returns and a state value,
+which is AWR's estimator (Peng et al. 2019, "Advantage-Weighted Regression"), hence
+:class:`AWRBCLoss`; AWAC (Nair et al. 2020) would learn ``Q(s, a)``. ``omega`` is the
+exponentiated advantage normalised over the batch; the factor ``N`` makes its batch mean 1, so ``lambda_aw`` and
 ``lambda_bc`` weigh the two terms on the same scale and ``beta -> inf`` gives
 ``-(lambda_aw + lambda_bc) E[log pi]``, plain BC. Transitions are drawn by episode weight
 (:class:`~torchrl_crit.samplers.EpisodeWeightSampler`); the loss itself is unweighted.
@@ -27,7 +30,7 @@ from torchrl.objectives import LossModule
 from torchrl.objectives.value.functional import reward2go
 
 __all__ = [
-    "AWACBCLoss",
+    "AWRBCLoss",
     "CrashHingeRepulsion",
     "OfflinePPOLoss",
     "crash_steps",
@@ -78,7 +81,7 @@ def crash_steps(episode_id: torch.Tensor, terminated: torch.Tensor, k: int) -> t
         k: transitions flagged per failure (``k <= 0``: none).
 
     Returns:
-        ``[N]`` bool, the ``crash`` key :class:`AWACBCLoss` reads with ``filter_crashes``.
+        ``[N]`` bool, the ``crash`` key :class:`AWRBCLoss` reads with ``filter_crashes``.
 
     Examples:
         >>> crash_steps(torch.tensor([0, 0, 0, 1, 1]), torch.tensor([0, 0, 1, 0, 0]), 2).tolist()
@@ -95,8 +98,8 @@ def crash_steps(episode_id: torch.Tensor, terminated: torch.Tensor, k: int) -> t
     return crash
 
 
-class AWACBCLoss(LossModule):
-    """AWAC + BC + value loss of the paper, with an optional auxiliary term.
+class AWRBCLoss(LossModule):
+    """Advantage-weighted (AWR-style) BC + value loss (the paper's "AWAC + BC"), with an optional auxiliary term.
 
     Args:
         actor_network: a TorchRL ``ProbabilisticActor`` (e.g. TanhNormal) with ``get_dist``.
@@ -107,7 +110,7 @@ class AWACBCLoss(LossModule):
         lambda_bc: weight of the behaviour-cloning anchor (the trust region).
         lambda_v: weight of the value loss.
         lambda_aux: weight of the auxiliary term.
-        beta: AWAC temperature; larger is closer to plain BC.
+        beta: temperature of ``exp(A / beta)``; larger is closer to plain BC.
         aux_loss: ``fn(tensordict) -> (loss, metadata)`` for a domain term (e.g. crash hinge).
         max_weight: optional cap on ``omega`` (after normalisation).
 
@@ -119,7 +122,7 @@ class AWACBCLoss(LossModule):
         ...                        in_keys=["observation"], out_keys=["loc", "scale"])
         >>> actor = ProbabilisticActor(net, in_keys=["loc", "scale"], distribution_class=TanhNormal)
         >>> value = TensorDictModule(nn.Linear(3, 1), in_keys=["observation"], out_keys=["state_value"])
-        >>> loss = AWACBCLoss(actor, value, beta=1.0)
+        >>> loss = AWRBCLoss(actor, value, beta=1.0)
         >>> td = TensorDict({"observation": torch.randn(5, 3), "action": torch.rand(5, 2) * 1.8 - 0.9,
         ...                  "value_target": torch.randn(5, 1)}, [5])
         >>> sorted(k for k in loss(td).keys() if k.startswith("loss_"))

@@ -25,6 +25,7 @@ from torchrl.data.replay_buffers import Sampler
 
 from torchrl_crit.core import keys
 from torchrl_crit.core.io import atomic_torch_save
+from torchrl_crit.core.weights import frame_probabilities
 
 __all__ = ["EPISODE_FINAL_LOG_WEIGHT", "EpisodeWeightSampler", "assign_episode_log_weight"]
 
@@ -143,7 +144,7 @@ class EpisodeWeightSampler(Sampler):
             log_w = self._log_weight[:size]
             if log_w.numel() < size or not torch.isfinite(log_w).all():
                 raise RuntimeError("some stored transitions have no log weight: extend through the buffer")
-            self._probs = torch.softmax(log_w, 0)  # W_e / sum W, stable for log W far apart
+            self._probs = frame_probabilities(log_w)  # W_e / sum W, stable for log W far apart
             self._cdf = torch.cumsum(self._probs, 0)
             self._cdf[-1] = 1.0  # guard rounding so a uniform draw in [0, 1) always lands
 

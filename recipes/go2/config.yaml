@@ -7,7 +7,7 @@ defaults:
   - perturbation: bump_grid
   - criticality: go2
   - collector: serial
-  - loss: awac_bc
+  - loss: awr_bc
   - optim: adam
   - loop: quick
   - eval: quick

@@ -5,7 +5,7 @@ defaults:
   - perturbation: push_grid
   - criticality: mlp
   - collector: serial
-  - loss: awac_bc
+  - loss: awr_bc
   - optim: adam
   - loop: quick
   - eval: quick

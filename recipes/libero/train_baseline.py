@@ -14,11 +14,11 @@ import shutil
 import time
 from pathlib import Path
 
-from lerobot_ext.libero_demos import ScriptedPickPlace, record_demonstrations
-from lerobot_ext.libero_env import official_initial_states
-from lerobot_ext.libero_pool import generate_initial_state_pool
-from lerobot_ext.libero_recipe import RolloutConfig, _train, make_runner
-from lerobot_ext.libero_rollout import jobs_for_states
+from lerobot_ext.libero.demos import ScriptedPickPlace, record_demonstrations
+from lerobot_ext.libero.env import official_initial_states
+from lerobot_ext.libero.pool import generate_initial_state_pool
+from lerobot_ext.libero.recipe import RolloutConfig, _train, make_runner
+from lerobot_ext.libero.rollout import jobs_for_states
 
 TASKS = [("libero_object", 0), ("libero_object", 5)]
 ACT_ARGS = ["--policy.type=act", "--policy.dim_model=128", "--policy.n_heads=4", "--policy.dim_feedforward=256",

@@ -2,7 +2,7 @@
 # Needs the maniskill extra and a Vulkan device: scripts/install_vulkan.sh (Mesa 25 lavapipe on Debian 12).
 # Baseline: baseline.pt from train_baseline.py (scripted StackCube and PegInsertionSide experts, one
 # multi-task policy, BC + 3 DAgger rounds). Finetuning: offline PPO + BC anchor + value loss with per-task
-# weights (loss=offline_ppo; loss=awac_bc for the Go2 objective).
+# weights (loss=offline_ppo; loss=awr_bc for the Go2 objective).
 # env=both (default) rolls out both tasks (sub-env i runs tasks[i % 2]); env=stackcube only StackCube.
 defaults:
   - env: both

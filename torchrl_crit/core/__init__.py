@@ -71,6 +71,7 @@ from torchrl_crit.core.weights import (
     accumulate_log_weight,
     effective_sample_size,
     episode_log_weights,
+    frame_probabilities,
     normalized_weights,
 )
 
@@ -106,6 +107,7 @@ __all__ = [
     "draw_from_proposal",
     "effective_sample_size",
     "episode_log_weights",
+    "frame_probabilities",
     "expected_calibration_error",
     "failure_rate",
     "fit_criticality",

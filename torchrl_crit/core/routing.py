@@ -18,7 +18,7 @@ from typing import Any
 import numpy as np
 import torch
 
-__all__ = ["DEFAULT_THRESHOLDS", "RoutingSweep", "route", "sweep_routing_threshold"]
+__all__ = ["DEFAULT_THRESHOLDS", "RoutingSweep", "best_threshold", "route", "sweep_routing_threshold"]
 
 #: Default grid of thresholds: 0, 0.05, ..., 1 (tau = 0 always routes to the finetuned policy).
 DEFAULT_THRESHOLDS = tuple(round(0.05 * i, 2) for i in range(21))
@@ -27,6 +27,24 @@ DEFAULT_THRESHOLDS = tuple(round(0.05 * i, 2) for i in range(21))
 def route(criticality: torch.Tensor, tau: float) -> torch.Tensor:
     """Bool mask: ``True`` where the finetuned policy acts (``criticality >= tau``)."""
     return criticality >= tau
+
+
+def best_threshold(thresholds: Any, failure_rates: Any) -> int:
+    """Index of the threshold of lowest routed failure rate; the smallest such threshold on ties.
+
+    The one rule that picks ``tau``, from validation records (:func:`sweep_routing_threshold`)
+    or from routed rollouts per threshold (the TorchRL loop).
+
+    Examples:
+        >>> best_threshold([0.5, 0.0, 1.0], [0.1, 0.1, 0.3])
+        1
+    """
+    grid = np.asarray(thresholds, dtype=np.float64).reshape(-1)
+    rates = np.asarray(failure_rates, dtype=np.float64).reshape(-1)
+    if grid.size == 0 or grid.size != rates.size:
+        raise ValueError(f"need one failure rate per threshold, got {grid.size} thresholds and {rates.size} rates")
+    order = np.lexsort((grid, rates))  # by rate, then by threshold
+    return int(order[0])
 
 
 @dataclass(frozen=True)
@@ -118,7 +136,7 @@ def sweep_routing_threshold(
     routed_to_ft = crit[None, :] >= grid[:, None]  # [T, N]
     routed_failed = np.where(routed_to_ft, fine[None, :], base[None, :])
     rates = (routed_failed * weight[None, :]).mean(1)  # (1/N) sum_i W_i f_i(tau)
-    best = int(np.argmin(rates))  # first minimiser of the sorted grid = smallest tau on ties
+    best = best_threshold(grid, rates)
     return RoutingSweep(
         tau=float(grid[best]),
         failure_rate=float(rates[best]),

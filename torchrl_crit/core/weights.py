@@ -15,6 +15,7 @@ __all__ = [
     "accumulate_log_weight",
     "effective_sample_size",
     "episode_log_weights",
+    "frame_probabilities",
     "normalized_weights",
 ]
 
@@ -105,3 +106,47 @@ def effective_sample_size(log_weight: torch.Tensor) -> float:
     lse = torch.logsumexp(log_weight, 0)
     lse2 = torch.logsumexp(2 * log_weight, 0)
     return float(math.exp(2 * lse.item() - lse2.item()))
+
+
+def frame_probabilities(log_weight: torch.Tensor, lengths: torch.Tensor | None = None, *,
+                        replay_fraction: float = 0.0) -> torch.Tensor:
+    r"""Probability of drawing a frame of each unit (an episode of ``L_e`` frames, or one transition).
+
+    Every frame of unit ``e`` weighs ``W_e``; a share ``rho`` of the draws is uniform over frames:
+
+    .. math::
+
+        p_e = (1 - \rho)\, \frac{L_e W_e}{\sum_f L_f W_f} + \rho\, \frac{L_e}{\sum_f L_f}
+            = (1 - \rho)\, \mathrm{softmax}_e(\log W_e + \log L_e) + \rho\, \frac{L_e}{\sum_f L_f}
+
+    The softmax keeps ``log W`` values thousands apart finite. Shared by the TorchRL replay
+    sampler (one unit per transition, ``L = 1``) and LeRobot's weighted episode sampler.
+
+    Args:
+        log_weight: ``log W_e`` per unit, ``[E]`` (``-inf``: weight 0).
+        lengths: frames per unit ``L_e``, ``[E]`` (default 1).
+        replay_fraction: ``rho`` in ``[0, 1)``.
+
+    Returns:
+        ``[E]`` float64 probabilities summing to 1.
+
+    Examples:
+        >>> frame_probabilities(torch.tensor([0.0, float("-inf")]), torch.tensor([2, 2]), replay_fraction=0.5)
+        tensor([0.7500, 0.2500], dtype=torch.float64)
+    """
+    if not 0.0 <= replay_fraction < 1.0:
+        raise ValueError(f"replay_fraction must lie in [0, 1), got {replay_fraction}")
+    log_mass = log_weight.to(torch.float64)
+    if lengths is not None:
+        lengths = torch.as_tensor(lengths, dtype=torch.float64)
+        log_mass = log_mass + lengths.log()
+    if not bool(torch.isfinite(log_mass).any()):
+        if replay_fraction == 0.0:
+            raise ValueError("every weight is 0 and there is no replay: nothing to sample")
+        weighted = torch.zeros_like(log_mass)
+    else:
+        weighted = torch.softmax(log_mass, 0)
+    if replay_fraction == 0.0:
+        return weighted
+    uniform = lengths / lengths.sum() if lengths is not None else torch.full_like(log_mass, 1 / log_mass.numel())
+    return (1 - replay_fraction) * weighted + replay_fraction * uniform

@@ -26,7 +26,7 @@ from torchrl_crit.core.labels import episode_failed
 from torchrl_crit.core.proposal import ProposalConfig
 from torchrl_crit.domains.base import PerturbationDomain
 from torchrl_crit.objectives import (
-    AWACBCLoss,
+    AWRBCLoss,
     CrashHingeRepulsion,
     OfflinePPOLoss,
     task_weights_from_failures,
@@ -169,23 +169,26 @@ class LossSetup(NamedTuple):
 
 def make_loss(loss: DictConfig, actor: nn.Module, value: nn.Module, domain: PerturbationDomain,
               data: TensorDictBase, start: nn.Module, *, episode_id: torch.Tensor) -> LossSetup:
-    """The finetuning objective of the ``loss`` group: ``type`` awac_bc (default) or offline_ppo.
+    """The finetuning objective of the ``loss`` group: ``type`` awr_bc (default) or offline_ppo.
+
+    ``awac_bc``, the name configs used before the objective was named for what it computes (the
+    advantage is from Monte-Carlo returns: AWR-style), is read as ``awr_bc``.
 
     ``episode_id`` numbers the (time-ordered) episodes of ``data``. ``data`` is not changed:
     ``offline_ppo`` returns a shallow copy with the keys it reads added (``action_log_prob``,
     ``log pi_old`` of the starting policy, and ``task_id``) and sets per-task weights from the
     episodes' failure rates (in the metadata).
     """
-    kind = loss.get("type", "awac_bc")
-    if kind == "awac_bc":
+    kind = loss.get("type", "awr_bc")
+    if kind in ("awr_bc", "awac_bc"):  # awac_bc: saved run configs of earlier versions
         lambda_aux = float(loss.get("lambda_aux", 0.0))
-        return LossSetup(AWACBCLoss(
+        return LossSetup(AWRBCLoss(
             actor, value, lambda_aw=loss.lambda_aw, lambda_bc=loss.lambda_bc, lambda_v=loss.lambda_v,
             beta=loss.beta, filter_crashes=bool(loss.get("filter_crashes", False)), lambda_aux=lambda_aux,
             aux_loss=CrashHingeRepulsion(actor, margin=float(loss.get("hinge_margin", 0.5))) if lambda_aux > 0 else None,
         ), data, {})
     if kind != "offline_ppo":
-        raise ValueError(f"loss.type must be 'awac_bc' or 'offline_ppo', got {kind!r}")
+        raise ValueError(f"loss.type must be 'awr_bc' or 'offline_ppo', got {kind!r}")
     data = data.copy()
     with torch.no_grad():
         log_prob = torch.cat([start.get_dist(chunk.copy()).log_prob(chunk["action"]).reshape(chunk.numel(), -1).sum(-1)

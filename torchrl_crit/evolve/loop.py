@@ -7,7 +7,7 @@ Units (each resumable, see :class:`~torchrl_crit.evolve.rundir.RunDir`):
    first criticality model (best validation AP);
 3. ``baseline_eval``: IS evaluation with that model plus uniform episodes on shared seeds;
 4. per arm (``guided``, ``control``) and round ``r``: ``collect`` (guided: the eps-mixture
-   proposal; control: uniform), ``finetune`` (AWAC + BC from the previous round's policy on all
+   proposal; control: uniform), ``finetune`` (AWR-style BC from the previous round's policy on all
    rounds merged, transitions drawn by episode weight), ``eval`` (IS + shared-seed episodes);
    the guided arm re-fits the criticality model on the fresh uniform evaluation rollouts of its
    new policy (``criticality``); the control arm runs the same rounds, steps and settings;
@@ -34,6 +34,7 @@ from torchrl_crit.core.estimate import failure_rate
 from torchrl_crit.core.fit import fit_criticality, load_criticality, save_criticality
 from torchrl_crit.core.io import atomic_torch_save, atomic_write_json
 from torchrl_crit.core.labels import episode_failed
+from torchrl_crit.core.routing import best_threshold
 from torchrl_crit.evolve.builders import (
     hidden_widths,
     make_collector,
@@ -247,7 +248,7 @@ class Evolve:
             rec = self.episodes(routed, crit, mode="uniform", n=self.cfg.eval.routing_episodes,
                                 seed=self._seed("routing"), desc=f"routing tau={tau}")
             rates.append(failure_rate(rec.failed).as_dict())
-        best = min(range(len(rates)), key=lambda i: (rates[i]["rate"], i))
+        best = best_threshold([float(t) for t in self.cfg.eval.routing_taus], [r["rate"] for r in rates])
         return {"taus": [float(t) for t in self.cfg.eval.routing_taus], "rates": rates,
                 "tau": float(self.cfg.eval.routing_taus[best]), "policy": final}
 

@@ -4,7 +4,7 @@ Stages (each writes under ``output_dir`` and is skipped when its output exists, 
 resumes; rollouts resume per batch):
 
 1. ``make_pools``: ~1,000 initial states per task by seeding, audited disjoint from the official
-   50 (:mod:`lerobot_ext.libero_pool`); a share is held out as the validation pool.
+   50 (:mod:`lerobot_ext.libero.pool`); a share is held out as the validation pool.
 2. ``make_demonstrations``: the demonstration dataset (an existing LIBERO-format LeRobotDataset
    with ``observation.initial_state``, or recorded with the scripted expert from other seeds).
 3. ``make_base_policy``: a LeRobot policy folder, or ``lerobot-train`` on all demonstrations (the
@@ -34,6 +34,9 @@ from typing import Any
 
 import numpy as np
 import torch
+
+from torchrl_crit.core.io import atomic_path, atomic_write_json, atomic_write_text
+from torchrl_crit.core.routing import DEFAULT_THRESHOLDS
 
 __all__ = ["LiberoRecipeConfig", "main", "run_recipe"]
 
@@ -96,7 +99,7 @@ class EvalConfig:
 
     states_per_task: int = 50
     runs: int = 3
-    thresholds: list[float] = field(default_factory=lambda: [round(0.05 * i, 2) for i in range(21)])
+    thresholds: list[float] = field(default_factory=lambda: list(DEFAULT_THRESHOLDS))
 
 
 @dataclass
@@ -145,7 +148,7 @@ class LiberoRecipeConfig:
 # -- stages -------------------------------------------------------------------------------------
 def make_pools(tasks: list[tuple[str, int]], config: PoolConfig, out: Path) -> dict[tuple[str, int], Any]:
     """Generate (or load) and audit one pool per task."""
-    from lerobot_ext.libero_pool import InitialStatePool, audit_pool, generate_initial_state_pool
+    from lerobot_ext.libero.pool import InitialStatePool, audit_pool, generate_initial_state_pool
 
     pools = {}
     for suite, task_id in tasks:
@@ -156,7 +159,7 @@ def make_pools(tasks: list[tuple[str, int]], config: PoolConfig, out: Path) -> d
         pool = generate_initial_state_pool(suite, task_id, config.num_states, first_seed=config.first_seed)
         audit = audit_pool(pool, tolerance=config.tolerance)
         pool.save(path)
-        (out / "pools" / f"{suite}_{task_id}.audit.json").write_text(json.dumps(asdict(audit), indent=2))
+        atomic_write_json(out / "pools" / f"{suite}_{task_id}.audit.json", asdict(audit))
         pools[suite, task_id] = pool
     return pools
 
@@ -165,8 +168,8 @@ def make_demonstrations(tasks: list[tuple[str, int]], config: DemoConfig, out: P
     """Open the demonstration dataset, or record it with the scripted expert."""
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-    from lerobot_ext.libero_demos import ScriptedPickPlace, record_demonstrations
-    from lerobot_ext.libero_pool import generate_initial_state_pool
+    from lerobot_ext.libero.demos import ScriptedPickPlace, record_demonstrations
+    from lerobot_ext.libero.pool import generate_initial_state_pool
 
     if config.root is not None:
         return LeRobotDataset(config.repo_id, root=config.root)
@@ -180,7 +183,7 @@ def make_demonstrations(tasks: list[tuple[str, int]], config: DemoConfig, out: P
         episodes += [(suite, task_id, s, int(seed)) for s, seed in zip(pool.states, pool.seeds, strict=False)]
     dataset, attempts = record_demonstrations(root, config.repo_id, episodes, pad_to=pad_to, cameras=config.cameras,
                                               expert=ScriptedPickPlace(action_noise=config.action_noise))
-    (out / "demos_attempts.json").write_text(json.dumps(attempts, indent=1))
+    atomic_write_json(out / "demos_attempts.json", attempts, indent=1)
     return dataset
 
 
@@ -212,7 +215,7 @@ def make_base_policy(config: PolicyConfig, dataset: Any, out: Path, *, device: s
 def make_runner(policy_path: Path | Any, config: RolloutConfig, records: Path, pad_to: int, *,
                 device: str = "cpu") -> Any:
     """A rollout runner for a policy folder (or an already built ``(policy, pre, post)``)."""
-    from lerobot_ext.libero_rollout import LiberoRolloutRunner, load_policy_with_processors
+    from lerobot_ext.libero.rollout import LiberoRolloutRunner, load_policy_with_processors
 
     policy = load_policy_with_processors(policy_path, device=device) if isinstance(policy_path, (str, Path)) else policy_path
     return LiberoRolloutRunner(*policy, records_path=records, num_envs=config.num_envs, cameras=config.cameras,
@@ -227,7 +230,7 @@ def _split_pool(pool: Any, fraction: float, seed: int) -> tuple[np.ndarray, np.n
 
 
 def _pool_jobs(pools: dict, split: dict, which: int, source: str) -> list[Any]:
-    from lerobot_ext.libero_rollout import RolloutJob
+    from lerobot_ext.libero.rollout import RolloutJob
 
     jobs = []
     for (suite, task_id), pool in pools.items():
@@ -271,6 +274,7 @@ def make_selections(dataset: Any, criticality: Any, config: FinetuneConfig, pad_
     from lerobot_ext.hub import write_curated_dataset
     from lerobot_ext.initial_state import extract_initial_states
     from lerobot_ext.selection import SelectionConfig, random_selection, select_demonstrations
+    from torchrl_crit.core.proposal import ProposalConfig
 
     curated = {}
     demos = extract_initial_states(dataset, feature="observation.initial_state", pad_to=pad_to)
@@ -282,8 +286,8 @@ def make_selections(dataset: Any, criticality: Any, config: FinetuneConfig, pad_
             if arm == "criticality":
                 with torch.no_grad():
                     score = torch.sigmoid(criticality(demos.states)).reshape(-1)
-                selection = select_demonstrations(demos, score, SelectionConfig(num_demos=num, epsilon=config.epsilon,
-                                                                                seed=seed), dataset=dataset)
+                selection = select_demonstrations(demos, score, SelectionConfig(
+                    num_demos=num, proposal=ProposalConfig(epsilon=config.epsilon), seed=seed), dataset=dataset)
             else:
                 selection = random_selection(demos, num, seed=seed, dataset=dataset)
             write_curated_dataset(dataset, selection, root, repo_id=repo_id)
@@ -302,7 +306,7 @@ def make_finetuned(base: Path, curated: dict[str, Any], config: FinetuneConfig, 
 def make_routing(base_records: list[dict], fine_records: list[dict], criticality: Any, pad_to: int,
                  thresholds: list[float]) -> dict[str, Any]:
     """``tau`` per suite from base and finetuned outcomes on the validation pool."""
-    from lerobot_ext.routed_policy import tau_per_suite
+    from lerobot_ext.policies.crit_routed.modeling_crit_routed import tau_per_suite
 
     with torch.no_grad():
         score = torch.sigmoid(criticality(_padded(base_records, pad_to))).reshape(-1).numpy()
@@ -317,8 +321,11 @@ def make_routing(base_records: list[dict], fine_records: list[dict], criticality
 
 def _routed(base: Path, finetuned: Path, criticality: Any, tau: float, pad_to: int, *,
             device: str) -> tuple[Any, Any, Any]:
-    from lerobot_ext.libero_rollout import load_policy_with_processors
-    from lerobot_ext.routed_policy import CritRoutedConfig, CritRoutedPolicy
+    from lerobot_ext.libero.rollout import load_policy_with_processors
+    from lerobot_ext.policies.crit_routed.modeling_crit_routed import (
+        CritRoutedConfig,
+        CritRoutedPolicy,
+    )
 
     base_policy, pre, post = load_policy_with_processors(base, device=device)
     fine_policy, _, _ = load_policy_with_processors(finetuned, device=device)
@@ -331,8 +338,8 @@ def _routed(base: Path, finetuned: Path, criticality: Any, tau: float, pad_to: i
 def make_evaluation(tasks: list[tuple[str, int]], policies: dict[str, Any], config: EvalConfig,
                     rollout: RolloutConfig, pad_to: int, out: Path, *, device: str = "cpu") -> dict[str, Any]:
     """Run every arm on the official states and write the per-suite table."""
-    from lerobot_ext.libero_env import official_initial_states
-    from lerobot_ext.libero_rollout import jobs_for_states
+    from lerobot_ext.libero.env import official_initial_states
+    from lerobot_ext.libero.rollout import jobs_for_states
     from torchrl_crit.core.estimate import failure_rate
 
     jobs = []
@@ -366,11 +373,8 @@ def write_report(table: dict[str, Any], taus: dict[str, float], out: Path, meta:
                  for a in arms]
         lines.append(f"| {suite} | {taus[suite]:.2f} | " + " | ".join(cells) + " |")
     lines += ["", "```", json.dumps(meta, indent=1), "```", ""]
-    for name, text in (("report.md", "\n".join(lines)),
-                       ("report.json", json.dumps({"table": table, "tau": taus, "meta": meta}, indent=1))):
-        tmp = out / (name + ".tmp")
-        tmp.write_text(text)
-        os.replace(tmp, out / name)
+    atomic_write_text(out / "report.md", "\n".join(lines))
+    atomic_write_json(out / "report.json", {"table": table, "tau": taus, "meta": meta}, indent=1)
     fig, ax = plt.subplots(figsize=(1.8 + 1.6 * len(table), 3.2))
     width = 0.8 / len(arms)
     for k, arm in enumerate(arms):
@@ -382,9 +386,9 @@ def write_report(table: dict[str, Any], taus: dict[str, float], out: Path, meta:
     ax.set_ylabel("failure rate")
     ax.legend(fontsize=7)
     fig.tight_layout()
-    fig.savefig(out / "report.tmp.png", dpi=120)
+    with atomic_path(out / "report.png") as tmp:
+        fig.savefig(tmp, dpi=120, format="png")
     plt.close(fig)
-    os.replace(out / "report.tmp.png", out / "report.png")
     return out / "report.md"
 
 
@@ -392,12 +396,12 @@ def run_recipe(config: LiberoRecipeConfig) -> dict[str, Any]:
     """Run every stage; return ``{"table", "tau", "meta"}``."""
     import time
 
-    from lerobot_ext.libero_env import task_state_dim
+    from lerobot_ext.libero.env import task_state_dim
 
     start = time.time()
     out = Path(config.output_dir)
     out.mkdir(parents=True, exist_ok=True)
-    (out / "config.json").write_text(json.dumps(asdict(config), indent=1))
+    atomic_write_json(out / "config.json", asdict(config), indent=1)
     tasks = config.task_list()
     pad_to = config.pad_to or max(92, *(task_state_dim(s, t) for s, t in tasks))
     pools = make_pools(tasks, config.pool, out)

@@ -140,7 +140,7 @@ def record_demonstrations(
     from lerobot.envs.utils import preprocess_observation
     from tqdm.auto import tqdm
 
-    from lerobot_ext.libero_env import CritLiberoEnv
+    from lerobot_ext.libero.env import CritLiberoEnv
 
     root = Path(root)
     if root.exists():

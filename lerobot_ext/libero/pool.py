@@ -17,7 +17,8 @@ from typing import Any
 
 import numpy as np
 
-from lerobot_ext.libero_env import make_control_env, official_initial_states
+from lerobot_ext.libero.env import make_control_env, official_initial_states
+from torchrl_crit.core.io import atomic_path
 
 __all__ = ["InitialStatePool", "PoolAudit", "audit_pool", "generate_initial_state_pool"]
 
@@ -48,9 +49,8 @@ class InitialStatePool:
         """Write ``.npz`` atomically (temp file, then rename)."""
         path = Path(path)
         path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_name(path.name + ".tmp.npz")
-        np.savez(tmp, suite=self.suite, task_id=self.task_id, seeds=self.seeds, states=self.states)
-        os.replace(tmp, path)
+        with atomic_path(path) as tmp, open(tmp, "wb") as f:  # a file object: savez adds no suffix
+            np.savez(f, suite=self.suite, task_id=self.task_id, seeds=self.seeds, states=self.states)
         return path
 
     @classmethod

@@ -8,7 +8,8 @@ r"""A LeRobot policy that routes each episode to the base or the finetuned polic
 The decision is made at the first ``select_action`` after ``reset()`` (per env of a vectorised
 batch) and kept for the episode. Each sub-policy keeps its own action queue and is queried on
 the whole batch, so a queue never holds the other policy's actions; the outputs are merged per
-env. Registered as policy type ``crit_routed``; ``save_pretrained`` writes the config, the two
+env. Policy type ``crit_routed``
+(:mod:`~lerobot_ext.policies.crit_routed.configuration_crit_routed`); ``save_pretrained`` writes the config, the two
 sub-policies (``base/``, ``finetuned/``) and the criticality model; ``from_pretrained`` reads
 them back.
 """
@@ -16,71 +17,22 @@ them back.
 from __future__ import annotations
 
 import os
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import torch
 from lerobot.configs.policies import PreTrainedConfig
-from lerobot.optim.optimizers import AdamWConfig
 from lerobot.policies.pretrained import PreTrainedPolicy
 from torch import Tensor, nn
 
+from lerobot_ext.policies.crit_routed.configuration_crit_routed import CritRoutedConfig
 from torchrl_crit.core.fit import load_criticality, save_criticality
 from torchrl_crit.core.labels import right_pad
-from torchrl_crit.core.routing import RoutingSweep, sweep_routing_threshold
+from torchrl_crit.core.routing import RoutingSweep, route, sweep_routing_threshold
 
-__all__ = ["CritRoutedConfig", "CritRoutedPolicy", "tau_per_suite"]
+__all__ = ["CritRoutedConfig", "CritRoutedPolicy", "tau_per_suite"]  # the config re-exported for one import
 
 CRITICALITY_FILE = "criticality.pt"
-
-
-@PreTrainedConfig.register_subclass("crit_routed")
-@dataclass
-class CritRoutedConfig(PreTrainedConfig):
-    """Configuration of :class:`CritRoutedPolicy`.
-
-    Args:
-        tau: routing threshold on ``C(s0)``; ``0`` always uses the finetuned policy.
-        state_feature: batch entry holding the state scored at the episode's first step.
-        pad_to: right-pad the state to this many features (LIBERO: 92).
-        base_type: policy type of the base policy (e.g. ``"smolvla"``).
-        finetuned_type: policy type of the finetuned policy.
-        criticality_config: architecture of the criticality network (filled on save).
-    """
-
-    tau: float = 0.5
-    state_feature: str = "observation.state"
-    pad_to: int | None = None
-    base_type: str = ""
-    finetuned_type: str = ""
-    criticality_config: dict[str, Any] = field(default_factory=dict)
-
-    def __post_init__(self) -> None:
-        super().__post_init__()
-        if not 0.0 <= self.tau <= 1.0:
-            raise ValueError(f"tau must lie in [0, 1], got {self.tau}")
-
-    @property
-    def observation_delta_indices(self) -> list | None:
-        return None
-
-    @property
-    def action_delta_indices(self) -> list | None:
-        return None
-
-    @property
-    def reward_delta_indices(self) -> list | None:
-        return None
-
-    def get_optimizer_preset(self) -> AdamWConfig:
-        return AdamWConfig(lr=1e-5)
-
-    def get_scheduler_preset(self) -> None:
-        return None
-
-    def validate_features(self) -> None:
-        """Features are those of the sub-policies; nothing to validate here."""
 
 
 class CritRoutedPolicy(PreTrainedPolicy):
@@ -133,7 +85,7 @@ class CritRoutedPolicy(PreTrainedPolicy):
             if self.config.pad_to is not None:
                 state = right_pad(state, self.config.pad_to)
             self.last_criticality = torch.sigmoid(self.criticality(state.to(next(self.criticality.parameters()).device)))
-            self.use_finetuned = (self.last_criticality >= self.config.tau).cpu()
+            self.use_finetuned = route(self.last_criticality, self.config.tau).cpu()
         return self.use_finetuned
 
     def _merge(self, batch: dict[str, Tensor], method: str, **kwargs) -> Tensor:

@@ -154,7 +154,7 @@ class LiberoRolloutRunner:
         """Run the jobs not yet recorded; return the records of all ``jobs`` (in order)."""
         from tqdm.auto import tqdm
 
-        from lerobot_ext.libero_env import make_libero_vector_env
+        from lerobot_ext.libero.env import make_libero_vector_env
 
         jobs = list(jobs)
         records = read_records(self.records_path)

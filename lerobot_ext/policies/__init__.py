@@ -1,0 +1,1 @@
+"""LeRobot policies of torchrl-crit, one subpackage per policy type (LeRobot's layout)."""
