@@ -22,7 +22,7 @@ def make(domain, variant: str, task: str, width: int | None = None):
     from torchrl.envs import GymWrapper, TransformedEnv
 
     from torchrl_crit.core.proposal import ProposalConfig
-    from torchrl_crit.transforms import CriticalPerturbation
+    from torchrl_crit.envs.transforms import CriticalPerturbation
 
     if variant == "plain":
         return GymWrapper(domain.make_gym_env(task))

@@ -17,7 +17,7 @@ from tensordict import TensorDict
 from torchrl.data import LazyTensorStorage, PrioritizedSampler, TensorDictReplayBuffer
 
 from torchrl_crit import EpisodeWeightSampler
-from torchrl_crit.samplers import EPISODE_FINAL_LOG_WEIGHT
+from torchrl_crit.data.samplers import EPISODE_FINAL_LOG_WEIGHT
 
 
 def make_data(n: int) -> TensorDict:

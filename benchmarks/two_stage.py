@@ -38,8 +38,8 @@ from torchrl_crit import (
     make_criticality_model,
     sample_proposal,
 )
+from torchrl_crit.data.rollouts import collect_episodes
 from torchrl_crit.domains.gym_force import GymForceConfig, GymForceDomain
-from torchrl_crit.rollouts import collect_episodes
 
 
 # -- part 1 --------------------------------------------------------------------------------

@@ -4,7 +4,7 @@ Builds on :mod:`torchrl_crit.core` only (never on the TorchRL adapters). Modules
 LeRobot load on first use, so ``import lerobot_ext`` stays light.
 """
 
-from torchrl_crit.core.lazy import lazy_getattr
+from torchrl_crit.core.lazy import lazy_dir, lazy_getattr
 
 #: Public name -> module.
 _LAZY = {
@@ -41,5 +41,6 @@ _LAZY = {
 
 
 __getattr__ = lazy_getattr("lerobot_ext", _LAZY)
+__dir__ = lazy_dir(globals(), _LAZY)
 
 __all__ = list(_LAZY)

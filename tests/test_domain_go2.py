@@ -172,7 +172,7 @@ def test_domain_dims_specs_and_torchrl_rollout():
 
 
 def test_applied_perturbation_is_the_drawn_one():
-    from torchrl_crit.appliers import unwrap_mujoco
+    from torchrl_crit.envs.appliers import unwrap_mujoco
 
     domain = Go2Domain(Go2Config(cells_per_dim=5))
     env = domain.make_env(domain.make_criticality_model().eval(), mode="uniform", seed=3)

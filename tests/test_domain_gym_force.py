@@ -6,8 +6,8 @@ from tensordict.nn import TensorDictModule
 from torchrl.collectors import Collector
 
 from torchrl_crit import failure_rate, keys
+from torchrl_crit.data.rollouts import collect_episodes
 from torchrl_crit.domains.gym_force import GymForceConfig, GymForceDomain
-from torchrl_crit.rollouts import collect_episodes
 
 pytest.importorskip("mujoco")
 

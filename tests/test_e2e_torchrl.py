@@ -27,7 +27,7 @@ from torchrl_crit import (
     keys,
     monte_carlo_return,
 )
-from torchrl_crit.samplers import EPISODE_FINAL_LOG_WEIGHT
+from torchrl_crit.data.samplers import EPISODE_FINAL_LOG_WEIGHT
 
 pytest.importorskip("mujoco")
 SPACE = PerturbationSpace.grid(5, dims=3)  # 125 push directions/magnitudes

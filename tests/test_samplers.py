@@ -8,7 +8,7 @@ from tensordict import TensorDict
 from torchrl.data import LazyMemmapStorage, LazyTensorStorage, ReplayBuffer, TensorDictReplayBuffer
 
 from torchrl_crit import EpisodeWeightSampler, assign_episode_log_weight
-from torchrl_crit.samplers import EPISODE_FINAL_LOG_WEIGHT
+from torchrl_crit.data.samplers import EPISODE_FINAL_LOG_WEIGHT
 
 
 def _episodes(log_w_per_episode, length=5):

@@ -53,8 +53,8 @@ def test_lerobot_ext_never_imports_the_torchrl_adapters():
     code = (
         "import sys, lerobot_ext.selection, lerobot_ext.sampler, lerobot_ext.hub, lerobot_ext.weighting,"
         " lerobot_ext.policies.crit_routed.modeling_crit_routed, lerobot_ext.train;"
-        "bad = [m for m in ('torchrl_crit.transforms', 'torchrl_crit.samplers', 'torchrl_crit.objectives',"
-        " 'torchrl_crit.modules', 'torchrl_crit.appliers') if m in sys.modules]; print(bad); sys.exit(1 if bad else 0)"
+        "bad = [m for m in ('torchrl_crit.envs.transforms', 'torchrl_crit.data.samplers', 'torchrl_crit.objectives',"
+        " 'torchrl_crit.modules', 'torchrl_crit.envs.appliers') if m in sys.modules]; print(bad); sys.exit(1 if bad else 0)"
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     assert out.returncode == 0, out.stdout[-2000:] + out.stderr[-2000:]

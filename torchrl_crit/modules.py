@@ -5,7 +5,7 @@ r"""Threshold routing as a TorchRL policy module.
     \pi_{routed}(s) = \pi_{ft}(s) \text{ if } \max_{s'} C(s') \ge \tau \text{ else } \pi_{base}(s)
 
 The max criticality of the current state is written by
-:class:`~torchrl_crit.transforms.CriticalPerturbation` when the state is observed, so it is in
+:class:`~torchrl_crit.envs.transforms.CriticalPerturbation` when the state is observed, so it is in
 the tensordict before the policy acts.
 """
 

@@ -14,7 +14,7 @@ which is AWR's estimator (Peng et al. 2019, "Advantage-Weighted Regression"), he
 exponentiated advantage normalised over the batch; the factor ``N`` makes its batch mean 1, so ``lambda_aw`` and
 ``lambda_bc`` weigh the two terms on the same scale and ``beta -> inf`` gives
 ``-(lambda_aw + lambda_bc) E[log pi]``, plain BC. Transitions are drawn by episode weight
-(:class:`~torchrl_crit.samplers.EpisodeWeightSampler`); the loss itself is unweighted.
+(:class:`~torchrl_crit.data.samplers.EpisodeWeightSampler`); the loss itself is unweighted.
 """
 
 from __future__ import annotations

@@ -87,7 +87,7 @@ def main() -> None:
 
 def evaluate(domain, actor, placeholder, episodes: int = 200) -> float:
     """Failure rate of the deterministic policy on ``episodes`` uniform episodes."""
-    from torchrl_crit.rollouts import collect_episodes
+    from torchrl_crit.data.rollouts import collect_episodes
 
     def factory(total):
         env = domain.make_env(placeholder, mode="uniform", seed=12_345, num_envs=4)

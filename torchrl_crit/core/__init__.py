@@ -23,6 +23,7 @@ from torchrl_crit.core.criticality.value import (
     future_log_ratio,
     value_training_set,
 )
+from torchrl_crit.core.draw import PerturbationDraw, PerturbationSampler
 from torchrl_crit.core.estimate import (
     FailureRateEstimate,
     PairedComparison,
@@ -62,6 +63,7 @@ from torchrl_crit.core.proposal import (
 from torchrl_crit.core.routing import (
     DEFAULT_THRESHOLDS,
     RoutingSweep,
+    best_threshold,
     route,
     sweep_routing_threshold,
 )
@@ -92,6 +94,8 @@ __all__ = [
     "PairedComparison",
     "PerturbationSpace",
     "ProposalConfig",
+    "PerturbationDraw",
+    "PerturbationSampler",
     "ProposalDraw",
     "ResidualCriticalityMLP",
     "RoutingSweep",
@@ -126,6 +130,7 @@ __all__ = [
     "paired_outcomes",
     "predict_proba",
     "right_pad",
+    "best_threshold",
     "route",
     "sample_proposal",
     "save_criticality",

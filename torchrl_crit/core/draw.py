@@ -9,7 +9,7 @@ r"""One perturbation per state: score the candidates, draw from the proposal, we
 an optional cell partition) and picks the path: no model (``i ~ P``, nothing scored), the fused
 draw for a uniform ``P``, the general flat draw, or the two-stage draw over cells
 (:class:`~torchrl_crit.core.two_stage.TwoStageProposal`). Every path returns a
-:class:`PerturbationDraw`. :class:`~torchrl_crit.transforms.CriticalPerturbation` is the TorchRL
+:class:`PerturbationDraw`. :class:`~torchrl_crit.envs.transforms.CriticalPerturbation` is the TorchRL
 face of this sampler.
 """
 

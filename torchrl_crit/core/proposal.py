@@ -419,7 +419,7 @@ def draw_uniform_natural(
     r"""One draw per row from :meth:`ProposalConfig.proposal` with uniform ``P``, fused.
 
     The same distribution and weights as ``sample_proposal(config.proposal(...))`` in a few
-    vector ops (the per-step hot path of :class:`~torchrl_crit.transforms.CriticalPerturbation`):
+    vector ops (the per-step hot path of :class:`~torchrl_crit.envs.transforms.CriticalPerturbation`):
     rows where the gate, the guard or an all-zero score switch to ``P`` get ``eps = 1``, and
 
     .. math::

@@ -2,7 +2,7 @@
 
 A concrete domain sets :attr:`PerturbationDomain.space`, :attr:`observation_dim`,
 :attr:`action_low` / :attr:`action_high`, :attr:`labeling` and :attr:`partition`, and implements
-:meth:`make_base_env` (one sub-env with its :class:`~torchrl_crit.transforms.ApplyPerturbation`)
+:meth:`make_base_env` (one sub-env with its :class:`~torchrl_crit.envs.transforms.ApplyPerturbation`)
 and :meth:`make_criticality_model`. The criticality state is read from :attr:`crit_state_keys`
 (``["observation"]`` unless the domain observes more, e.g. Go2's heightmap).
 """
@@ -145,7 +145,7 @@ class PerturbationDomain(abc.ABC):
         """
         from torchrl.envs import TransformedEnv
 
-        from torchrl_crit.transforms import CriticalPerturbation
+        from torchrl_crit.envs.transforms import CriticalPerturbation
 
         env = TransformedEnv(self.make_batched_env(seed, num_envs), CriticalPerturbation(
             self.space, criticality, proposal=proposal or ProposalConfig(), mode=mode, seed=seed,

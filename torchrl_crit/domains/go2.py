@@ -112,8 +112,8 @@ class Go2Domain(PerturbationDomain):
         """One env: ``GymWrapper`` over :class:`Go2TerrainEnv` plus the bump applier."""
         from torchrl.envs import GymWrapper, TransformedEnv
 
-        from torchrl_crit.appliers import TerrainBump
-        from torchrl_crit.transforms import ApplyPerturbation
+        from torchrl_crit.envs.appliers import TerrainBump
+        from torchrl_crit.envs.transforms import ApplyPerturbation
 
         env = TransformedEnv(GymWrapper(self.make_gym_env()), ApplyPerturbation(TerrainBump(), self.space))
         env.set_seed(seed)

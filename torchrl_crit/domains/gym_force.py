@@ -96,8 +96,8 @@ class GymForceDomain(PerturbationDomain):
         """One env: float32 observations, the horizon, and the force applier."""
         from torchrl.envs import DoubleToFloat, GymEnv, StepCounter, TransformedEnv
 
-        from torchrl_crit.appliers import MujocoBodyForce
-        from torchrl_crit.transforms import ApplyPerturbation
+        from torchrl_crit.envs.appliers import MujocoBodyForce
+        from torchrl_crit.envs.transforms import ApplyPerturbation
 
         env = TransformedEnv(GymEnv(self.config.env_id), DoubleToFloat())
         env.append_transform(StepCounter(max_steps=self.config.horizon))

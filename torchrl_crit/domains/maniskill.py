@@ -298,7 +298,7 @@ class ManiSkillDomain(PerturbationDomain):
         """One env: ``GymWrapper`` over :meth:`make_gym_env` plus the force applier."""
         from torchrl.envs import GymWrapper, TransformedEnv
 
-        from torchrl_crit.transforms import ApplyPerturbation
+        from torchrl_crit.envs.transforms import ApplyPerturbation
 
         task = task or self.config.task
         scale = self.config.force_scale

@@ -359,7 +359,7 @@ class PendulumDomain(PerturbationDomain):
         """``num_envs`` pendulums in one env, with :class:`ApplyPerturbation` as last transform."""
         from torchrl.envs import TransformedEnv
 
-        from torchrl_crit.transforms import ApplyPerturbation
+        from torchrl_crit.envs.transforms import ApplyPerturbation
 
         return TransformedEnv(PendulumEnv(self.config, num_envs, seed=seed), ApplyPerturbation(PendulumPush(), self.space))
 

@@ -1,8 +1,8 @@
 r"""Importance-sampled evaluation of a policy's failure rate, and fitting the value criticality for it.
 
 :func:`evaluate_failure_rate` is the standalone evaluator: it wraps any TorchRL env that carries
-an :class:`~torchrl_crit.transforms.ApplyPerturbation` in a
-:class:`~torchrl_crit.transforms.CriticalPerturbation` drawing from the value proposal
+an :class:`~torchrl_crit.envs.transforms.ApplyPerturbation` in a
+:class:`~torchrl_crit.envs.transforms.CriticalPerturbation` drawing from the value proposal
 
 .. math::
 
@@ -81,7 +81,7 @@ def _find_transform(env: Any, cls: type) -> Any:
 
 def _perturbation_space(env: Any) -> PerturbationSpace:
     """The space of the env's ``ApplyPerturbation`` (a clear error where there is none)."""
-    from torchrl_crit.transforms import ApplyPerturbation
+    from torchrl_crit.envs.transforms import ApplyPerturbation
 
     applier = _find_transform(env, ApplyPerturbation)
     if applier is None:
@@ -97,7 +97,7 @@ def _wrap(env: Any, space: PerturbationSpace | None, criticality: nn.Module | No
     """``TransformedEnv(env, CriticalPerturbation(...))`` over ``space`` (default: the env's)."""
     from torchrl.envs import TransformedEnv
 
-    from torchrl_crit.transforms import CriticalPerturbation
+    from torchrl_crit.envs.transforms import CriticalPerturbation
 
     if _find_transform(env, CriticalPerturbation) is not None:
         raise ValueError("the env already holds a CriticalPerturbation: give the env with ApplyPerturbation only "
@@ -222,7 +222,7 @@ def evaluate_failure_rate(
     least ``min_failures`` failures, or ``max_episodes``.
 
     Args:
-        make_env: ``seed -> env`` with an :class:`~torchrl_crit.transforms.ApplyPerturbation` (and a
+        make_env: ``seed -> env`` with an :class:`~torchrl_crit.envs.transforms.ApplyPerturbation` (and a
             horizon); batched (``batch_size [B]``) or not.
         policy: a TorchRL policy (deterministic for the zero-variance construction).
         criticality: the value model on ``[state, perturbation]`` (None: Monte Carlo).

@@ -5,7 +5,7 @@ The data are time-ordered episodes (all rounds of an arm merged). The sparse rew
 (:func:`~torchrl_crit.objectives.monte_carlo_return`), the ``crash`` flag marks the last
 ``crash_steps`` transitions of each failure (:func:`~torchrl_crit.objectives.crash_steps`).
 Minibatches come from a TorchRL replay buffer whose
-:class:`~torchrl_crit.samplers.EpisodeWeightSampler` draws transition ``i`` with probability
+:class:`~torchrl_crit.data.samplers.EpisodeWeightSampler` draws transition ``i`` with probability
 ``w_e(i) / sum_j w_e(j)`` (``w_e = exp(episode_final_log_weight)``), so the loss itself is unweighted.
 """
 
@@ -23,10 +23,10 @@ from torch import nn
 from torchrl.data import LazyMemmapStorage, TensorDictReplayBuffer
 from tqdm.auto import tqdm
 
+from torchrl_crit.data.samplers import EpisodeWeightSampler
 from torchrl_crit.domains.base import PerturbationDomain
 from torchrl_crit.evolve.builders import make_loss
 from torchrl_crit.objectives import crash_steps, monte_carlo_return
-from torchrl_crit.samplers import EpisodeWeightSampler
 
 __all__ = ["episode_returns", "finetune"]
 

@@ -35,6 +35,7 @@ from torchrl_crit.core.fit import fit_criticality, load_criticality, save_critic
 from torchrl_crit.core.io import atomic_torch_save, atomic_write_json
 from torchrl_crit.core.labels import episode_failed
 from torchrl_crit.core.routing import best_threshold
+from torchrl_crit.data.rollouts import EpisodeRecords, collect_episodes
 from torchrl_crit.evolve.builders import (
     hidden_widths,
     make_collector,
@@ -47,7 +48,6 @@ from torchrl_crit.evolve.evaluate import evaluation_metrics
 from torchrl_crit.evolve.finetune import finetune
 from torchrl_crit.evolve.rundir import RunDir
 from torchrl_crit.modules import RoutedPolicy
-from torchrl_crit.rollouts import EpisodeRecords, collect_episodes
 
 __all__ = ["SEEDS", "Evolve", "unit_seed"]
 

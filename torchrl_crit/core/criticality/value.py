@@ -45,7 +45,7 @@ def future_log_ratio(step_log_weight_cumulative: torch.Tensor, episode_final_log
 
     Args:
         step_log_weight_cumulative: ``log W_t`` recorded at each step (the running weight *including*
-            the step's own draw, as :class:`~torchrl_crit.transforms.CriticalPerturbation` writes it).
+            the step's own draw, as :class:`~torchrl_crit.envs.transforms.CriticalPerturbation` writes it).
         episode_final_log_weight: the step's episode's ``log W_T``.
 
     Returns:

@@ -1,6 +1,6 @@
 """How a chosen perturbation acts on an environment: a small protocol and built-in appliers.
 
-:class:`~torchrl_crit.transforms.ApplyPerturbation` calls ``applier.apply(env, tensordict,
+:class:`~torchrl_crit.envs.transforms.ApplyPerturbation` calls ``applier.apply(env, tensordict,
 perturbation)`` right before each physics step and ``applier.clear(env)`` at reset, so a new
 domain plugs in by writing an applier, without touching the transforms.
 
@@ -26,7 +26,7 @@ __all__ = ["ActionNoise", "MujocoBodyForce", "PerturbationApplier", "TerrainBump
 
 @runtime_checkable
 class PerturbationApplier(Protocol):
-    """What :class:`~torchrl_crit.transforms.ApplyPerturbation` needs from a domain."""
+    """What :class:`~torchrl_crit.envs.transforms.ApplyPerturbation` needs from a domain."""
 
     def apply(self, env: Any, tensordict: TensorDictBase, perturbation: torch.Tensor) -> TensorDictBase:
         """Make ``perturbation`` act during the coming step; may edit and must return ``tensordict``."""

@@ -130,7 +130,7 @@ class EpisodeWeightSampler(Sampler):
             if self.log_weight_key not in data.keys(True, True):
                 raise KeyError(
                     f"stored transitions have no {self.log_weight_key!r} entry: write each "
-                    "transition's episode log W (torchrl_crit.samplers.assign_episode_log_weight) "
+                    "transition's episode log W (torchrl_crit.data.samplers.assign_episode_log_weight) "
                     "before extending the buffer"
                 )
             values = data.get(self.log_weight_key).reshape(-1).to(torch.float64)

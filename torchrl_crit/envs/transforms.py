@@ -12,7 +12,7 @@ Two transforms split the work so that batched and multi-process envs work unchan
   last transition's ``("next", "episode_log_weight")`` is the episode's :math:`\log W`.
 - :class:`ApplyPerturbation` (inside each sub-env): reads the perturbation from the step's input
   (it declares it in the env's state spec, so ``ParallelEnv`` ships it to the workers) and hands it
-  to a :class:`~torchrl_crit.appliers.PerturbationApplier` right before the physics step.
+  to a :class:`~torchrl_crit.envs.appliers.PerturbationApplier` right before the physics step.
 
 Because the draw for ``s_t`` is made when ``s_t`` is observed, the max criticality of the current
 state is in the tensordict before the policy acts, which is what
@@ -33,13 +33,13 @@ from torch import nn
 from torchrl.data import Bounded, Composite, Unbounded
 from torchrl.envs.transforms import Transform
 
-from torchrl_crit.appliers import PerturbationApplier
 from torchrl_crit.core import keys
 from torchrl_crit.core.criticality.scoring import CandidateScorer
 from torchrl_crit.core.draw import PerturbationDraw, PerturbationSampler
 from torchrl_crit.core.proposal import ProposalConfig
 from torchrl_crit.core.space import PerturbationSpace
 from torchrl_crit.core.two_stage import CellPartition
+from torchrl_crit.envs.appliers import PerturbationApplier
 
 __all__ = ["ApplyPerturbation", "CriticalPerturbation"]
 
@@ -52,14 +52,14 @@ class ApplyPerturbation(Transform):
     bounds; at reset it clears the applier and writes a zero perturbation.
 
     Args:
-        applier: a :class:`~torchrl_crit.appliers.PerturbationApplier`.
+        applier: a :class:`~torchrl_crit.envs.appliers.PerturbationApplier`.
         space: the perturbation space (for the spec's shape and bounds).
         in_key: where the perturbation is read.
 
     Examples:
         >>> from torchrl.envs import GymEnv, TransformedEnv
         >>> from torchrl_crit import PerturbationSpace
-        >>> from torchrl_crit.appliers import MujocoBodyForce
+        >>> from torchrl_crit.envs.appliers import MujocoBodyForce
         >>> env = TransformedEnv(GymEnv("Hopper-v5"),
         ...     ApplyPerturbation(MujocoBodyForce("torso", scale=20.0), PerturbationSpace.grid(3, dims=3)))
         >>> env.full_state_spec["perturbation"].shape
@@ -142,7 +142,7 @@ class CriticalPerturbation(Transform):
     Examples:
         >>> from torchrl.envs import GymEnv, TransformedEnv, Compose
         >>> from torchrl_crit import PerturbationSpace, CriticalityMLP
-        >>> from torchrl_crit.appliers import MujocoBodyForce
+        >>> from torchrl_crit.envs.appliers import MujocoBodyForce
         >>> space = PerturbationSpace.grid(5, dims=3)
         >>> env = TransformedEnv(GymEnv("Hopper-v5"), Compose(
         ...     ApplyPerturbation(MujocoBodyForce("torso", scale=20.0), space),
