@@ -55,6 +55,9 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--gate-ratio", type=float, default=2.0)
     parser.add_argument("--batch", type=int, default=100, help="episodes per IS batch (stopping checks)")
     parser.add_argument("--max-episodes", type=int, default=20_000)
+    parser.add_argument("--targets", choices=["outcome", "bootstrap"], default="bootstrap",
+                        help="value labels: episode outcomes (future-ratio weights) or fitted value iteration")
+    parser.add_argument("--bootstrap-iterations", type=int, default=40)
     args = parser.parse_args(argv)
     if not 0 < args.failure_rate < 1 or args.replications < 1:
         parser.error("--failure-rate must lie in (0, 1) and --replications be >= 1")
@@ -79,7 +82,8 @@ def main(argv: list[str] | None = None) -> dict:
 
     proposal = ProposalConfig.value(epsilon=args.epsilon, gate_ratio=args.gate_ratio)
     fit_config = ValueFitConfig(proxy_episodes=args.proxy_episodes, rounds=args.rounds,
-                                round_episodes=args.round_episodes, proposal=proposal)
+                                round_episodes=args.round_episodes, proposal=proposal, targets=args.targets,
+                                bootstrap_iterations=args.bootstrap_iterations)
     start = time.perf_counter()
     fitted = fit_value_criticality(make_env, policy, domain.make_criticality_model(), fit_config,
                                    in_keys=domain.crit_state_keys, seed=args.seed + 2)
@@ -112,7 +116,7 @@ def main(argv: list[str] | None = None) -> dict:
         "replications": len(runs),
         "wall_s_mc_per_episode": mc_wall / n, "wall_s_is_per_episode": is_wall,
         "mean_is_estimate": statistics.fmean(r["rate"] for r in runs),
-        "proposal": asdict(proposal), "seed": args.seed, "runs": runs, "total_wall_s": time.perf_counter() - t0,
+        "proposal": asdict(proposal), "targets": args.targets, "seed": args.seed, "runs": runs, "total_wall_s": time.perf_counter() - t0,
     }
     # wall-clock gain: MC's time for its 20% episodes vs the median IS run plus the fit
     results["wall_gain"] = (mc_20 * results["wall_s_mc_per_episode"]) / (is_eval_median * is_wall + fit_wall)

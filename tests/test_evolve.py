@@ -155,6 +155,24 @@ def test_go2_recipe_end_to_end_at_tiny_scale(tmp_path):
     assert "| baseline |" in (run_dir / "report.md").read_text() and "| baseline |" in result.stdout
 
 
+PENDULUM_TINY = [
+    "loop.round0_episodes=400", "loop.episodes_per_round=200", "eval.is_episodes=200", "eval.paired_episodes=200",
+    "eval.mc_episodes=1000", "eval.routing_episodes=200", "optim.steps=100", "criticality.fit.epochs=5",
+]
+
+
+@pytest.mark.slow
+def test_pendulum_recipe_end_to_end_at_tiny_scale(tmp_path):
+    """The ground-truth pendulum is an ordinary recipe: shipped PD baseline, every unit, the report."""
+    run_dir = tmp_path / "pendulum"
+    _run(run_dir, overrides=PENDULUM_TINY, recipe="pendulum")
+    metrics = {m["unit"]: m for m in _metrics(run_dir)}
+    for unit in ("baseline_mc", "baseline_eval", "guided_r1_eval", "control_r1_eval", "routed_eval", "report"):
+        assert unit in metrics, unit
+    assert metrics["round0_collect"]["episodes"] == 400 and metrics["round0_collect"]["failures"] > 0
+    assert "| baseline |" in (run_dir / "report.md").read_text()
+
+
 MANISKILL_TINY = [
     "loop.rounds=1", "loop.round0_episodes=8", "loop.episodes_per_round=4", "eval.is_episodes=4",
     "eval.paired_episodes=4", "eval.mc_episodes=4", "eval.routing_taus=[0.0]", "eval.routing_episodes=4",

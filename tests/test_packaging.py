@@ -49,7 +49,7 @@ def test_the_wheel_ships_the_recipes_and_crit_evolve_finds_them(wheel_venv, tmp_
     assert "crit-evolve" in _run(venv / "bin" / "crit-evolve", "--help", cwd=tmp_path, env=env)
     listing = dict(line.split("\t") for line in
                    _run(venv / "bin" / "crit-evolve", "--list", cwd=tmp_path, env=env).splitlines())
-    assert set(listing) == {"go2", "gym_force", "maniskill"}
+    assert set(listing) == {"go2", "gym_force", "maniskill", "pendulum"}
     for name, folder in listing.items():
         assert Path(folder).is_relative_to(site) and (Path(folder) / "baseline.pt").exists(), name
     # the recipe composes from the wheel, shared groups (collector/ray, optim/adam) included

@@ -289,8 +289,135 @@ def test_value_fit_and_is_evaluation_cover_the_truth_at_tiny_scale():
                                    rel_half_width=0.3, max_episodes=5000, seed=7, progress=False)
     est = result.estimate
     # the pipeline, not the efficiency or the coverage (benchmarks/is_efficiency.py measures
-    # those, and finds the fitted proposal's estimates biased low at small n): the guided
-    # evaluation draws failing episodes far more often than P does, and weights them below 1
+    # those over 200 replications): the guided evaluation draws failing episodes far more often
+    # than P does, and weights them below 1
     assert result.stopped_by in ("half_width", "max_episodes") and 0.0 < est.rate < 1.0
     assert result.failures / result.episodes > 10 * truth
     assert result.max_weight_share < 1.0
+
+
+def _stressed_chain_transitions(episodes: int, *, seed: int):
+    """Steps of the chain under a stressed natural P' ~ P^0.3 (failures common), for value iteration."""
+    from torchrl_crit.core.criticality.value import BootstrapTransitions
+
+    stressed = NATURAL.pow(0.3) / NATURAL.pow(0.3).sum()
+    gen = torch.Generator().manual_seed(seed)
+    x = torch.full((episodes,), START, dtype=torch.long)
+    failed = torch.zeros(episodes, dtype=torch.bool)
+    rows = []
+    for t in range(HORIZON):
+        alive = ~failed
+        a = torch.multinomial(stressed, episodes, replacement=True, generator=gen)
+        nxt = (x + STEPS[a].long()).clamp(0, LEVEL)
+        now_failed = nxt >= LEVEL
+        rows.append((torch.stack([torch.full((episodes,), (HORIZON - t) / HORIZON), x / LEVEL, STEPS[a]], -1)[alive],
+                     torch.stack([torch.full((episodes,), (HORIZON - t - 1) / HORIZON), nxt / LEVEL], -1)[alive],
+                     now_failed[alive], (now_failed | (t == HORIZON - 1))[alive]))
+        x = torch.where(alive, nxt, x)
+        failed |= now_failed
+    return BootstrapTransitions(*(torch.cat(column).float() if i < 2 else torch.cat(column)
+                                  for i, column in enumerate(zip(*rows, strict=True))))
+
+
+@pytest.mark.slow
+def test_value_iteration_on_stressed_episodes_gives_a_near_zero_variance_proposal():
+    """V fitted by bootstrapping on stressed-P steps (no likelihood ratios) drives q: W 1_fail has relvar < 0.05."""
+    from torchrl_crit.core.criticality.models import CriticalityMLP
+    from torchrl_crit.core.criticality.value import fit_value_by_bootstrapping
+
+    torch.manual_seed(0)
+    transitions = _stressed_chain_transitions(4000, seed=3)
+    model = CriticalityMLP(3, (64, 64), head="logit", activation="silu")
+    history = fit_value_by_bootstrapping(model, STEPS[:, None], NATURAL, transitions, iterations=40,
+                                         epochs=5, lr=3e-3, seed=0)
+    assert len(history) == 40
+    value, fail_at = exact_value()
+    mu = float(fail_at[0, START])
+    with torch.no_grad():  # the fitted V as a table over (t, x, a) for the chain runner
+        t, x, a = torch.meshgrid(torch.arange(HORIZON), torch.arange(LEVEL + 1), torch.arange(len(STEPS)), indexing="ij")
+        inputs = torch.stack([(HORIZON - t) / HORIZON, x / LEVEL, STEPS[a]], -1).float()
+        fitted = torch.sigmoid(model(inputs.reshape(-1, 3))).reshape(t.shape).double()
+    start_values = fitted[0, START]
+    torch.testing.assert_close((NATURAL * start_values).sum().item(), mu, rtol=0.5, atol=0)  # U(s0): the right size
+    estimates = []
+    for seed in range(40):
+        failed, log_w, _ = run_chain(500, ProposalConfig(epsilon=0.01, kappa="value"), fitted, seed=seed)
+        estimates.append(float((log_w.exp() * failed).mean()))
+    estimates = np.asarray(estimates)
+    se = estimates.std(ddof=1) / math.sqrt(len(estimates))
+    assert abs(estimates.mean() - mu) < 4 * se + 1e-12  # unbiased whatever V is
+    relative_variance = estimates.var(ddof=1) * 500 / mu**2
+    assert relative_variance < 0.05, relative_variance
+
+
+def test_value_iteration_rejects_transitions_without_a_failure():
+    from torchrl_crit.core.criticality.models import CriticalityMLP
+    from torchrl_crit.core.criticality.value import BootstrapTransitions, fit_value_by_bootstrapping
+
+    steps = BootstrapTransitions(torch.zeros(4, 3), torch.zeros(4, 2), torch.zeros(4, dtype=torch.bool),
+                                 torch.tensor([False, False, False, True]))
+    with pytest.raises(ValueError, match="no failing step"):
+        fit_value_by_bootstrapping(CriticalityMLP(3, (4,), head="logit"), STEPS[:, None], NATURAL, steps)
+
+
+@pytest.mark.slow
+def test_is_efficiency_benchmark_small_version_beats_monte_carlo(tmp_path):
+    """``benchmarks/is_efficiency.py`` at mu ~ 1e-3, a few replications: the CI's small version."""
+    import json
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    script = Path(__file__).resolve().parents[1] / "benchmarks" / "is_efficiency.py"
+    out = tmp_path / "results.json"
+    cmd = [sys.executable, str(script), "--failure-rate", "1e-3", "--push-scale", "18.92", "--truth-episodes",
+           "1000000", "--replications", "3", "--seed", "0", "--proxy-episodes", "200", "--rounds", "1",
+           "--round-episodes", "200", "--bootstrap-iterations", "25", "--out", str(out)]
+    result = subprocess.run(cmd, capture_output=True, text=True, timeout=600, env={**__import__("os").environ,
+                                                                                  "OMP_NUM_THREADS": "1"})
+    assert result.returncode == 0, result.stderr[-3000:]
+    results = json.loads(out.read_text())
+    for key in ("truth_rate", "truth_episodes", "mc_episodes_20pct", "is_episodes_20pct_median", "gain", "coverage",
+                "replications", "wall_s_mc_per_episode", "wall_s_is_per_episode"):
+        assert key in results, key
+    truth = results["truth_rate"]
+    assert 5e-4 < truth < 2e-3 and results["replications"] == 3
+    assert results["gain"] > 10  # fit budget included
+    assert all(truth / 2 < run["rate"] < 2 * truth for run in results["runs"])
+
+
+@pytest.mark.slow
+def test_crit_eval_cli_fits_evaluates_and_writes_the_result(tmp_path):
+    """``crit-eval`` on the pendulum recipe: a fresh V fit (counted), IS to the half-width, JSON; and --mc."""
+    import json
+
+    from torchrl_crit.evolve.eval_cli import main
+
+    small = ["evaluation.fit.proxy_episodes=100", "evaluation.fit.rounds=1", "evaluation.fit.round_episodes=100",
+             "evaluation.fit.bootstrap_iterations=10", "evaluation.rel_half_width=0.5", "evaluation.max_episodes=2000"]
+    out = main(["--recipe", "pendulum", "--out", str(tmp_path / "is.json"), "--no-progress",
+                "--save-criticality", str(tmp_path / "v.pt"), *small])
+    saved = json.loads((tmp_path / "is.json").read_text())
+    assert saved["method"] == "is" and saved["fit"]["episodes"] == 200
+    assert saved["total_episodes"] == saved["episodes"] + 200 == out["total_episodes"]
+    for key in ("estimate", "failures", "ess", "max_weight_share", "scoring_seconds", "simulation_seconds"):
+        assert key in saved, key
+    assert 0.0 < saved["estimate"]["rate"] < 0.1 and (tmp_path / "v.pt").exists()
+    again = main(["--recipe", "pendulum", "--criticality", str(tmp_path / "v.pt"), "--no-progress", *small])
+    assert again["fit"]["episodes"] == 0 and again["method"] == "is"  # a saved V: nothing spent fitting
+    mc = main(["--recipe", "pendulum", "--mc", "--no-progress", "evaluation.max_episodes=300"])
+    assert mc["method"] == "mc" and mc["episodes"] == 300 and mc["stopped_by"] == "max_episodes"
+    with pytest.raises(SystemExit):
+        main(["--recipe", "pendulum", "--mc", "--criticality", str(tmp_path / "v.pt")])
+
+
+def test_crit_eval_rejects_a_policy_of_another_recipe(tmp_path):
+    import torch
+
+    from torchrl_crit.evolve.eval_cli import main
+
+    torch.save({"actor": {"weight": torch.zeros(3)}}, tmp_path / "other.pt")
+    with pytest.raises(SystemExit, match="not an actor of this recipe"):
+        main(["--recipe", "pendulum", "--policy", str(tmp_path / "other.pt"), "--mc", "--no-progress"])
+    with pytest.raises(SystemExit, match="no policy checkpoint"):
+        main(["--recipe", "pendulum", "--policy", str(tmp_path / "missing.pt"), "--mc", "--no-progress"])

@@ -39,7 +39,6 @@ from torch import nn
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
-from torchrl_crit.core.criticality.models import CriticalityMLP
 from torchrl_crit.core.labels import LastKLabeling
 from torchrl_crit.core.space import PerturbationSpace
 from torchrl_crit.domains.base import PerturbationDomain
@@ -330,6 +329,8 @@ class PendulumDomain(PerturbationDomain):
 
     Args:
         config: the pendulum settings.
+        last_k: positives per failed episode of the finetuning criticality's labels.
+        negative_keep: kept share of negative steps in those labels.
 
     Examples:
         >>> domain = PendulumDomain()
@@ -338,22 +339,26 @@ class PendulumDomain(PerturbationDomain):
     """
 
     crit_state_keys = ("observation", TIME_LEFT)
+    #: the finetuned actor starts at the zero residual: the baseline is the PD controller alone
+    actor_init_gain = 0.0
 
-    def __init__(self, config: PendulumConfig | None = None) -> None:
+    def __init__(self, config: PendulumConfig | None = None, *, last_k: int = 5, negative_keep: float = 1.0) -> None:
         self.config = config or PendulumConfig()
         self.space = pendulum_natural(self.config)
         self.observation_dim = 2
         self.action_low = torch.tensor([-1.0])
         self.action_high = torch.tensor([1.0])
-        self.labeling = LastKLabeling(last_k=5, negative_keep=1.0, full_length=None)
+        self.labeling = LastKLabeling(last_k=last_k, negative_keep=negative_keep, full_length=None)
 
     @property
     def criticality_input_dim(self) -> int:
         return 3 + self.space.dim
 
-    def make_criticality_model(self, hidden: tuple[int, ...] | None = (64, 64)) -> nn.Module:
-        """The value-criticality network on ``[theta, omega, time_left, push, weakness]``."""
-        return CriticalityMLP(self.criticality_input_dim, tuple(hidden or (64, 64)), head="logit", activation="silu")
+    def make_criticality_model(self, hidden: tuple[int, ...] | None = None) -> nn.Module:
+        """The ``pendulum`` preset on ``[theta, omega, time_left, push, weakness]`` (``hidden`` overrides its widths)."""
+        from torchrl_crit.core.criticality.presets import make_criticality_model
+
+        return make_criticality_model("pendulum", **({"hidden": list(hidden)} if hidden else {}))
 
     def make_base_env(self, seed: int = 0, num_envs: int = 1) -> Any:
         """``num_envs`` pendulums in one env, with :class:`ApplyPerturbation` as last transform."""

@@ -112,6 +112,16 @@ def _maniskill(env: DictConfig, perturbation: DictConfig, criticality: DictConfi
     ))
 
 
+@register_domain("pendulum")
+def _pendulum(env: DictConfig, perturbation: DictConfig, criticality: DictConfig) -> PerturbationDomain:
+    """The ground-truth pendulum (batched pure torch; ``env`` holds :class:`PendulumConfig` fields)."""
+    from torchrl_crit.domains.pendulum import PendulumConfig, PendulumDomain
+
+    fields = {k: _plain(v) for k, v in env.items() if k in PendulumConfig.__dataclass_fields__}
+    return PendulumDomain(PendulumConfig(**fields, points_per_dim=perturbation.points_per_dim),
+                          last_k=criticality.last_k, negative_keep=criticality.negative_keep)
+
+
 def make_domain(env: DictConfig, perturbation: DictConfig, criticality: DictConfig) -> PerturbationDomain:
     """The domain from the ``env``, ``perturbation`` and (labeling part of) ``criticality`` groups.
 

@@ -37,8 +37,10 @@ from tqdm.auto import tqdm
 
 from torchrl_crit.core import keys
 from torchrl_crit.core.criticality.value import (
+    BootstrapTransitions,
     ValueTrainingSet,
     calibration_table,
+    fit_value_by_bootstrapping,
     value_training_set,
 )
 from torchrl_crit.core.estimate import (
@@ -79,17 +81,30 @@ def _find_transform(env: Any, cls: type) -> Any:
     return None
 
 
-def _perturbation_space(env: Any) -> PerturbationSpace:
-    """The space of the env's ``ApplyPerturbation`` (a clear error where there is none)."""
+def _perturbation_space(env: Any, space: PerturbationSpace | None = None) -> PerturbationSpace:
+    """The space of the env's ``ApplyPerturbation`` (a clear error where there is none).
+
+    A batched env (``SerialEnv`` / ``ParallelEnv`` of wrapped sub-envs) hides its sub-envs'
+    transforms: give ``space`` then; it is checked against the env's ``perturbation`` state spec.
+    """
     from torchrl_crit.envs.transforms import ApplyPerturbation
 
     applier = _find_transform(env, ApplyPerturbation)
-    if applier is None:
-        raise ValueError(
-            "the env has no ApplyPerturbation transform, so it has no 'perturbation' to draw: wrap it as "
-            "TransformedEnv(env, ApplyPerturbation(applier, space)) (domains: domain.make_base_env(seed))"
-        )
-    return applier.space
+    if applier is not None:
+        return applier.space if space is None else space
+    state_spec = env.full_state_spec
+    declared = keys.PERTURBATION in state_spec.keys(True)
+    if declared and space is not None:
+        if state_spec[keys.PERTURBATION].shape[-1] != space.dim:
+            raise ValueError(f"the env's perturbation has {state_spec[keys.PERTURBATION].shape[-1]} dims, "
+                             f"the space {space.dim}")
+        return space
+    if declared:
+        raise ValueError("the env's ApplyPerturbation sits inside a batched env: pass space= (e.g. domain.space)")
+    raise ValueError(
+        "the env has no ApplyPerturbation transform, so it has no 'perturbation' to draw: wrap it as "
+        "TransformedEnv(env, ApplyPerturbation(applier, space)) (domains: domain.make_base_env(seed))"
+    )
 
 
 def _wrap(env: Any, space: PerturbationSpace | None, criticality: nn.Module | None, proposal: ProposalConfig,
@@ -102,8 +117,7 @@ def _wrap(env: Any, space: PerturbationSpace | None, criticality: nn.Module | No
     if _find_transform(env, CriticalPerturbation) is not None:
         raise ValueError("the env already holds a CriticalPerturbation: give the env with ApplyPerturbation only "
                          "(e.g. domain.make_base_env), the evaluator adds the proposal")
-    env_space = _perturbation_space(env)
-    space = space if space is not None else env_space
+    space = _perturbation_space(env, space)
     mode = "uniform" if criticality is None else "guided"
     transform = CriticalPerturbation(space, criticality, proposal=proposal, mode=mode, seed=seed,
                                      in_keys=list(in_keys) if in_keys is not None else None)
@@ -207,6 +221,7 @@ def evaluate_failure_rate(
     proposal: ProposalConfig | None = None,
     *,
     in_keys: Sequence[str] | None = None,
+    space: PerturbationSpace | None = None,
     rel_half_width: float = 0.2,
     confidence: float = 0.95,
     min_failures: int = 10,
@@ -228,6 +243,8 @@ def evaluate_failure_rate(
         criticality: the value model on ``[state, perturbation]`` (None: Monte Carlo).
         proposal: default :meth:`ProposalConfig.value`.
         in_keys: observation entries of the criticality state (default ``["observation"]``).
+        space: the perturbation space (default: the env's ``ApplyPerturbation``'s; needed for a
+            ``SerialEnv`` / ``ParallelEnv`` of wrapped sub-envs).
         rel_half_width: target ``d`` (> 0).
         confidence: CI level.
         min_failures: failures needed before stopping.
@@ -254,7 +271,7 @@ def evaluate_failure_rate(
     sequential = SequentialFailureRate(rel_half_width=rel_half_width, confidence=confidence,
                                        min_failures=min_failures, max_episodes=max_episodes)
     proposal = proposal if proposal is not None else ProposalConfig.value()
-    env, transform = _wrap(make_env(seed), None, criticality, proposal, in_keys=in_keys, seed=seed)
+    env, transform = _wrap(make_env(seed), space, criticality, proposal, in_keys=in_keys, seed=seed)
     bar = tqdm(total=max_episodes, desc="IS evaluation" if criticality is not None else "MC evaluation",
                disable=not progress, leave=False)
     batches: list[dict[str, float]] = []
@@ -291,6 +308,11 @@ class ValueFitConfig:
         max_log_weight: clip of the future log likelihood ratio in the labels' weights.
         proposal: the value proposal of the guided rounds (and of the evaluation).
         fit: BCE settings (epochs per refit; the epoch kept has the best validation log loss).
+        targets: ``"outcome"`` (episode outcomes, future-ratio weights) or ``"bootstrap"``
+            (fitted value iteration on all rounds, proxy included, unweighted: targets
+            ``U(s_{t+1})`` under ``P``).
+        bootstrap_iterations: value-iteration sweeps per refit (``"bootstrap"``; reach the horizon).
+        bootstrap_epochs: BCE epochs per sweep.
     """
 
     proxy_episodes: int = 200
@@ -301,12 +323,17 @@ class ValueFitConfig:
     proposal: ProposalConfig = field(default_factory=ProposalConfig.value)
     fit: FitConfig = field(default_factory=lambda: FitConfig(
         epochs=60, batch_size=256, lr=3e-3, select_by="log_loss", val_fraction=0.2, progress=False))
+    targets: str = "bootstrap"  # measured: relative variance 0.7 vs 39 per episode at 1e-2 (benchmarks/README.md)
+    bootstrap_iterations: int = 40
+    bootstrap_epochs: int = 2
 
     def __post_init__(self) -> None:
         if self.proxy_episodes < 1 or self.rounds < 0 or (self.rounds and self.round_episodes < 1):
             raise ValueError("proxy_episodes must be >= 1, rounds >= 0 and round_episodes >= 1")
         if not 0.0 < self.proxy_temperature <= 1.0:
             raise ValueError(f"proxy_temperature must lie in (0, 1], got {self.proxy_temperature}")
+        if self.targets not in ("outcome", "bootstrap"):
+            raise ValueError(f"targets must be 'outcome' or 'bootstrap', got {self.targets!r}")
         if self.fit.select_by != "log_loss":
             raise ValueError("a value model is used in absolute terms: fit.select_by must be 'log_loss'")
 
@@ -350,6 +377,7 @@ def fit_value_criticality(
     config: ValueFitConfig | None = None,
     *,
     in_keys: Sequence[str] | None = None,
+    space: PerturbationSpace | None = None,
     max_steps: int = 1000,
     seed: int = 0,
     progress: bool = True,
@@ -362,6 +390,7 @@ def fit_value_criticality(
         model: a fresh criticality network on ``[state, perturbation]`` (trained in place).
         config: budget and settings.
         in_keys: observation entries of the criticality state.
+        space: the perturbation space (default: the env's; see :func:`evaluate_failure_rate`).
         max_steps: steps per rollout.
         seed: base seed; round ``r`` uses ``seed + r`` for its env and draws.
         progress: a tqdm bar over rounds.
@@ -377,20 +406,24 @@ def fit_value_criticality(
     bar = tqdm(total=config.rounds + 1, desc="value criticality", disable=not progress, leave=False)
     # round 0: the stressed proxy, labels unweighted (V under P': the right shape, too large)
     base = make_env(seed)
-    space = _perturbation_space(base)
+    space = _perturbation_space(base, space)
     env, _ = _wrap(base, _stressed(space, config.proxy_temperature), None, ProposalConfig.uniform(),
                    in_keys=in_keys, seed=seed)
     steps, failed, _ = _collect(env, policy, config.proxy_episodes, max_steps=max_steps)
     env.close()
     used += failed.numel()
-    train = value_training_set(criticality_inputs(steps, in_keys), steps[keys.FAILED])
-    _refit(model, train, config.fit, seed)
+    bootstrap = config.targets == "bootstrap"
+    transitions = [_transitions(steps, in_keys)]
+    if bootstrap:
+        _bootstrap(model, space, transitions, config, seed)
+    else:
+        _refit(model, value_training_set(criticality_inputs(steps, in_keys), steps[keys.FAILED]), config.fit, seed)
     rounds.append({"round": 0, "kind": "stressed proxy", "episodes": int(failed.numel()),
                    "failures": int(failed.sum())})
     bar.update(1)
     guided: list[ValueTrainingSet] = []
     for rnd in range(1, config.rounds + 1):
-        env, _ = _wrap(make_env(seed + rnd), None, model, config.proposal, in_keys=in_keys, seed=seed + rnd)
+        env, _ = _wrap(make_env(seed + rnd), space, model, config.proposal, in_keys=in_keys, seed=seed + rnd)
         steps, failed, log_w = _collect(env, policy, config.round_episodes, max_steps=max_steps)
         env.close()
         used += failed.numel()
@@ -405,7 +438,10 @@ def fit_value_criticality(
                   "ess_per_100": 100.0 * est.ess / est.n,
                   "relative_variance": (est.std_error ** 2 * est.n / est.rate ** 2) if est.rate > 0 else math.inf}
         train = ValueTrainingSet(*(torch.cat(column) for column in zip(*guided, strict=True)))  # all guided rounds
-        if torch.unique(train.labels).numel() == 2:
+        transitions.append(_transitions(steps, in_keys))
+        if bootstrap:  # every round so far, the proxy included, unweighted
+            record["bootstrap"] = _bootstrap(model, space, transitions, config, seed + rnd)[-1]
+        elif torch.unique(train.labels).numel() == 2:
             _refit(model, train, config.fit, seed + rnd)
             probs = predict_proba(model, train.inputs).numpy()
             _, record["low_end_relative_ece"] = calibration_table(train.labels.numpy(), probs, train.weights.numpy())
@@ -417,3 +453,17 @@ def fit_value_criticality(
 
 def _refit(model: nn.Module, train: Any, fit: FitConfig, seed: int) -> None:
     fit_criticality(model, train.inputs, train.labels, config=replace(fit, seed=seed), sample_weight=train.weights)
+
+
+def _transitions(steps: TensorDictBase, in_keys: Sequence[str]) -> BootstrapTransitions:
+    next_states = torch.cat([steps["next", key].float().reshape(steps.shape[0], -1) for key in in_keys], -1)
+    return BootstrapTransitions(criticality_inputs(steps, in_keys), next_states,
+                                steps["next", "terminated"].reshape(-1).bool(), steps["next", "done"].reshape(-1).bool())
+
+
+def _bootstrap(model: nn.Module, space: PerturbationSpace, parts: list[BootstrapTransitions], config: ValueFitConfig,
+               seed: int) -> list[dict[str, float]]:
+    transitions = BootstrapTransitions(*(torch.cat(column) for column in zip(*parts, strict=True)))
+    return fit_value_by_bootstrapping(model, space.candidates, space.natural_probs(), transitions,
+                                      iterations=config.bootstrap_iterations, epochs=config.bootstrap_epochs,
+                                      lr=config.fit.lr, seed=seed)

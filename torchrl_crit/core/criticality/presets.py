@@ -101,6 +101,16 @@ PRESETS: dict[str, CriticalityPreset] = {
             ),
         ),
         CriticalityPreset(
+            name="pendulum",
+            # not a paper domain: the ground-truth pendulum's value criticality V(s, a), measured
+            # in benchmarks/README.md (SiLU for a smooth V; a logit head: V is used in absolute terms)
+            model=dict(architecture="mlp", in_features=5, hidden=[64, 64], head="logit", activation="silu"),
+            state_dim=3,  # theta, omega, time_left
+            perturbation_dim=2,  # push, motor weakness
+            fit=FitConfig(epochs=60, batch_size=256, lr=3e-3, select_by="log_loss", val_fraction=0.2),
+            description="Pendulum (ground truth): 5 -> 64 -> 64 -> 1, SiLU, log-loss selection",
+        ),
+        CriticalityPreset(
             name="real_robot",
             model=dict(architecture="mlp", in_features=8, hidden=[32], head="logit",
                        activation="relu", dropout=0.5),
@@ -130,7 +140,7 @@ def make_criticality_model(name: str, **overrides: Any) -> nn.Module:
 
     Args:
         name: a key of :data:`PRESETS` (``"go2"``, ``"maniskill"``, ``"libero"``,
-            ``"robotwin"``, ``"real_robot"``).
+            ``"robotwin"``, ``"real_robot"``, ``"pendulum"``).
         **overrides: architecture fields to change, e.g. ``in_features=60``.
 
     Returns:

@@ -21,6 +21,18 @@ training set of ``V``:
 
 The weights are clipped at ``exp(max_log_weight)`` (a bias toward ``P``-likely futures in return
 for bounded variance); the BCE normalises by the sum of weights in every batch.
+
+The alternative needs no likelihood ratio at all: the one-step (Bellman) identity
+
+.. math::
+
+    V(s_t, a_t) = E[\,U(s_{t+1}) \mid s_t, a_t\,], \qquad U(s) = \textstyle\sum_a P(a) V(s, a),
+
+with ``V = 1`` on a failing step and ``0`` on a surviving last step, holds whatever distribution
+drew ``a_t`` and the later perturbations, because the sum over the next perturbation is taken
+under ``P`` exactly. Fitted value iteration (:func:`fit_value_by_bootstrapping`) regresses ``V``
+on the targets ``U_\theta(s_{t+1})`` of its own current estimate, so steps of stressed-proxy and
+guided episodes are used as they are, unweighted; only their coverage of the state space matters.
 """
 
 from __future__ import annotations
@@ -31,10 +43,15 @@ from typing import NamedTuple
 
 import numpy as np
 import torch
+from torch import nn
+from tqdm.auto import tqdm
 
 __all__ = [
+    "BootstrapTransitions",
     "ValueTrainingSet",
+    "bootstrapped_value_targets",
     "calibration_table",
+    "fit_value_by_bootstrapping",
     "future_log_ratio",
     "value_training_set",
 ]
@@ -167,3 +184,115 @@ def calibration_table(
             low_err += total * abs(observed - mean_p) / mean_p
             low_weight += total
     return bins, (low_err / low_weight if low_weight > 0 else math.nan)
+
+
+class BootstrapTransitions(NamedTuple):
+    """Steps for :func:`fit_value_by_bootstrapping`.
+
+    Attributes:
+        inputs: ``[N, S + D]`` criticality inputs ``[s_t, a_t]``.
+        next_states: ``[N, S]`` criticality state ``s_{t+1}`` (any value where the step ends its episode).
+        failed: ``[N]`` bool, the step is a failure (target 1).
+        ended: ``[N]`` bool, the step ends its episode (failure or last step; target 1 / 0).
+    """
+
+    inputs: torch.Tensor
+    next_states: torch.Tensor
+    failed: torch.Tensor
+    ended: torch.Tensor
+
+
+@torch.no_grad()
+def bootstrapped_value_targets(model: nn.Module, candidates: torch.Tensor, natural: torch.Tensor,
+                               transitions: BootstrapTransitions, *, chunk: int = 4096) -> torch.Tensor:
+    r"""``y_t = 1[fail_t]`` where the step ends its episode, else ``U(s_{t+1}) = sum_a P(a) sigmoid(f([s_{t+1}, a]))``.
+
+    Args:
+        model: the value network on ``[state, perturbation]`` (logit head).
+        candidates: ``[K, D]`` perturbations.
+        natural: ``[K]`` their natural probabilities ``P``.
+        transitions: the steps.
+        chunk: next states scored per call (``chunk * K`` rows).
+
+    Returns:
+        ``[N]`` float32 targets in ``[0, 1]``.
+    """
+    candidates = candidates.float()
+    natural = natural.to(torch.float32)
+    targets = transitions.failed.float().clone()
+    todo = torch.nonzero(~transitions.ended).reshape(-1)
+    for start in range(0, todo.numel(), chunk):
+        rows = todo[start:start + chunk]
+        states = transitions.next_states[rows].float()
+        pairs = torch.cat([states.repeat_interleave(candidates.shape[0], 0),
+                           candidates.repeat(states.shape[0], 1)], -1)
+        values = torch.sigmoid(model(pairs).reshape(states.shape[0], candidates.shape[0]))
+        targets[rows] = values @ natural  # U(s_{t+1}) = sum_a P(a) V(s_{t+1}, a)
+    return targets
+
+
+def fit_value_by_bootstrapping(model: nn.Module, candidates: torch.Tensor, natural: torch.Tensor,
+                               transitions: BootstrapTransitions, *, iterations: int = 40, epochs: int = 2,
+                               batch_size: int = 512, lr: float = 3e-3, seed: int = 0,
+                               progress: bool = False) -> list[dict[str, float]]:
+    r"""Fitted value iteration for ``V``: ``iterations`` x (targets from the current model, ``epochs`` of BCE).
+
+    .. math::
+
+        \theta_{k+1} = \arg\min_\theta \sum_t \mathrm{BCE}(f_\theta(s_t, a_t), y^{(k)}_t), \qquad
+        y^{(k)}_t = 1[\text{fail}_t] \text{ (episode ends at } t) \text{ else } U_{\theta_k}(s_{t+1})
+
+    Each iteration carries the failure information one step further back in time, so
+    ``iterations`` should reach the horizon. The targets are unbiased for ``V`` under any
+    behaviour distribution of the perturbations (see the module docstring); the fit is trained in
+    place (the last iterate is kept).
+
+    Args:
+        model: value network (logit head), trained in place.
+        candidates: ``[K, D]`` perturbations.
+        natural: ``[K]`` their natural probabilities ``P``.
+        transitions: the steps of every collected episode.
+        iterations: target refreshes (each one step further back in time).
+        epochs: BCE epochs per refresh.
+        batch_size: minibatch rows.
+        lr: Adam learning rate (kept across refreshes).
+        seed: seeds the minibatch order.
+        progress: a tqdm bar over iterations.
+
+    Returns:
+        Per iteration: mean target, mean BCE of the last epoch.
+
+    Raises:
+        ValueError: on inconsistent shapes or no failing step.
+    """
+    n = transitions.inputs.shape[0]
+    if not (transitions.next_states.shape[0] == transitions.failed.numel() == transitions.ended.numel() == n):
+        raise ValueError("inputs, next_states, failed and ended must have one row per step")
+    if not bool(transitions.failed.any()):
+        raise ValueError("no failing step in the transitions: V = 0 everywhere would be fitted; "
+                         "collect under a stressed natural distribution first")
+    if bool((transitions.failed & ~transitions.ended).any()):
+        raise ValueError("a failing step must end its episode (ended = True where failed)")
+    generator = torch.Generator().manual_seed(seed)
+    optimizer = torch.optim.Adam(model.parameters(), lr=lr)
+    loss_fn = nn.BCEWithLogitsLoss()
+    inputs = transitions.inputs.float()
+    history = []
+    for _ in tqdm(range(iterations), desc="value iteration", disable=not progress, leave=False):
+        model.eval()
+        targets = bootstrapped_value_targets(model, candidates, natural, transitions)
+        model.train()
+        total = 0.0
+        for _ in range(epochs):
+            order = torch.randperm(n, generator=generator)
+            total = 0.0
+            for start in range(0, n, batch_size):
+                rows = order[start:start + batch_size]
+                loss = loss_fn(model(inputs[rows]).reshape(-1), targets[rows])
+                optimizer.zero_grad()
+                loss.backward()
+                optimizer.step()
+                total += loss.item() * rows.numel()
+        history.append({"mean_target": float(targets.mean()), "bce": total / n})
+    model.eval()
+    return history

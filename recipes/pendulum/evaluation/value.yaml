@@ -1,0 +1,18 @@
+# crit-eval: importance-sampled failure rate with a value criticality V(s, a)
+# (torchrl_crit.evolve.evaluate.ValueFitConfig; measured in benchmarks/README.md)
+rel_half_width: 0.2         # stop at a 20% relative CI half-width
+confidence: 0.95
+min_failures: 10
+max_episodes: 100000
+batch: 100                  # episodes per batch (stopping checks)
+proposal:
+  epsilon: 0.05
+  kappa: value
+  gate_ratio: 2.0           # P where max_a V <= 2 E_P[V]: deviate only at decisive steps
+fit:                        # a fresh fit when no --criticality checkpoint is given (its episodes count)
+  proxy_episodes: 200
+  proxy_temperature: 0.5    # stressed P' ~ P^0.5: failures common, same dynamics
+  rounds: 2
+  round_episodes: 200
+  targets: bootstrap        # fitted value iteration on every round, unweighted
+  bootstrap_iterations: 40

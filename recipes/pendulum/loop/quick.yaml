@@ -1,0 +1,5 @@
+rounds: 2
+round0_episodes: 2000       # uniform rollouts of the baseline (~18 failures at 9e-3)
+episodes_per_round: 1000
+stop_threshold: -1.0
+control_arm: true

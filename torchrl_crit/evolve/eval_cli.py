@@ -1,0 +1,142 @@
+r"""``crit-eval``: a policy's failure rate by importance sampling, to a relative CI half-width.
+
+The recipe gives the domain (its ``env`` / ``perturbation`` / ``criticality`` groups) and the
+evaluator's settings (its ``evaluation`` group: target half-width, proposal, fit budget). The
+policy is the recipe's baseline or a checkpoint; the value criticality ``V(s, a)`` is a
+checkpoint or a fresh fit (stressed proxy + guided refits, whose episodes count in the total).
+Episodes run in batches until the CI's relative half-width is reached; the result is JSON.
+
+Examples:
+    crit-eval --recipe pendulum                                    # the PD baseline, a fresh V fit
+    crit-eval --recipe pendulum env.push_scale=16.009 --out r.json # mu ~ 1e-4
+    crit-eval --recipe pendulum --policy runs/pendulum/checkpoints/policy_guided_r2.pt \
+        --criticality v.pt                                         # a finetuned policy, a saved V
+    crit-eval --recipe pendulum --mc                               # plain Monte Carlo, same path
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from dataclasses import fields
+from pathlib import Path
+from typing import Any
+
+__all__ = ["main"]
+
+
+def _policy(domain: Any, cfg: Any, recipe_dir: Path, path: Path | None) -> Any:
+    """The actor of ``path`` (a run's ``policy_*.pt`` or a recipe's ``{"actor": ...}``), else the baseline."""
+    import torch
+
+    path = path or recipe_dir / cfg.env.baseline
+    if not path.exists():
+        raise SystemExit(f"crit-eval: no policy checkpoint at {path}")
+    state = torch.load(path, weights_only=True)
+    state = state.get("actor", state)
+    actor = domain.make_actor(tuple(cfg.env.actor_hidden))
+    try:
+        actor.load_state_dict(state)
+    except RuntimeError as err:
+        raise SystemExit(f"crit-eval: {path} is not an actor of this recipe (env.actor_hidden="
+                         f"{list(cfg.env.actor_hidden)}): {err}") from err
+    return actor
+
+
+def _fit_config(evaluation: Any, proposal: Any) -> Any:
+    from omegaconf import OmegaConf
+
+    from torchrl_crit.evolve.evaluate import ValueFitConfig
+
+    given = OmegaConf.to_container(evaluation.get("fit", {}), resolve=True)
+    known = {f.name for f in fields(ValueFitConfig)}
+    unknown = sorted(set(given) - known)
+    if unknown:
+        raise SystemExit(f"crit-eval: evaluation.fit has unknown keys {unknown}; known: {sorted(known)}")
+    return ValueFitConfig(**given, proposal=proposal)
+
+
+def main(argv: list[str] | None = None) -> dict[str, Any]:
+    """Console entry point; returns the result dict."""
+    parser = argparse.ArgumentParser(prog="crit-eval", description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--recipe", default="pendulum", help="recipe folder or shipped name (crit-evolve --list)")
+    parser.add_argument("--policy", type=Path, default=None, help="actor checkpoint (default: the recipe's baseline)")
+    parser.add_argument("--criticality", type=Path, default=None,
+                        help="value criticality checkpoint (torchrl_crit save_criticality); default: fit one")
+    parser.add_argument("--save-criticality", type=Path, default=None, help="write the freshly fitted V here")
+    parser.add_argument("--mc", action="store_true", help="plain Monte Carlo (no criticality) on the same path")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--out", type=Path, default=None, help="result JSON (written atomically)")
+    parser.add_argument("--no-progress", action="store_true")
+    parser.add_argument("overrides", nargs="*", help="Hydra overrides, e.g. env.push_scale=16.0 evaluation.batch=200")
+    args = parser.parse_args(argv)
+    if args.mc and args.criticality is not None:
+        parser.error("--mc evaluates without a criticality model: drop --criticality")
+
+    import torch
+    from hydra import compose, initialize_config_dir
+    from omegaconf import OmegaConf
+    from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+    from torchrl_crit.core.fit import load_criticality, save_criticality
+    from torchrl_crit.core.io import atomic_write_json
+    from torchrl_crit.core.proposal import ProposalConfig
+    from torchrl_crit.evolve.builders import make_domain
+    from torchrl_crit.evolve.cli import recipe_path
+    from torchrl_crit.evolve.evaluate import evaluate_failure_rate, fit_value_criticality
+
+    recipe_dir = recipe_path(args.recipe)
+    with initialize_config_dir(config_dir=str(recipe_dir), version_base=None):
+        cfg = compose(config_name="config", overrides=args.overrides)
+    if "evaluation" not in cfg:
+        raise SystemExit(f"crit-eval: recipe {recipe_dir.name} has no evaluation group (see recipes/pendulum)")
+    evaluation = cfg.evaluation
+    proposal = ProposalConfig(**OmegaConf.to_container(evaluation.proposal, resolve=True))
+    torch.manual_seed(args.seed)
+    domain = make_domain(cfg.env, cfg.perturbation, cfg.criticality)
+    policy = _policy(domain, cfg, recipe_dir, args.policy)
+    batch = int(evaluation.batch)
+
+    def make_env(seed: int) -> Any:
+        return domain.make_batched_env(seed, batch)
+
+    common = {"in_keys": domain.crit_state_keys, "space": domain.space, "progress": not args.no_progress}
+    fit_info: dict[str, Any] = {"episodes": 0}
+    start = time.perf_counter()
+    with set_exploration_type(ExplorationType.DETERMINISTIC), torch.no_grad():
+        criticality = None
+        if args.criticality is not None:
+            criticality = load_criticality(args.criticality)[0]
+            fit_info["checkpoint"] = str(args.criticality)
+        elif not args.mc:
+            with torch.enable_grad():
+                fitted = fit_value_criticality(make_env, policy, domain.make_criticality_model(),
+                                               _fit_config(evaluation, proposal), seed=args.seed + 1, **common)
+            criticality = fitted.model
+            fit_info = {"episodes": fitted.episodes, "rounds": fitted.rounds, "wall_s": time.perf_counter() - start}
+            if args.save_criticality is not None:
+                save_criticality(criticality, args.save_criticality)
+        result = evaluate_failure_rate(
+            make_env, policy, criticality, proposal, rel_half_width=float(evaluation.rel_half_width),
+            confidence=float(evaluation.confidence), min_failures=int(evaluation.min_failures),
+            max_episodes=int(evaluation.max_episodes), seed=args.seed + 1000, **common)
+    out = {"recipe": str(recipe_dir), "overrides": list(args.overrides),
+           "policy": str(args.policy or recipe_dir / cfg.env.baseline), "method": "mc" if args.mc else "is",
+           **result.as_dict(), "fit": fit_info, "total_episodes": result.episodes + fit_info["episodes"],
+           "wall_s": time.perf_counter() - start}
+    out.pop("batches", None)
+    if args.out is not None:
+        atomic_write_json(args.out, out)
+    est = result.estimate
+    print(f"failure rate {est.rate:.4g} [{est.low:.4g}, {est.high:.4g}] ({est.confidence:.0%} CI) from "
+          f"{result.episodes} episodes + {fit_info['episodes']} fitting; {result.failures} failures, "
+          f"ESS {result.ess:.1f}, stopped by {result.stopped_by}")
+    if args.out is None:
+        print(json.dumps({k: v for k, v in out.items() if k != "fit"}, indent=1))
+    return out
+
+
+if __name__ == "__main__":
+    main()
