@@ -196,7 +196,7 @@ def test_crash_steps_flags_the_last_steps_of_failed_episodes():
 
 
 def test_episode_returns_restart_at_every_episode_and_match_a_direct_sum():
-    from torchrl_crit.evolve.finetune import episode_returns
+    from torchrl_crit.objectives import episode_returns
 
     episode = torch.tensor([0, 0, 0, 1, 1, 2])
     reward = torch.tensor([0.0, 0.0, -1.0, 0.0, 0.0, -1.0])

@@ -70,6 +70,16 @@ def run_chain(episodes: int, proposal: ProposalConfig | None, value: torch.Tenso
     return failed, log_w, records
 
 
+def chain_estimates(value: torch.Tensor, mu: float, *, replications: int = 40, episodes: int = 500):
+    """IS estimates of the chain under the eps = 0.01 value proposal of ``value``: mean, its s.e., relvar per episode."""
+    estimates = []
+    for seed in range(replications):
+        failed, log_w, _ = run_chain(episodes, ProposalConfig(epsilon=0.01, kappa="value"), value, seed=seed)
+        estimates.append(float((log_w.exp() * failed).mean()))
+    estimates = np.asarray(estimates)
+    return estimates.mean(), estimates.std(ddof=1) / math.sqrt(replications), estimates.var(ddof=1) * episodes / mu**2
+
+
 def test_exact_value_proposal_gives_mu_on_every_failing_episode():
     value, fail_at = exact_value()
     mu = float(fail_at[0, START])
@@ -82,16 +92,9 @@ def test_exact_value_proposal_gives_mu_on_every_failing_episode():
 def test_eps_mixture_of_exact_value_is_unbiased_with_small_variance():
     value, fail_at = exact_value()
     mu = float(fail_at[0, START])
-    estimates = []
-    for seed in range(40):
-        failed, log_w, _ = run_chain(500, ProposalConfig(epsilon=0.01, kappa="value"), value, seed=seed)
-        estimates.append(float((log_w.exp() * failed).mean()))
-    estimates = np.asarray(estimates)
-    se = estimates.std(ddof=1) / math.sqrt(len(estimates))
-    assert abs(estimates.mean() - mu) < 4 * se + 1e-12
-    # relative variance per episode, vs Monte Carlo's (1 - mu) / mu
-    relative_variance = estimates.var(ddof=1) * 500 / mu**2
-    assert relative_variance < 0.05 < (1 - mu) / mu
+    mean, se, relative_variance = chain_estimates(value, mu)
+    assert abs(mean - mu) < 4 * se + 1e-12
+    assert relative_variance < 0.05 < (1 - mu) / mu  # per episode, vs Monte Carlo's (1 - mu) / mu
 
 
 def test_future_weighted_labels_recover_the_exact_value_from_guided_episodes():
@@ -339,14 +342,8 @@ def test_value_iteration_on_stressed_episodes_gives_a_near_zero_variance_proposa
         fitted = torch.sigmoid(model(inputs.reshape(-1, 3))).reshape(t.shape).double()
     start_values = fitted[0, START]
     torch.testing.assert_close((NATURAL * start_values).sum().item(), mu, rtol=0.5, atol=0)  # U(s0): the right size
-    estimates = []
-    for seed in range(40):
-        failed, log_w, _ = run_chain(500, ProposalConfig(epsilon=0.01, kappa="value"), fitted, seed=seed)
-        estimates.append(float((log_w.exp() * failed).mean()))
-    estimates = np.asarray(estimates)
-    se = estimates.std(ddof=1) / math.sqrt(len(estimates))
-    assert abs(estimates.mean() - mu) < 4 * se + 1e-12  # unbiased whatever V is
-    relative_variance = estimates.var(ddof=1) * 500 / mu**2
+    mean, se, relative_variance = chain_estimates(fitted, mu)
+    assert abs(mean - mu) < 4 * se + 1e-12  # unbiased whatever V is
     assert relative_variance < 0.05, relative_variance
 
 

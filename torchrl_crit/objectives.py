@@ -34,6 +34,7 @@ __all__ = [
     "CrashHingeRepulsion",
     "OfflinePPOLoss",
     "crash_steps",
+    "episode_returns",
     "monte_carlo_return",
     "task_weights_from_failures",
 ]
@@ -70,6 +71,30 @@ def _value_and_return(loss: LossModule, tensordict: TensorDictBase) -> tuple[tor
     """``V(s)`` from the loss's value network and the stored return ``R``, both flat ``[N]``."""
     value = loss.value_network(tensordict.copy()).get(loss.tensor_keys.value).reshape(-1)
     return value, tensordict.get(loss.tensor_keys.value_target).reshape(-1).to(value.dtype)
+
+
+def episode_returns(episode_id: torch.Tensor, reward: torch.Tensor, gamma: float) -> torch.Tensor:
+    """Discounted return-to-go per step of flat, time-ordered episodes (an episode ends where the id changes).
+
+    :func:`monte_carlo_return` on a ``[N]`` batch whose ``done`` marks each episode's last step.
+
+    Args:
+        episode_id: ``[N]`` episode id of every step.
+        reward: ``[N]`` per-step reward.
+        gamma: discount factor.
+
+    Returns:
+        ``[N]`` returns-to-go.
+
+    Examples:
+        >>> episode_returns(torch.tensor([0, 0, 1]), torch.tensor([0.0, -1.0, -1.0]), 0.5).tolist()
+        [-0.5, -1.0, -1.0]
+    """
+    last = torch.ones_like(episode_id, dtype=torch.bool)
+    last[:-1] = episode_id[1:] != episode_id[:-1]
+    steps = TensorDict({("next", "reward"): reward.unsqueeze(-1), ("next", "done"): last.unsqueeze(-1)},
+                       [episode_id.numel()])
+    return monte_carlo_return(steps, gamma=gamma)["value_target"].reshape(-1)
 
 
 def crash_steps(episode_id: torch.Tensor, terminated: torch.Tensor, k: int) -> torch.Tensor:

@@ -6,7 +6,7 @@ import importlib
 from collections.abc import Callable, Mapping
 from typing import Any
 
-__all__ = ["lazy_dir", "lazy_getattr"]
+__all__ = ["lazy_dir", "lazy_exports", "lazy_getattr"]
 
 
 def lazy_getattr(package: str, names: Mapping[str, str]) -> Callable[[str], Any]:
@@ -42,3 +42,26 @@ def lazy_dir(namespace: Mapping[str, Any], names: Mapping[str, str]) -> Callable
         return sorted({*namespace, *names})
 
     return __dir__
+
+
+def lazy_exports(namespace: dict[str, Any], modules: Mapping[str, list[str]]) -> dict[str, str]:
+    """Give a package lazy public names: ``__getattr__``, ``__dir__`` and ``__all__`` in one call.
+
+    Args:
+        namespace: the package's ``globals()``; names already in its ``__all__`` are kept first.
+        modules: module path -> the public names it defines.
+
+    Returns:
+        The name -> module map.
+
+    Examples:
+        >>> ns = {"__name__": "pkg"}
+        >>> names = lazy_exports(ns, {"math": ["sqrt"]})
+        >>> ns["__all__"], ns["__getattr__"]("sqrt")(4.0)
+        (['sqrt'], 2.0)
+    """
+    names = {name: module for module, public in modules.items() for name in public}
+    namespace["__getattr__"] = lazy_getattr(namespace["__name__"], names)
+    namespace["__dir__"] = lazy_dir(namespace, names)
+    namespace["__all__"] = [*namespace.get("__all__", []), *names]
+    return names

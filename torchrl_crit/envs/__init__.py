@@ -6,17 +6,9 @@ perturbations, and the appliers that act on a simulator.
   terrain bump and action-noise appliers.
 """
 
-from torchrl_crit.core.lazy import lazy_dir, lazy_getattr
+from torchrl_crit.core.lazy import lazy_exports
 
-_LAZY = {
-    "ApplyPerturbation": "torchrl_crit.envs.transforms",
-    "CriticalPerturbation": "torchrl_crit.envs.transforms",
-    "ActionNoise": "torchrl_crit.envs.appliers",
-    "MujocoBodyForce": "torchrl_crit.envs.appliers",
-    "PerturbationApplier": "torchrl_crit.envs.appliers",
-    "TerrainBump": "torchrl_crit.envs.appliers",
-}
-
-__getattr__ = lazy_getattr("torchrl_crit.envs", _LAZY)
-__dir__ = lazy_dir(globals(), _LAZY)
-__all__ = list(_LAZY)
+lazy_exports(globals(), {
+    "torchrl_crit.envs.transforms": ["ApplyPerturbation", "CriticalPerturbation"],
+    "torchrl_crit.envs.appliers": ["ActionNoise", "MujocoBodyForce", "PerturbationApplier", "TerrainBump"],
+})

@@ -7,23 +7,12 @@
   :mod:`~torchrl_crit.evolve.report`, :mod:`~torchrl_crit.evolve.cli`.
 """
 
-from torchrl_crit.core.lazy import lazy_dir, lazy_getattr
+from torchrl_crit.core.lazy import lazy_exports
 
-_LAZY = {
-    "DOMAINS": "torchrl_crit.evolve.builders",
-    "register_domain": "torchrl_crit.evolve.builders",
-    "make_collector": "torchrl_crit.evolve.builders",
-    "make_domain": "torchrl_crit.evolve.builders",
-    "make_loss": "torchrl_crit.evolve.builders",
-    "finetune": "torchrl_crit.evolve.finetune",
-    "evaluate_failure_rate": "torchrl_crit.evolve.evaluate",
-    "fit_value_criticality": "torchrl_crit.evolve.evaluate",
-    "ValueFitConfig": "torchrl_crit.evolve.evaluate",
-    "Evolve": "torchrl_crit.evolve.loop",
-    "SEEDS": "torchrl_crit.evolve.loop",
-    "RunDir": "torchrl_crit.evolve.rundir",
-}
-
-__getattr__ = lazy_getattr("torchrl_crit.evolve", _LAZY)
-__dir__ = lazy_dir(globals(), _LAZY)
-__all__ = list(_LAZY)
+lazy_exports(globals(), {
+    "torchrl_crit.evolve.builders": ["DOMAINS", "register_domain", "make_collector", "make_domain", "make_loss"],
+    "torchrl_crit.evolve.finetune": ["finetune"],
+    "torchrl_crit.evolve.evaluate": ["evaluate_failure_rate", "fit_value_criticality", "ValueFitConfig"],
+    "torchrl_crit.evolve.loop": ["Evolve", "SEEDS"],
+    "torchrl_crit.evolve.rundir": ["RunDir"],
+})

@@ -2,7 +2,7 @@ r"""Offline finetuning of a policy on merged rollouts, transitions drawn by epis
 
 The data are time-ordered episodes (all rounds of an arm merged). The sparse reward is
 ``r_t = failure_reward * 1[t is a failure]``; the value target is its discounted return-to-go
-(:func:`~torchrl_crit.objectives.monte_carlo_return`), the ``crash`` flag marks the last
+(:func:`~torchrl_crit.objectives.episode_returns`), the ``crash`` flag marks the last
 ``crash_steps`` transitions of each failure (:func:`~torchrl_crit.objectives.crash_steps`).
 Minibatches come from a TorchRL replay buffer whose
 :class:`~torchrl_crit.data.samplers.EpisodeWeightSampler` draws transition ``i`` with probability
@@ -18,7 +18,7 @@ from typing import Any
 
 import torch
 from omegaconf import DictConfig
-from tensordict import TensorDict, TensorDictBase
+from tensordict import TensorDictBase
 from torch import nn
 from torchrl.data import LazyMemmapStorage, TensorDictReplayBuffer
 from tqdm.auto import tqdm
@@ -26,18 +26,9 @@ from tqdm.auto import tqdm
 from torchrl_crit.data.samplers import EpisodeWeightSampler
 from torchrl_crit.domains.base import PerturbationDomain
 from torchrl_crit.evolve.builders import make_loss
-from torchrl_crit.objectives import crash_steps, monte_carlo_return
+from torchrl_crit.objectives import crash_steps, episode_returns
 
-__all__ = ["episode_returns", "finetune"]
-
-
-def episode_returns(episode_id: torch.Tensor, reward: torch.Tensor, gamma: float) -> torch.Tensor:
-    """Discounted return-to-go per step of time-ordered episodes ``[N]`` (an episode ends where the id changes)."""
-    last = torch.ones_like(episode_id, dtype=torch.bool)
-    last[:-1] = episode_id[1:] != episode_id[:-1]
-    steps = TensorDict({("next", "reward"): reward.unsqueeze(-1), ("next", "done"): last.unsqueeze(-1)},
-                       [episode_id.numel()])
-    return monte_carlo_return(steps, gamma=gamma)["value_target"].reshape(-1)
+__all__ = ["finetune"]
 
 
 def finetune(start: nn.Module, data: TensorDictBase, *, episode_id: torch.Tensor, domain: PerturbationDomain,
