@@ -24,7 +24,6 @@ from torchrl_crit.core.criticality.scoring import CandidateScorer
 from torchrl_crit.core.proposal import (
     ProposalConfig,
     draw_uniform_natural,
-    inverse_cdf_sample,
     sample_proposal,
 )
 from torchrl_crit.core.space import PerturbationSpace
@@ -128,7 +127,9 @@ class PerturbationSampler:
         prior = (torch.zeros(rows, dtype=torch.float64, device=device) if episode_log_weight is None
                  else episode_log_weight.reshape(-1).to(torch.float64))
         if self.scorer is None:  # no model: i ~ P, nothing to score
-            index = inverse_cdf_sample(self._natural_cdf.expand(rows, -1), generator=generator).squeeze(-1)
+            cdf = self._natural_cdf  # one 1-D cdf for every row: i = #{k: cdf_k <= u cdf_K}
+            uniform = torch.rand(rows, dtype=torch.float64, generator=generator)
+            index = torch.searchsorted(cdf, uniform * cdf[-1], right=True).clamp_max_(cdf.numel() - 1)
             zeros = torch.zeros(rows, device=device)
             return PerturbationDraw(self.space.candidates[index], index, zeros, zeros,
                                     torch.zeros(rows, dtype=torch.float64, device=device), prior)
