@@ -8,7 +8,7 @@ PYTEST_ARGS ?=
 # Python 3.12: python3.12 on PATH, else the newest 3.12 that pyenv knows.
 PYTHON312 := $(shell if python3.12 -c 'import sys' >/dev/null 2>&1; then command -v python3.12; else v=$$(pyenv versions --bare 2>/dev/null | grep -E '^3\.12(\.[0-9]+)?$$' | tail -n 1); [ -n "$$v" ] && PYENV_VERSION=$$v pyenv which python 2>/dev/null; fi)
 
-.PHONY: venv test test-fast run toy bench lint clean-venv
+.PHONY: venv vulkan test test-fast run toy bench lint clean-venv
 
 # The LeRobot plugin (plugins/lerobot_policy_crit_routed) is a second distribution: LeRobot imports
 # policy plugins by distribution name, so stock lerobot-eval resolves policy type crit_routed.
@@ -24,8 +24,13 @@ $(VENV)/.installed: pyproject.toml setup.py constraints.txt $(PLUGIN)/pyproject.
 
 venv: $(VENV)/.installed
 
+# ManiSkill's Vulkan driver (Mesa 25 lavapipe, Debian 12, root or password-less sudo); where the
+# script cannot run it says why once and the ManiSkill tests skip with that reason.
+vulkan:
+	@bash scripts/install_vulkan.sh || echo "make: no Vulkan driver installed (see above): the ManiSkill tests will skip" >&2
+
 # The test command of the README. Fails on pytest exit 5 (no tests collected).
-test: venv
+test: venv vulkan
 	@set -o pipefail; $(PY) -m pytest $(PYTEST_ARGS); rc=$$?; \
 	if [ $$rc -eq 5 ]; then echo "error: pytest collected no tests" >&2; fi; exit $$rc
 
@@ -35,7 +40,7 @@ test-fast: venv
 # The main job of the README: the self-evolving loop on Go2 at quick scale (report in runs/go2/).
 RECIPE ?= go2
 RUN_DIR ?= runs/$(RECIPE)
-run: venv
+run: venv vulkan
 	@if [ -f $(RUN_DIR)/state.json ]; then $(VENV)/bin/crit-evolve --run-dir $(RUN_DIR) --resume; \
 	else $(VENV)/bin/crit-evolve --recipe $(RECIPE) --run-dir $(RUN_DIR); fi
 

@@ -12,11 +12,50 @@ def generator():
     return torch.Generator().manual_seed(1234)
 
 
+_VULKAN_PROBE = """
+import mani_skill.envs, gymnasium as gym
+env = gym.make("StackCube-v1", obs_mode="state", sim_backend="cpu", num_envs=1, render_mode=None)
+env.reset(seed=0); env.close()
+"""
+
+
+def _vulkan_problem() -> str | None:
+    """Why SAPIEN cannot start here (None: it can), probed in a subprocess so a failure stays there."""
+    import importlib.util
+    import subprocess
+    import sys
+
+    if importlib.util.find_spec("mani_skill") is None:
+        return None  # the tests skip themselves (importorskip)
+    try:
+        result = subprocess.run([sys.executable, "-c", _VULKAN_PROBE], capture_output=True, text=True, timeout=300)
+    except subprocess.TimeoutExpired:
+        return "starting a ManiSkill env timed out"
+    if result.returncode == 0:
+        return None
+    lines = [line for line in result.stderr.splitlines() if "rror" in line] or result.stderr.splitlines()[-1:]
+    return lines[-1].strip() if lines else f"exit code {result.returncode}"
+
+
 def pytest_collection_modifyitems(config, items):
-    """Run the ``maniskill`` tests last (stable order otherwise).
+    """Run the ``maniskill`` tests last (stable order otherwise); skip them, once, without a Vulkan driver.
 
     They start SAPIEN's Vulkan device inside the pytest process; ``ParallelEnv`` workers forked
     after that stop answering their pipe (the fork-started worker never gets the close command and
-    the test hangs in ``ParallelEnv.close``), so every forking test must run before them.
+    the test hangs in ``ParallelEnv.close``), so every forking test must run before them. Without
+    a driver SAPIEN accepts (Mesa >= 25 lavapipe: ``scripts/install_vulkan.sh``, which ``make test``
+    runs as root) they are skipped with the reason instead of failing.
     """
     items.sort(key=lambda item: item.get_closest_marker("maniskill") is not None)
+    needing = [item for item in items if item.get_closest_marker("maniskill") is not None]
+    if not needing:
+        return
+    problem = _vulkan_problem()
+    if problem is None:
+        return
+    reason = f"no Vulkan device SAPIEN accepts ({problem}): run scripts/install_vulkan.sh as root (Debian 12)"
+    if os.environ.get("CRIT_REQUIRE_VULKAN") == "1":  # CI: a missing driver is a failure, not a skip
+        raise pytest.UsageError(f"CRIT_REQUIRE_VULKAN=1 but {reason}")
+    config.issue_config_time_warning(pytest.PytestWarning(f"skipping {len(needing)} ManiSkill tests: {reason}"), 2)
+    for item in needing:
+        item.add_marker(pytest.mark.skip(reason=reason))
