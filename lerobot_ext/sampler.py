@@ -16,6 +16,7 @@ resume at the saved offset, exactly as ``EpisodeAwareSampler`` does; ``drop_n_fi
 
 from __future__ import annotations
 
+import math
 from collections.abc import Iterator, Mapping
 
 import numpy as np
@@ -104,8 +105,10 @@ class WeightedEpisodeSampler(EpisodeAwareSampler):
         if unknown:
             raise ValueError(f"episode_weights name episodes {unknown[:10]} the dataset does not have")
         w = torch.as_tensor([float(weights.get(int(e), 0.0)) for e in self.used_episodes], dtype=torch.float64)
-        if (w < 0).any():
-            raise ValueError("episode weights must be >= 0")
+        if not bool(torch.isfinite(w).all()) or bool((w < 0).any()):
+            bad = {int(e): float(v) for e, v in zip(self.used_episodes, w, strict=True)
+                   if not (math.isfinite(v) and v >= 0)}
+            raise ValueError(f"episode weights must be finite and >= 0; got {dict(list(bad.items())[:5])}")
         if not bool((w > 0).any()) and replay_fraction == 0.0:
             raise ValueError("all episode weights are 0 and there is no replay: nothing to sample")
         # every frame of e weighs m_e, mixed with uniform replay (the core formula of both samplers)

@@ -145,3 +145,14 @@ def test_paired_outcomes_counts_and_mcnemar():
     assert paired_outcomes(a, a).p_value == 1.0
     with pytest.raises(ValueError, match="equal length"):
         paired_outcomes(a, b[:3])
+
+
+@pytest.mark.parametrize(("failed", "log_weight"), [([1], [0.0]), ([1, 1], [0.0, 0.0]), ([1, 1, 1], [2.0, 2.0, 2.0])])
+def test_is_interval_without_spread_is_everything_a_rate_can_be(failed, log_weight):
+    est = failure_rate(torch.tensor(failed), torch.tensor(log_weight, dtype=torch.float64))
+    assert (est.low, est.high) == (0.0, 1.0)
+
+
+def test_is_interval_stays_inside_zero_one():
+    est = failure_rate(torch.tensor([1, 0, 0]), torch.tensor([0.5, 0.0, 0.0], dtype=torch.float64))
+    assert 0.0 <= est.low <= est.rate and est.high == 1.0  # the bootstrap's upper end was 1.65

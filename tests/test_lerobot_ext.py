@@ -486,3 +486,9 @@ def test_lerobot_crit_train_with_tiny_smolvla_and_sample_weighting(tmp_path):
 
     checkpoint = next((tmp_path / "out" / "checkpoints").glob("*/pretrained_model"))
     assert SmolVLAPolicy.from_pretrained(checkpoint) is not None
+
+
+@pytest.mark.parametrize("bad", [float("nan"), float("inf"), -1.0])
+def test_weighted_sampler_rejects_non_finite_or_negative_weights_at_construction(bad):
+    with pytest.raises(ValueError, match="finite and >= 0"):
+        WeightedEpisodeSampler([0, 10], [10, 20], episode_weights={0: 1.0, 1: bad})

@@ -2,6 +2,7 @@
 
 import math
 
+import numpy as np
 import pytest
 import torch
 from scipy import stats
@@ -68,7 +69,10 @@ def test_all_zero_scores_fall_back_to_natural():
         (dict(scores=torch.rand(4), epsilon=0.0), "epsilon"),
         (dict(scores=torch.rand(4), epsilon=1.5), "epsilon"),
         (dict(scores=torch.rand(4), epsilon=-0.1), "epsilon"),
-        (dict(scores=torch.tensor([0.1, -0.2]), epsilon=0.1), "non-negative"),
+        (dict(scores=torch.tensor([0.1, -0.2]), epsilon=0.1), r"in \[0, 1\]; got the range \[-0.2, 0.1\]"),
+        (dict(scores=torch.tensor([0.1, 2.5]), epsilon=0.1), r"not logits"),
+        (dict(scores=torch.rand(4), epsilon=np.array([0.1, 0.2])), "must be a real number"),
+        (dict(scores=torch.rand(4), epsilon=0.1, kappa="exp", beta=float("nan")), "beta must be a finite number"),
         (dict(scores=torch.tensor([0.1, float("nan")]), epsilon=0.1), "NaN"),
         (dict(scores=torch.zeros(3, 0), epsilon=0.1), "K = 0"),
         (dict(scores=torch.rand(4), epsilon=0.1, natural=torch.tensor([0.5, 0.4, 0.05, 0.0])), "sum to 1"),

@@ -110,8 +110,9 @@ def failure_rate(
     """Estimate the failure rate ``mu = E_P[1_f]`` from episode outcomes.
 
     With ``log_weight`` (``log W_i`` of episodes drawn from ``q``) it returns
-    ``mu_IS = mean(W_i 1_f(s_i))`` with a percentile bootstrap CI; without, the failure share
-    with the exact Clopper-Pearson interval.
+    ``mu_IS = mean(W_i 1_f(s_i))`` with a percentile bootstrap CI clipped to ``[0, 1]`` (``[0, 1]``
+    itself where the sample has no spread: one episode, or all ``W_i 1_f`` equal); without, the
+    failure share with the exact Clopper-Pearson interval.
 
     Args:
         failed: per-episode outcomes (1/True = failure), shape ``[N]``.
@@ -156,9 +157,15 @@ def failure_rate(
         raise ValueError("log_weight must be finite (a -inf/NaN weight means q was 0 or broken)")
     values = np.exp(log_w) * failed_np  # W_i 1_f(s_i)
     rate = float(values.mean())
-    low, high = _bootstrap_weighted_mean(
-        values, n_boot=n_boot, confidence=confidence, rng=np.random.default_rng(seed)
-    )
+    if n < 2 or values.min() == values.max():
+        # no spread to resample (one episode, or all W_i 1_f equal): the data say nothing about
+        # the error, so the interval is everything a rate can be
+        low, high = 0.0, 1.0
+    else:
+        low, high = _bootstrap_weighted_mean(
+            values, n_boot=n_boot, confidence=confidence, rng=np.random.default_rng(seed)
+        )
+        low, high = max(0.0, low), min(1.0, high)  # a rate's interval stays inside [0, 1]
     std_error = float(values.std(ddof=1) / math.sqrt(n)) if n > 1 else math.inf
     return FailureRateEstimate(
         rate=rate, low=low, high=high, n=n, ess=effective_sample_size(torch.from_numpy(log_w)),

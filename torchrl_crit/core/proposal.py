@@ -18,8 +18,9 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Literal, NamedTuple
+from typing import Any, Literal, NamedTuple
 
+import numpy as np
 import torch
 
 __all__ = [
@@ -41,12 +42,32 @@ __all__ = [
 KAPPAS = ("identity", "exp", "value")
 
 
-def _check_epsilon(epsilon: float) -> None:
-    if not (isinstance(epsilon, (int, float)) and 0.0 < float(epsilon) <= 1.0):
+def _real_scalar(name: str, value: Any) -> float:
+    """``value`` as a float: Python, numpy and one-element tensor scalars (not bools or arrays)."""
+    if isinstance(value, torch.Tensor) and value.numel() == 1 and not value.dtype.is_complex:
+        value = value.item()
+    if isinstance(value, np.generic) and value.size == 1:
+        value = value.item()
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        raise ValueError(f"{name} must be a real number, got {value!r} ({type(value).__name__})")
+    return float(value)
+
+
+def _check_epsilon(epsilon: Any) -> float:
+    epsilon = _real_scalar("epsilon", epsilon)
+    if not 0.0 < epsilon <= 1.0:
         raise ValueError(
             f"epsilon must lie in (0, 1] (got {epsilon!r}): eps = 0 leaves candidates with "
             "zero proposal probability and breaks unbiasedness; use eps = 1 for uniform."
         )
+    return epsilon
+
+
+def _check_beta(beta: Any) -> float:
+    beta = _real_scalar("beta", beta)
+    if not math.isfinite(beta) or beta <= 0:
+        raise ValueError(f"beta must be a finite number > 0 (the temperature of kappa='exp'), got {beta}")
+    return beta
 
 
 def _check_scores(scores: torch.Tensor) -> None:
@@ -58,15 +79,15 @@ def _check_scores(scores: torch.Tensor) -> None:
         raise ValueError("scores has K = 0 candidates: the candidate set must not be empty")
     if not torch.is_floating_point(scores):
         raise ValueError(f"scores must be a floating tensor, got dtype {scores.dtype}")
-    if bool((torch.isfinite(scores) & (scores >= 0)).all()):  # one pass on the hot path
+    if bool(((scores >= 0) & (scores <= 1)).all()):  # one pass on the hot path (NaN fails both)
         return
     if torch.isnan(scores).any():
         raise ValueError("scores contain NaN: check the criticality model's inputs")
     if torch.isinf(scores).any():
         raise ValueError("scores contain inf: pass probabilities C(s), not unbounded values")
     raise ValueError(
-        "scores must be non-negative criticality values C(s) in [0, 1]; got a minimum of "
-        f"{scores.min().item():.4g} (pass probabilities, not logits)"
+        "scores must be criticality probabilities C(s) in [0, 1]; got the range "
+        f"[{scores.min().item():.4g}, {scores.max().item():.4g}] (pass sigmoid(logits), not logits)"
     )
 
 
@@ -146,7 +167,8 @@ def mixture_proposal(
         >>> q
         tensor([0.0500, 0.2500, 0.4500, 0.2500], dtype=torch.float64)
     """
-    _check_epsilon(epsilon)
+    epsilon = _check_epsilon(epsilon)
+    beta = _check_beta(beta)
     _check_scores(scores)
     if kappa not in KAPPAS:
         raise ValueError(f"kappa must be one of {KAPPAS}, got {kappa!r}")
@@ -299,7 +321,8 @@ class ProposalConfig:
     gate_ratio: float | None = None
 
     def __post_init__(self) -> None:
-        _check_epsilon(self.epsilon)
+        self.epsilon = _check_epsilon(self.epsilon)
+        self.beta = _check_beta(self.beta)
         if self.kappa not in KAPPAS:
             raise ValueError(f"kappa must be one of {KAPPAS}, got {self.kappa!r}")
         if self.kappa != "exp" and self.beta != 1.0:
