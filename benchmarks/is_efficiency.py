@@ -58,6 +58,8 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--targets", choices=["outcome", "bootstrap"], default="bootstrap",
                         help="value labels: episode outcomes (future-ratio weights) or fitted value iteration")
     parser.add_argument("--bootstrap-iterations", type=int, default=40)
+    parser.add_argument("--proxy-temperature", type=float, default=0.5)
+    parser.add_argument("--proxy-tilt", type=float, default=0.0, help="P' ~ P^T exp(tilt |a| / max |a|)")
     args = parser.parse_args(argv)
     if not 0 < args.failure_rate < 1 or args.replications < 1:
         parser.error("--failure-rate must lie in (0, 1) and --replications be >= 1")
@@ -83,7 +85,8 @@ def main(argv: list[str] | None = None) -> dict:
     proposal = ProposalConfig.value(epsilon=args.epsilon, gate_ratio=args.gate_ratio)
     fit_config = ValueFitConfig(proxy_episodes=args.proxy_episodes, rounds=args.rounds,
                                 round_episodes=args.round_episodes, proposal=proposal, targets=args.targets,
-                                bootstrap_iterations=args.bootstrap_iterations)
+                                bootstrap_iterations=args.bootstrap_iterations,
+                                proxy_temperature=args.proxy_temperature, proxy_tilt=args.proxy_tilt)
     start = time.perf_counter()
     fitted = fit_value_criticality(make_env, policy, domain.make_criticality_model(), fit_config,
                                    in_keys=domain.crit_state_keys, seed=args.seed + 2)

@@ -87,6 +87,19 @@ def test_existing_run_needs_resume(tiny_run):
     assert result.returncode != 0 and "--resume" in result.stderr
 
 
+@pytest.mark.parametrize("recipe", [None, "gym_force"])
+def test_resume_without_a_run_says_how_to_start_one(tmp_path, recipe, capsys):
+    from torchrl_crit.evolve.cli import main
+
+    missing = tmp_path / "nothing_here"
+    argv = ["--run-dir", str(missing), "--resume", *(["--recipe", recipe] if recipe else [])]
+    with pytest.raises(SystemExit) as exit_info:
+        main(argv)
+    assert exit_info.value.code == 2 and not missing.exists()
+    err = capsys.readouterr().err
+    assert f"no run in {missing}" in err and "start one with --recipe NAME" in err
+
+
 def _wait_for(run_dir, predicate, timeout=600):
     state = Path(run_dir) / "state.json"
     start = time.time()

@@ -62,6 +62,8 @@ def main(argv: list[str] | None = None) -> None:
 
     if args.resume and args.run_dir is None:
         parser.error("--resume needs the --run-dir of the run to continue")
+    if args.resume and not (args.run_dir / "config.yaml").exists():
+        parser.error(f"--resume: no run in {args.run_dir}: start one with --recipe NAME --run-dir {args.run_dir}")
     if args.resume and args.recipe is None:
         recipe_dir = Evolve.saved_recipe_dir(args.run_dir)
     else:
@@ -69,8 +71,6 @@ def main(argv: list[str] | None = None) -> None:
     run_dir = args.run_dir or Path("runs") / recipe_dir.name
     saved = run_dir / "config.yaml"
     if args.resume:
-        if not saved.exists():
-            parser.error(f"--resume: {run_dir} holds no run (no config.yaml)")
         if args.overrides:
             parser.error("--resume continues the saved config; drop the overrides")
         cfg = OmegaConf.load(saved)

@@ -303,6 +303,8 @@ class ValueFitConfig:
     Args:
         proxy_episodes: episodes of the stressed proxy round.
         proxy_temperature: ``P' \propto P^T`` (``T < 1`` flattens ``P``: rare perturbations common).
+        proxy_tilt: ``P' \propto P^T e^{\lambda |a| / \max |a|}``: favours large perturbations
+            (what stresses a uniform ``P``, the accumulating regime; 0: none).
         rounds: guided collect -> refit rounds.
         round_episodes: episodes per guided round.
         max_log_weight: clip of the future log likelihood ratio in the labels' weights.
@@ -317,6 +319,7 @@ class ValueFitConfig:
 
     proxy_episodes: int = 200
     proxy_temperature: float = 0.5
+    proxy_tilt: float = 0.0
     rounds: int = 2
     round_episodes: int = 200
     max_log_weight: float = 5.0
@@ -330,6 +333,8 @@ class ValueFitConfig:
     def __post_init__(self) -> None:
         if self.proxy_episodes < 1 or self.rounds < 0 or (self.rounds and self.round_episodes < 1):
             raise ValueError("proxy_episodes must be >= 1, rounds >= 0 and round_episodes >= 1")
+        if not math.isfinite(self.proxy_tilt) or self.proxy_tilt < 0:
+            raise ValueError(f"proxy_tilt must be a finite number >= 0, got {self.proxy_tilt}")
         if not 0.0 < self.proxy_temperature <= 1.0:
             raise ValueError(f"proxy_temperature must lie in (0, 1], got {self.proxy_temperature}")
         if self.targets not in ("outcome", "bootstrap"):
@@ -352,8 +357,13 @@ class ValueFitResult:
     rounds: list[dict[str, Any]]
 
 
-def _stressed(space: PerturbationSpace, temperature: float) -> PerturbationSpace:
-    tempered = space.natural_probs().pow(temperature)  # P' ~ P^T
+def _stressed(space: PerturbationSpace, temperature: float, tilt: float = 0.0) -> PerturbationSpace:
+    # P'(a) ~ P(a)^T exp(tilt |a| / max |a|): T < 1 flattens a peaked P, the tilt favours large
+    # perturbations (a uniform P is only stressed by the tilt)
+    tempered = space.natural_probs().pow(temperature)
+    if tilt:
+        norms = space.candidates.to(tempered.dtype).norm(dim=-1)
+        tempered = tempered * torch.exp(tilt * norms / norms.max().clamp_min(1e-12))
     return PerturbationSpace(space.candidates, natural=tempered / tempered.sum(), grid_shape=space.grid_shape)
 
 
@@ -407,7 +417,7 @@ def fit_value_criticality(
     # round 0: the stressed proxy, labels unweighted (V under P': the right shape, too large)
     base = make_env(seed)
     space = _perturbation_space(base, space)
-    env, _ = _wrap(base, _stressed(space, config.proxy_temperature), None, ProposalConfig.uniform(),
+    env, _ = _wrap(base, _stressed(space, config.proxy_temperature, config.proxy_tilt), None, ProposalConfig.uniform(),
                    in_keys=in_keys, seed=seed)
     steps, failed, _ = _collect(env, policy, config.proxy_episodes, max_steps=max_steps)
     env.close()
