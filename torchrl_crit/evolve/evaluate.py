@@ -446,6 +446,8 @@ def fit_value_criticality(
         record = {"round": rnd, "kind": "guided", "episodes": int(failed.numel()), "failures": int(failed.sum()),
                   "rate": est.rate, "low": est.low, "high": est.high, "ess": est.ess,
                   "ess_per_100": 100.0 * est.ess / est.n,
+                  # ESS of W 1_f, (sum W F)^2 / sum (W F)^2: the failing episodes' effective count
+                  "failure_ess_per_100": 100.0 * _failure_ess(failed, log_w) / max(est.n, 1),
                   "relative_variance": (est.std_error ** 2 * est.n / est.rate ** 2) if est.rate > 0 else math.inf}
         train = ValueTrainingSet(*(torch.cat(column) for column in zip(*guided, strict=True)))  # all guided rounds
         transitions.append(_transitions(steps, in_keys))
@@ -477,3 +479,9 @@ def _bootstrap(model: nn.Module, space: PerturbationSpace, parts: list[Bootstrap
     return fit_value_by_bootstrapping(model, space.candidates, space.natural_probs(), transitions,
                                       iterations=config.bootstrap_iterations, epochs=config.bootstrap_epochs,
                                       lr=config.fit.lr, seed=seed)
+
+
+def _failure_ess(failed: torch.Tensor, log_weight: torch.Tensor) -> float:
+    values = log_weight.to(torch.float64).exp() * failed.to(torch.float64)
+    total = float(values.sum())
+    return total**2 / float(values.pow(2).sum()) if total > 0 else 0.0
