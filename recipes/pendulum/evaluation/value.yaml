@@ -12,7 +12,8 @@ proposal:
 fit:                        # a fresh fit when no --criticality checkpoint is given (its episodes count)
   proxy_episodes: 200
   proxy_temperature: 0.5    # stressed P' ~ P^0.5: failures common, same dynamics
-  rounds: 2
-  round_episodes: 200
+  proxy_tilt: 0.0           # env=accumulating (uniform P, which tempering leaves as it is): 5
+  rounds: 2                 # mu ~ 1e-2: 600 episodes in all (14.9x vs MC); mu ~ 1e-4: rounds=3,
+  round_episodes: 200       # round_episodes=300 (1,100; 553x, CIs cover 95.5%): benchmarks/README.md
   targets: bootstrap        # fitted value iteration on every round, unweighted
   bootstrap_iterations: 40
