@@ -15,11 +15,13 @@ it is plain Monte Carlo on the same code path.
 
 :func:`fit_value_criticality` learns ``V`` within a stated episode budget, as a
 cross-entropy-style adaptive IS: a proxy round under a stressed natural distribution
-``P' \propto P^{T}`` (failures common, same dynamics) gives a first ``V``; each guided round then
-draws from the proposal of the current ``V`` and refits it on all guided rounds with
-future-likelihood-ratio weights (:mod:`torchrl_crit.core.criticality.value`), so that the
-estimate it serves stays unbiased whatever ``V`` is, and ``V`` moves toward the zero-variance one.
-Every episode spent here counts in the evaluation's budget.
+``P' \propto P^{T} e^{\lambda |a|}`` (failures common, same dynamics) gives a first ``V``; each
+guided round then draws from the proposal of the current ``V`` and refits it: by default by
+fitted value iteration on every round so far, unweighted (targets ``U(s_{t+1})`` under ``P``),
+or on the guided rounds' episode outcomes with future-likelihood-ratio weights
+(:mod:`torchrl_crit.core.criticality.value`). The estimate it serves stays unbiased whatever
+``V`` is, and ``V`` moves toward the zero-variance one. Every episode spent here counts in the
+evaluation's budget.
 """
 
 from __future__ import annotations
@@ -52,6 +54,7 @@ from torchrl_crit.core.estimate import (
 from torchrl_crit.core.fit import FitConfig, fit_criticality, predict_proba
 from torchrl_crit.core.proposal import ProposalConfig
 from torchrl_crit.core.space import PerturbationSpace
+from torchrl_crit.core.weights import effective_sample_size
 from torchrl_crit.domains.base import criticality_inputs
 
 __all__ = [
@@ -414,7 +417,7 @@ def fit_value_criticality(
     rounds: list[dict[str, Any]] = []
     used = 0
     bar = tqdm(total=config.rounds + 1, desc="value criticality", disable=not progress, leave=False)
-    # round 0: the stressed proxy, labels unweighted (V under P': the right shape, too large)
+    # round 0: the stressed proxy P'
     base = make_env(seed)
     space = _perturbation_space(base, space)
     env, _ = _wrap(base, _stressed(space, config.proxy_temperature, config.proxy_tilt), None, ProposalConfig.uniform(),
@@ -423,23 +426,22 @@ def fit_value_criticality(
     env.close()
     used += failed.numel()
     bootstrap = config.targets == "bootstrap"
-    transitions = [_transitions(steps, in_keys)]
+    transitions: list[BootstrapTransitions] = []  # "bootstrap": every round, the proxy included
+    guided: list[ValueTrainingSet] = []  # "outcome": the guided rounds, future-ratio weighted
+    inputs = criticality_inputs(steps, in_keys)
     if bootstrap:
+        transitions.append(_transitions(steps, inputs, in_keys))
         _bootstrap(model, space, transitions, config, seed)
-    else:
-        _refit(model, value_training_set(criticality_inputs(steps, in_keys), steps[keys.FAILED]), config.fit, seed)
+    else:  # labels unweighted: V under P', the right shape, too large
+        _refit(model, value_training_set(inputs, steps[keys.FAILED]), config.fit, seed)
     rounds.append({"round": 0, "kind": "stressed proxy", "episodes": int(failed.numel()),
                    "failures": int(failed.sum())})
     bar.update(1)
-    guided: list[ValueTrainingSet] = []
     for rnd in range(1, config.rounds + 1):
         env, _ = _wrap(make_env(seed + rnd), space, model, config.proposal, in_keys=in_keys, seed=seed + rnd)
         steps, failed, log_w = _collect(env, policy, config.round_episodes, max_steps=max_steps)
         env.close()
         used += failed.numel()
-        guided.append(value_training_set(
-            criticality_inputs(steps, in_keys), steps[keys.FAILED], steps[keys.EPISODE_LOG_WEIGHT],
-            steps[keys.EPISODE_FINAL_LOG_WEIGHT], max_log_weight=config.max_log_weight))
         sequential = SequentialFailureRate()
         sequential.update(failed, log_w)
         est = sequential.estimate()
@@ -447,16 +449,22 @@ def fit_value_criticality(
                   "rate": est.rate, "low": est.low, "high": est.high, "ess": est.ess,
                   "ess_per_100": 100.0 * est.ess / est.n,
                   # ESS of W 1_f, (sum W F)^2 / sum (W F)^2: the failing episodes' effective count
-                  "failure_ess_per_100": 100.0 * _failure_ess(failed, log_w) / max(est.n, 1),
+                  "failure_ess_per_100": 100.0 * effective_sample_size(log_w[failed.bool()]) / max(est.n, 1),
                   "relative_variance": (est.std_error ** 2 * est.n / est.rate ** 2) if est.rate > 0 else math.inf}
-        train = ValueTrainingSet(*(torch.cat(column) for column in zip(*guided, strict=True)))  # all guided rounds
-        transitions.append(_transitions(steps, in_keys))
-        if bootstrap:  # every round so far, the proxy included, unweighted
+        inputs = criticality_inputs(steps, in_keys)
+        if bootstrap:
+            transitions.append(_transitions(steps, inputs, in_keys))
             record["bootstrap"] = _bootstrap(model, space, transitions, config, seed + rnd)[-1]
-        elif torch.unique(train.labels).numel() == 2:
-            _refit(model, train, config.fit, seed + rnd)
-            probs = predict_proba(model, train.inputs).numpy()
-            _, record["low_end_relative_ece"] = calibration_table(train.labels.numpy(), probs, train.weights.numpy())
+        else:
+            guided.append(value_training_set(inputs, steps[keys.FAILED], steps[keys.EPISODE_LOG_WEIGHT],
+                                             steps[keys.EPISODE_FINAL_LOG_WEIGHT],
+                                             max_log_weight=config.max_log_weight))
+            train = ValueTrainingSet(*(torch.cat(column) for column in zip(*guided, strict=True)))  # all guided rounds
+            if torch.unique(train.labels).numel() == 2:
+                _refit(model, train, config.fit, seed + rnd)
+                probs = predict_proba(model, train.inputs).numpy()
+                _, record["low_end_relative_ece"] = calibration_table(train.labels.numpy(), probs,
+                                                                      train.weights.numpy())
         rounds.append(record)
         bar.update(1)
     bar.close()
@@ -467,9 +475,9 @@ def _refit(model: nn.Module, train: Any, fit: FitConfig, seed: int) -> None:
     fit_criticality(model, train.inputs, train.labels, config=replace(fit, seed=seed), sample_weight=train.weights)
 
 
-def _transitions(steps: TensorDictBase, in_keys: Sequence[str]) -> BootstrapTransitions:
+def _transitions(steps: TensorDictBase, inputs: torch.Tensor, in_keys: Sequence[str]) -> BootstrapTransitions:
     next_states = torch.cat([steps["next", key].float().reshape(steps.shape[0], -1) for key in in_keys], -1)
-    return BootstrapTransitions(criticality_inputs(steps, in_keys), next_states,
+    return BootstrapTransitions(inputs, next_states,
                                 steps["next", "terminated"].reshape(-1).bool(), steps["next", "done"].reshape(-1).bool())
 
 
@@ -479,9 +487,3 @@ def _bootstrap(model: nn.Module, space: PerturbationSpace, parts: list[Bootstrap
     return fit_value_by_bootstrapping(model, space.candidates, space.natural_probs(), transitions,
                                       iterations=config.bootstrap_iterations, epochs=config.bootstrap_epochs,
                                       lr=config.fit.lr, seed=seed)
-
-
-def _failure_ess(failed: torch.Tensor, log_weight: torch.Tensor) -> float:
-    values = log_weight.to(torch.float64).exp() * failed.to(torch.float64)
-    total = float(values.sum())
-    return total**2 / float(values.pow(2).sum()) if total > 0 else 0.0

@@ -157,15 +157,19 @@ class Evolve:
         return unit_seed(self.cfg.seed, name, rnd)
 
     # -- units ------------------------------------------------------------------------------
+    def _placeholder(self) -> nn.Module:
+        """A fresh criticality model for uniform rollouts (the transform needs one; it draws from P)."""
+        return self.domain.make_criticality_model(hidden_widths(self.cfg.criticality)).eval()
+
     def _baseline_mc(self) -> dict[str, Any]:
-        placeholder = self.domain.make_criticality_model(hidden_widths(self.cfg.criticality)).eval()
+        placeholder = self._placeholder()  # built before the baseline: the order of torch's RNG draws
         rec = self.episodes(self.baseline(), placeholder, mode="uniform", n=self.cfg.eval.mc_episodes,
                             seed=self._seed("baseline_mc"), desc="baseline MC")
         self.run.save_tensors("baseline_mc", {"failed": rec.failed})
         return {"mc": failure_rate(rec.failed).as_dict()}
 
     def _round0_collect(self) -> dict[str, Any]:
-        placeholder = self.domain.make_criticality_model(hidden_widths(self.cfg.criticality)).eval()
+        placeholder = self._placeholder()
         rec = self.episodes(self.baseline(), placeholder, mode="uniform", n=self.cfg.loop.round0_episodes,
                             seed=self._seed("round0_collect"), desc="round 0", keep_steps=True, explore=True)
         self.run.save_rollouts("round0", rec.steps)
@@ -242,15 +246,15 @@ class Evolve:
     def _routing(self, final: str, crit_name: str) -> dict[str, Any]:
         """Routed failure rate per tau on validation seeds (uniform episodes); pick the best."""
         crit = self.criticality(crit_name)
+        taus = [float(t) for t in self.cfg.eval.routing_taus]
         rates = []
-        for tau in self.cfg.eval.routing_taus:
-            routed = RoutedPolicy(self.baseline(), self.policy(final), tau=float(tau))
+        for tau in taus:
+            routed = RoutedPolicy(self.baseline(), self.policy(final), tau=tau)
             rec = self.episodes(routed, crit, mode="uniform", n=self.cfg.eval.routing_episodes,
                                 seed=self._seed("routing"), desc=f"routing tau={tau}")
             rates.append(failure_rate(rec.failed).as_dict())
-        best = best_threshold([float(t) for t in self.cfg.eval.routing_taus], [r["rate"] for r in rates])
-        return {"taus": [float(t) for t in self.cfg.eval.routing_taus], "rates": rates,
-                "tau": float(self.cfg.eval.routing_taus[best]), "policy": final}
+        return {"taus": taus, "rates": rates, "tau": taus[best_threshold(taus, [r["rate"] for r in rates])],
+                "policy": final}
 
     # -- the loop ---------------------------------------------------------------------------
     def _unit(self, name: str, fn) -> dict[str, Any]:

@@ -46,6 +46,8 @@ import torch
 from torch import nn
 from tqdm.auto import tqdm
 
+from torchrl_crit.core.criticality.scoring import score_candidates_naive
+
 __all__ = [
     "BootstrapTransitions",
     "ValueTrainingSet",
@@ -223,10 +225,7 @@ def bootstrapped_value_targets(model: nn.Module, candidates: torch.Tensor, natur
     todo = torch.nonzero(~transitions.ended).reshape(-1)
     for start in range(0, todo.numel(), chunk):
         rows = todo[start:start + chunk]
-        states = transitions.next_states[rows].float()
-        pairs = torch.cat([states.repeat_interleave(candidates.shape[0], 0),
-                           candidates.repeat(states.shape[0], 1)], -1)
-        values = torch.sigmoid(model(pairs).reshape(states.shape[0], candidates.shape[0]))
+        values = torch.sigmoid(score_candidates_naive(model, transitions.next_states[rows].float(), candidates))
         targets[rows] = values @ natural  # U(s_{t+1}) = sum_a P(a) V(s_{t+1}, a)
     return targets
 
