@@ -85,8 +85,6 @@ class WeightedEpisodeSampler(EpisodeAwareSampler):
             drop_n_first_frames=drop_n_first_frames, drop_n_last_frames=drop_n_last_frames, shuffle=shuffle,
             seed=seed, absolute_to_relative_idx=absolute_to_relative_idx,
         )
-        if not 0.0 <= replay_fraction < 1.0:
-            raise ValueError(f"replay_fraction must lie in [0, 1), got {replay_fraction}")
         from_i = np.asarray(dataset_from_indices, dtype=np.int64)
         to_i = np.asarray(dataset_to_indices, dtype=np.int64)
         used = np.ones(len(from_i), dtype=bool)
@@ -109,9 +107,8 @@ class WeightedEpisodeSampler(EpisodeAwareSampler):
             bad = {int(e): float(v) for e, v in zip(self.used_episodes, w, strict=True)
                    if not (math.isfinite(v) and v >= 0)}
             raise ValueError(f"episode weights must be finite and >= 0; got {dict(list(bad.items())[:5])}")
-        if not bool((w > 0).any()) and replay_fraction == 0.0:
-            raise ValueError("all episode weights are 0 and there is no replay: nothing to sample")
-        # every frame of e weighs m_e, mixed with uniform replay (the core formula of both samplers)
+        # every frame of e weighs m_e, mixed with uniform replay (the core formula of both samplers;
+        # it rejects a replay_fraction outside [0, 1) and all-zero weights without replay)
         self.episode_probs = frame_probabilities(w.log(), self.episode_lengths, replay_fraction=replay_fraction)
         self.replay_fraction = replay_fraction
 
