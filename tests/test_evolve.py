@@ -170,20 +170,39 @@ def test_go2_recipe_end_to_end_at_tiny_scale(tmp_path):
 
 PENDULUM_TINY = [
     "loop.round0_episodes=400", "loop.episodes_per_round=200", "eval.is_episodes=200", "eval.paired_episodes=200",
-    "eval.mc_episodes=1000", "eval.routing_episodes=200", "optim.steps=100", "criticality.fit.epochs=5",
+    "eval.mc_episodes=1000", "eval.routing_episodes=2000", "eval.exact_episodes=20000", "eval.exact_routed_episodes=2000",
+    "eval.routing_taus=[0.0,1.0]", "optim.steps=60", "optim.critic_warmup=30", "criticality.fit.epochs=5",
 ]
 
 
 @pytest.mark.slow
-def test_pendulum_recipe_end_to_end_at_tiny_scale(tmp_path):
-    """The ground-truth pendulum is an ordinary recipe: shipped PD baseline, every unit, the report."""
-    run_dir = tmp_path / "pendulum"
-    _run(run_dir, overrides=PENDULUM_TINY, recipe="pendulum")
+def test_pendulum_effect_study_end_to_end_at_tiny_scale(tmp_path):
+    """benchmarks/evolve_effect.py at tiny scale: the loop's every unit, exact MC per policy, results.json, plot.
+
+    Asserts the pipeline, not the effect (60 finetuning steps move nothing measurable).
+    """
+    out = tmp_path / "study" / "results.json"
+    cmd = [sys.executable, "benchmarks/evolve_effect.py", "--seeds", "1", "--rounds", "1", "--seed", "3", "--out",
+           str(out), "--no-progress", *PENDULUM_TINY]
+    result = subprocess.run(cmd, capture_output=True, text=True, timeout=900, env={**os.environ, "MPLBACKEND": "Agg"},
+                            cwd=Path(__file__).resolve().parents[1])
+    assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
+    results = json.loads(out.read_text())
+    for arm in ("baseline", "guided", "control", "routed"):
+        for row in results[arm]:
+            assert row["low"] <= row["rate"] <= row["high"] and len(row["per_seed"]) == 1, (arm, row)
+    assert [r["round"] for r in results["guided"]] == [0, 1] and results["guided"][1]["episodes"] == 20000
+    assert results["routed"][0]["episodes"] == 2000
+    assert 0.0 <= results["mcnemar_p_guided_vs_control"] <= 1.0
+    assert (out.parent / "evolve_effect.png").stat().st_size > 0
+    run_dir = out.parent / "runs" / "seed_3"
     metrics = {m["unit"]: m for m in _metrics(run_dir)}
-    for unit in ("baseline_mc", "baseline_eval", "guided_r1_eval", "control_r1_eval", "routed_eval", "report"):
-        assert unit in metrics, unit
     assert metrics["round0_collect"]["episodes"] == 400 and metrics["round0_collect"]["failures"] > 0
-    assert "| baseline |" in (run_dir / "report.md").read_text()
+    # the exact evaluation: 20,000 shared-seed episodes per policy, paired with the baseline's
+    assert metrics["guided_r1_eval"]["exact"]["n"] == 20000
+    assert metrics["guided_r1_eval"]["exact_paired_vs_baseline"]["n"] == 20000
+    assert metrics["guided_r1_finetune"]["transitions"] > 0 and "loss_qvalue" in metrics["guided_r1_finetune"]["history"][0]
+    assert "| baseline |" in (run_dir / "report.md").read_text() and "guided reduction" in result.stdout
 
 
 MANISKILL_TINY = [

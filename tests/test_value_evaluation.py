@@ -242,6 +242,31 @@ def test_pendulum_torchrl_env_matches_the_monte_carlo_truth(domain):
     assert result.scoring_seconds >= 0 and result.simulation_seconds > 0
 
 
+def test_exact_outcomes_take_torchrl_policies_on_common_random_numbers(domain):
+    """The loop's exact MC: a TorchRL actor acts as its function would, episodes depend on the seed only,
+    and a routed policy with tau = 1 / tau = 0 reproduces the base / finetuned outcomes episode by episode."""
+    from torchrl_crit.domains.pendulum import monte_carlo_outcomes
+    from torchrl_crit.modules import RoutedPolicy
+
+    torch.manual_seed(0)
+    base = domain.make_actor((8,))  # zero last layer: the PD controller
+    tuned = domain.make_actor((8,))
+    with torch.no_grad():
+        tuned.module[0].module[0][-1].bias.copy_(torch.tensor([-0.5, 0.0]))  # a constant residual: loc = -0.5
+    fn = lambda o: torch.tanh(torch.full((o.shape[0],), -0.5))  # noqa: E731  the same policy as a function
+    n = 20_000
+    zero = monte_carlo_outcomes(domain.config, n, seed=11)
+    assert torch.equal(monte_carlo_outcomes(domain.config, n, policy=base, seed=11), zero)
+    moved = monte_carlo_outcomes(domain.config, n, policy=tuned, seed=11)
+    assert torch.equal(monte_carlo_outcomes(domain.config, n, policy=fn, seed=11), moved)
+    assert not torch.equal(moved, zero) and moved.numel() == n
+    assert not torch.equal(monte_carlo_outcomes(domain.config, n, seed=12), zero)
+    crit = domain.make_criticality_model()
+    for tau, expected in ((1.0, zero), (0.0, moved)):  # fewer episodes: the first ones of the same seed
+        got = domain.exact_outcomes(RoutedPolicy(base, tuned, tau=tau), 2000, seed=11, criticality=crit)
+        assert torch.equal(got, expected[:2000]), tau
+
+
 def test_evaluator_rejects_bad_input(domain):
     from torch import nn
 

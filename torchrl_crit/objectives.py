@@ -32,6 +32,7 @@ from torchrl.objectives.value.functional import reward2go
 __all__ = [
     "AWRBCLoss",
     "CrashHingeRepulsion",
+    "FailureCriticBCLoss",
     "OfflinePPOLoss",
     "crash_steps",
     "episode_returns",
@@ -506,3 +507,190 @@ def task_weights_from_failures(failed: torch.Tensor, task: torch.Tensor, num_tas
         return torch.ones(num_tasks)
     rates = torch.where(counts > 0, rates.clamp_min(floor * rates.max()), rates.max())
     return (num_tasks * rates / rates.sum()).float()  # mean 1 over tasks
+
+
+class FailureCriticBCLoss(LossModule):
+    r"""Deterministic policy gradient through a fitted failure critic, with a BC anchor (TD3+BC-style).
+
+    The critic is the failure probability of a step *given its perturbation*,
+
+    .. math::
+
+        Q(s, x, a) = P(F = 1 \mid s_t = s, x_t = x, a_t = a;\ x_{>t} \sim P,\ a_{>t} = \bar\pi(s_{>t})),
+
+    fitted by bootstrapping (fitted Q iteration against a hard-updated target network ``Q'``)
+
+    .. math::
+
+        \mathcal{L}_Q = \mathrm{BCE}\big(Q(s_t, x_t, a_t),\ y_t\big), \qquad
+        y_t = 1[\text{fail}_t] \text{ if the step ends its episode, else }
+        \textstyle\sum_{x'} P(x')\, Q'(s_{t+1}, x', \bar\pi(s_{t+1})),
+
+    and the policy minimises the failure probability of its own deterministic action ``\bar\pi``
+    near the policy finetuning starts from:
+
+    .. math::
+
+        \mathcal{L}_\pi = \lambda_q \frac{\mathbb{E}_s[U(s, \bar\pi(s))]}{\mathrm{sg}\,\mathbb{E}_s[U(s, \bar\pi(s))]}
+            + \lambda_{bc}\, \mathbb{E}_s \lVert \bar\pi(s) - \bar\pi_0(s) \rVert^2, \qquad
+        U(s, a) = \textstyle\sum_x P(x)\, Q(s, x, a).
+
+    Because the sum over the next perturbation is taken under ``P`` exactly and ``x_t`` is an
+    input, ``y_t`` is unbiased for ``Q`` whatever proposal drew the perturbations: guided episodes
+    are used unweighted (no likelihood ratio), and their many failures are what the critic
+    learns from. The normalisation by ``E[U]`` (TD3+BC's ``alpha / E|Q|``, Fujimoto and Gu 2021)
+    makes the policy step independent of how rare failures are; states with a large ``U``
+    dominate it (the critical states). Actions enter ``Q`` scaled to ``[-1, 1]``.
+
+    Args:
+        actor_network: a TorchRL ``ProbabilisticActor`` (its ``deterministic_sample`` is ``\bar\pi``).
+        qvalue_network: ``[state, perturbation, action] -> logit`` (an ``nn.Module`` on tensors).
+        candidates: ``[K, D]`` perturbations.
+        natural: ``[K]`` their natural probabilities ``P``.
+
+    Keyword Args:
+        action_low / action_high: the action bounds (for the ``[-1, 1]`` scaling).
+        state_keys: entries forming the critic's state, flattened in order.
+        lambda_q: weight of the normalised failure term.
+        lambda_bc: weight of the anchor to the starting policy's action.
+
+    Examples:
+        >>> from torch import nn
+        >>> from tensordict.nn import NormalParamExtractor
+        >>> from torchrl.modules import ProbabilisticActor, TanhNormal
+        >>> net = TensorDictModule(nn.Sequential(nn.Linear(2, 2), NormalParamExtractor()),
+        ...                        in_keys=["observation"], out_keys=["loc", "scale"])
+        >>> actor = ProbabilisticActor(net, in_keys=["loc", "scale"], distribution_class=TanhNormal)
+        >>> loss = FailureCriticBCLoss(actor, nn.Linear(2 + 1 + 1, 1), torch.tensor([[0.0], [1.0]]),
+        ...                            torch.tensor([0.9, 0.1]), action_low=-1.0, action_high=1.0)
+        >>> td = TensorDict({"observation": torch.randn(4, 2), "action": torch.zeros(4, 1),
+        ...                  "perturbation": torch.zeros(4, 1), "start_action": torch.zeros(4, 1),
+        ...                  ("next", "observation"): torch.randn(4, 2),
+        ...                  ("next", "terminated"): torch.zeros(4, 1, dtype=torch.bool),
+        ...                  ("next", "done"): torch.zeros(4, 1, dtype=torch.bool)}, [4])
+        >>> sorted(k for k in loss(td).keys() if k.startswith("loss_"))
+        ['loss_policy', 'loss_qvalue']
+    """
+
+    @dataclass
+    class _AcceptedKeys:
+        """Tensordict keys the loss reads; change them with ``loss.set_keys(...)``.
+
+        Attributes:
+            action: the action taken. Defaults to ``"action"``.
+            perturbation: the step's perturbation. Defaults to ``"perturbation"``.
+            start_action: the starting policy's deterministic action (the anchor). Defaults to ``"start_action"``.
+            terminated: the failure flag of the step. Defaults to ``("next", "terminated")``.
+            done: the step ends its episode. Defaults to ``("next", "done")``.
+        """
+
+        action: NestedKey = "action"
+        perturbation: NestedKey = "perturbation"
+        start_action: NestedKey = "start_action"
+        terminated: NestedKey = ("next", "terminated")
+        done: NestedKey = ("next", "done")
+
+    default_keys = _AcceptedKeys
+    tensor_keys: _AcceptedKeys
+
+    def __init__(self, actor_network: TensorDictModule, qvalue_network: torch.nn.Module, candidates: torch.Tensor,
+                 natural: torch.Tensor, *, action_low: torch.Tensor | float, action_high: torch.Tensor | float,
+                 state_keys: tuple[NestedKey, ...] = ("observation",), lambda_q: float = 1.0,
+                 lambda_bc: float = 1.0, log_failure: bool = False, normalize: bool = True) -> None:
+        super().__init__()
+        if min(lambda_q, lambda_bc) < 0:
+            raise ValueError("lambda_q and lambda_bc must be >= 0")
+        candidates = torch.as_tensor(candidates, dtype=torch.float32)
+        natural = torch.as_tensor(natural, dtype=torch.float32).reshape(-1)
+        if candidates.ndim != 2 or candidates.shape[0] != natural.numel():
+            raise ValueError(f"candidates must be [K, D] with one natural probability each, got "
+                             f"{tuple(candidates.shape)} and {natural.numel()} probabilities")
+        self.actor_network = actor_network
+        self.convert_to_functional(qvalue_network, "qvalue_network", create_target_params=True)
+        self.register_buffer("candidates", candidates)
+        self.register_buffer("natural", natural / natural.sum())
+        self.register_buffer("action_low", torch.as_tensor(action_low, dtype=torch.float32).reshape(-1))
+        self.register_buffer("action_high", torch.as_tensor(action_high, dtype=torch.float32).reshape(-1))
+        self.state_keys = tuple(state_keys)
+        self.lambda_q, self.lambda_bc = lambda_q, lambda_bc
+        self.log_failure, self.normalize = log_failure, normalize
+
+    def _forward_value_estimator_keys(self, **kwargs) -> None:
+        """The critic's targets are built in :meth:`qvalue_loss`: nothing to forward."""
+
+    @property
+    def in_keys(self) -> list[NestedKey]:
+        k = self.tensor_keys
+        states = [*self.state_keys, *(("next", *((s,) if isinstance(s, str) else s)) for s in self.state_keys)]
+        return [k.action, k.perturbation, k.start_action, k.terminated, k.done, *states]
+
+    # -- helpers ----------------------------------------------------------------------------
+    def _state(self, tensordict: TensorDictBase, prefix: tuple[str, ...] = ()) -> torch.Tensor:
+        n = tensordict.numel()
+        keys = [(*prefix, *((s,) if isinstance(s, str) else s)) for s in self.state_keys]
+        return torch.cat([tensordict.get(key).float().reshape(n, -1) for key in keys], -1)
+
+    def _scaled(self, action: torch.Tensor) -> torch.Tensor:
+        return 2 * (action - self.action_low) / (self.action_high - self.action_low) - 1  # bounds -> [-1, 1]
+
+    def _policy_action(self, tensordict: TensorDictBase, prefix: tuple[str, ...] = ()) -> torch.Tensor:
+        """The actor's deterministic action, scaled to [-1, 1], at the (``next``) observation entries."""
+        source = tensordict.get(prefix[0]) if prefix else tensordict
+        obs = source.select(*self.actor_network.in_keys, strict=False)
+        action = self.actor_network.get_dist(obs.copy()).deterministic_sample
+        return self._scaled(action.reshape(tensordict.numel(), -1))
+
+    def _logits(self, params: TensorDictBase, state: torch.Tensor, perturbation: torch.Tensor,
+                action: torch.Tensor) -> torch.Tensor:
+        with params.to_module(self.qvalue_network, preserve_module_state=False):
+            return self.qvalue_network(torch.cat([state, perturbation, action], -1)).squeeze(-1)
+
+    def failure_value(self, params: TensorDictBase, state: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        """``U(s, a) = sum_x P(x) sigmoid(Q(s, x, a))`` for ``[N]`` states and actions."""
+        n, k = state.shape[0], self.candidates.shape[0]
+        logits = self._logits(params, state.repeat_interleave(k, 0), self.candidates.repeat(n, 1),
+                              action.repeat_interleave(k, 0)).reshape(n, k)
+        return torch.sigmoid(logits) @ self.natural  # U = sum_x P(x) Q(s, x, a)
+
+    # -- named sub-losses, each (loss, metadata) -------------------------------------------
+    def qvalue_loss(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, dict]:
+        """BCE of ``Q(s_t, x_t, a_t)`` against the bootstrapped target ``y_t``."""
+        k = self.tensor_keys
+        failed = tensordict.get(k.terminated).reshape(-1).float()
+        ended = tensordict.get(k.done).reshape(-1)
+        with torch.no_grad():
+            target = failed.clone()
+            rows = torch.nonzero(~ended).reshape(-1)
+            if rows.numel():
+                nxt = tensordict[rows]
+                target[rows] = self.failure_value(self.target_qvalue_network_params, self._state(nxt, ("next",)),
+                                                  self._policy_action(nxt, ("next",)))
+        logits = self._logits(self.qvalue_network_params, self._state(tensordict),
+                              tensordict.get(k.perturbation).float().reshape(tensordict.numel(), -1),
+                              self._scaled(tensordict.get(k.action).float().reshape(tensordict.numel(), -1)))
+        loss = torch.nn.functional.binary_cross_entropy_with_logits(logits, target)
+        return loss, {"target_mean": target.mean(), "failures": failed.sum()}
+
+    def policy_loss(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, dict]:
+        """``lambda_q E[U(s, pi(s))] / sg(E[U]) + lambda_bc E||pi(s) - pi_0(s)||^2`` (critic frozen)."""
+        action = self._policy_action(tensordict)
+        value = self.failure_value(self.qvalue_network_params.detach(), self._state(tensordict), action)
+        anchor = self._scaled(tensordict.get(self.tensor_keys.start_action).float().reshape(action.shape))
+        deviation = (action - anchor).pow(2).sum(-1)
+        if self.log_failure:  # every state's relative reduction counts alike
+            failure_term = value.clamp_min(1e-12).log().mean()
+        elif self.normalize:
+            failure_term = value.mean() / value.mean().detach().clamp_min(1e-12)
+        else:  # the step grows with the evidence of failure: no data, no move
+            failure_term = value.mean()
+        loss = self.lambda_q * failure_term + self.lambda_bc * deviation.mean()
+        return loss, {"failure_value": value.detach().mean(), "deviation": deviation.detach().mean()}
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDict:
+        """``loss_qvalue`` and ``loss_policy`` plus metadata entries."""
+        loss_q, meta_q = self.qvalue_loss(tensordict)
+        loss_policy, meta_policy = self.policy_loss(tensordict)
+        out = {"loss_qvalue": loss_q, "loss_policy": loss_policy}
+        for name, value in {**meta_q, **meta_policy}.items():
+            out[name] = torch.as_tensor(value).detach().float()
+        return TensorDict(out, batch_size=[])

@@ -6,8 +6,8 @@ defaults:
   - perturbation: grid
   - criticality: value
   - collector: batched
-  - loss: awr_bc
-  - optim: adam
+  - loss: failure_critic_bc   # measured: AWR + BC leaves the pendulum as it is (benchmarks/README.md)
+  - optim: critic
   - loop: quick
   - eval: quick
   - logger: csv

@@ -174,6 +174,17 @@ class PerturbationDomain(abc.ABC):
         """Failure rule: the env terminated (failures are terminal; success and time-outs truncate)."""
         return bool(episode["next", "terminated"].any())
 
+    def exact_outcomes(self, policy: Any, episodes: int, *, seed: int, criticality: nn.Module | None = None,
+                       progress: bool = False) -> torch.Tensor:
+        """``[episodes]`` failure outcomes of a large plain Monte Carlo outside TorchRL (the truth).
+
+        Only domains with a cheap simulator of their own implement it (the pendulum); the loop
+        asks for it when ``eval.exact_episodes > 0``. ``criticality`` gives the ``max C`` a
+        :class:`~torchrl_crit.modules.RoutedPolicy` reads. Episodes must depend on ``seed``
+        only (common random numbers across policies).
+        """
+        raise NotImplementedError(f"{type(self).__name__} has no exact Monte Carlo: set eval.exact_episodes=0")
+
     def criticality_inputs(self, steps: TensorDictBase) -> torch.Tensor:
         """``[crit_state, perturbation]`` of every stored step."""
         return criticality_inputs(steps, self.crit_state_keys)

@@ -35,6 +35,7 @@ from typing import Any
 
 import torch
 from tensordict import TensorDict, TensorDictBase
+from tensordict.nn import TensorDictModuleBase
 from torch import nn
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
@@ -50,6 +51,7 @@ __all__ = [
     "PendulumPush",
     "find_push_scale",
     "monte_carlo_failure_rate",
+    "monte_carlo_outcomes",
     "pendulum_natural",
     "pendulum_step",
 ]
@@ -136,56 +138,107 @@ def _initial_state(num: int, config: PendulumConfig, generator: torch.Generator 
 
 PolicyFn = Callable[[torch.Tensor], torch.Tensor]
 
+#: Episodes per random-number block of :func:`monte_carlo_outcomes`.
+_BLOCK = 1024
+
+
+def monte_carlo_failure_rate(config: PendulumConfig, episodes: int, **kwargs: Any) -> tuple[int, int]:
+    """``(failures, episodes)`` of :func:`monte_carlo_outcomes` (same arguments)."""
+    failed = monte_carlo_outcomes(config, episodes, **kwargs)
+    return int(failed.sum()), int(failed.numel())
+
 
 @torch.no_grad()
-def monte_carlo_failure_rate(
+def monte_carlo_outcomes(
     config: PendulumConfig,
     episodes: int,
     *,
-    policy: PolicyFn | None = None,
+    policy: PolicyFn | TensorDictModuleBase | None = None,
+    criticality: nn.Module | None = None,
     seed: int = 0,
-    batch: int = 1 << 20,
+    batch: int = 1 << 16,
     progress: bool = False,
-) -> tuple[int, int]:
-    """Plain Monte Carlo of the pendulum under ``P``, without TorchRL (the truth of the domain).
+) -> torch.Tensor:
+    """Plain Monte Carlo of the pendulum under ``P``, without the env (the truth of the domain).
 
     Args:
         config: the domain settings.
         episodes: episodes to run.
-        policy: ``observation [N, 2] -> residual action [N]`` (or ``[N, 1]``); None: zero residual.
+        policy: ``observation [N, 2] -> residual action [N]`` (or ``[N, 1]``), or a TorchRL policy
+            (a ``TensorDictModuleBase``: it reads ``observation`` / ``time_left`` and writes
+            ``action``, deterministically); None: zero residual.
+        criticality: a criticality model on ``[theta, omega, time_left, push, weakness]`` whose
+            ``max_criticality`` over the candidates the policy reads (a
+            :class:`~torchrl_crit.modules.RoutedPolicy`); None: not computed.
         seed: seed of the initial states and perturbations.
-        batch: episodes simulated at once.
+        batch: episodes simulated at once (rounded to whole blocks of 1,024; it changes the speed,
+            not the episodes).
         progress: show a tqdm bar.
 
     Returns:
-        ``(failures, episodes)``.
+        ``[episodes]`` bool outcomes. Episode ``i``'s initial state and perturbations depend only
+        on ``seed`` (one generator per block of 1,024 episodes), not on the policy, the batch or
+        ``episodes``: policies run with the same seed are compared on common random numbers
+        (paired outcomes; a shorter run is a prefix of a longer one).
     """
     from tqdm.auto import tqdm
 
     space = pendulum_natural(config)
     cdf = space.natural_probs().cumsum(0)
-    generator = torch.Generator().manual_seed(seed)
-    failures = done = 0
+    act = _policy_function(policy, config, space, criticality)
+    blocks_per_batch = max(1, batch // _BLOCK)
+    num_blocks = -(-episodes // _BLOCK)
+    outcomes = []
     bar = tqdm(total=episodes, desc="pendulum MC", disable=not progress, leave=False)
-    while done < episodes:
-        num = min(batch, episodes - done)
-        state = _initial_state(num, config, generator)
+    for first in range(0, num_blocks, blocks_per_batch):
+        # one generator per block of _BLOCK episodes, seeded by (seed, block): episode i is the
+        # same whatever the batch, the episode count or the policy (common random numbers)
+        generators = [torch.Generator().manual_seed(seed * 1_000_003 + b)
+                      for b in range(first, min(first + blocks_per_batch, num_blocks))]
+        num = _BLOCK * len(generators)
+        state = torch.cat([_initial_state(_BLOCK, config, g) for g in generators])
         theta, omega = state[:, 0], state[:, 1]
         failed = torch.zeros(num, dtype=torch.bool)
-        for _ in range(config.horizon):
-            index = torch.searchsorted(cdf, torch.rand(num, dtype=torch.float64, generator=generator), right=True)
+        for step in range(config.horizon):
+            uniform = torch.cat([torch.rand(_BLOCK, dtype=torch.float64, generator=g) for g in generators])
+            index = torch.searchsorted(cdf, uniform, right=True)
             push = space.candidates[index.clamp_max_(space.num_candidates - 1)]
-            action = torch.zeros(num) if policy is None else policy(torch.stack([theta, omega], -1)).reshape(num)
+            action = act(torch.stack([theta, omega], -1), step).reshape(num)
             theta, omega = pendulum_step(theta, omega, action, push, config)
             failed |= theta.abs() > config.fail_angle
             # a failed pendulum is frozen: its episode has ended
             theta = torch.where(failed, torch.zeros_like(theta), theta)
             omega = torch.where(failed, torch.zeros_like(omega), omega)
-        failures += int(failed.sum())
-        done += num
+        outcomes.append(failed)
         bar.update(num)
     bar.close()
-    return failures, done
+    return torch.cat(outcomes)[:episodes] if outcomes else torch.zeros(0, dtype=torch.bool)
+
+
+def _policy_function(policy: PolicyFn | TensorDictModuleBase | None, config: PendulumConfig,
+                     space: PerturbationSpace, criticality: nn.Module | None) -> Callable[[torch.Tensor, int], torch.Tensor]:
+    """``(observation [N, 2], step) -> action`` of any accepted ``policy`` argument."""
+    if policy is None:
+        return lambda observation, step: torch.zeros(observation.shape[0])
+    if not isinstance(policy, TensorDictModuleBase):
+        return lambda observation, step: policy(observation)
+    from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+    from torchrl_crit.core import keys
+    from torchrl_crit.core.criticality.scoring import CandidateScorer
+
+    scorer = CandidateScorer(criticality, space.candidates) if criticality is not None else None
+
+    def act(observation: torch.Tensor, step: int) -> torch.Tensor:
+        n = observation.shape[0]
+        time_left = torch.full((n, 1), (config.horizon - step) / config.horizon)
+        td = TensorDict({"observation": observation, TIME_LEFT: time_left}, [n])
+        if scorer is not None:  # max_x C(s, x), as CriticalPerturbation writes it
+            td[keys.MAX_CRITICALITY] = torch.sigmoid(scorer.logits(torch.cat([observation, time_left], -1))).max(-1).values
+        with set_exploration_type(ExplorationType.DETERMINISTIC):
+            return policy(td)["action"]
+
+    return act
 
 
 def find_push_scale(
@@ -378,3 +431,9 @@ class PendulumDomain(PerturbationDomain):
     def make_batched_env(self, seed: int, num_envs: int) -> Any:
         """The natively batched pendulum (:meth:`make_base_env`): no ``SerialEnv`` around it."""
         return self.make_base_env(seed, num_envs)
+
+    def exact_outcomes(self, policy: Any, episodes: int, *, seed: int, criticality: nn.Module | None = None,
+                       progress: bool = False) -> torch.Tensor:
+        """Per-episode outcomes of :func:`monte_carlo_outcomes` (seconds for ``10^6`` episodes)."""
+        return monte_carlo_outcomes(self.config, episodes, policy=policy, criticality=criticality, seed=seed,
+                                    progress=progress)

@@ -170,16 +170,22 @@ def make_collector(collector: DictConfig, make_env: Callable[[int], Any], policy
 
 
 class LossSetup(NamedTuple):
-    """What :func:`make_loss` builds: the loss, the data it reads, and metadata for the log."""
+    """What :func:`make_loss` builds: the loss, the data it reads and metadata for the log.
+
+    Also how to draw minibatches (``sampling``: ``"episode_weight"`` or ``"uniform"``) and the
+    target-network updater to step after every optimiser step (or None).
+    """
 
     loss: nn.Module
     data: TensorDictBase
     metadata: dict[str, Any]
+    sampling: str = "episode_weight"
+    target_updater: Any = None
 
 
 def make_loss(loss: DictConfig, actor: nn.Module, value: nn.Module, domain: PerturbationDomain,
               data: TensorDictBase, start: nn.Module, *, episode_id: torch.Tensor) -> LossSetup:
-    """The finetuning objective of the ``loss`` group: ``type`` awr_bc (default) or offline_ppo.
+    """The finetuning objective of the ``loss`` group: ``type`` awr_bc (default), offline_ppo or failure_critic_bc.
 
     ``awac_bc``, the name configs used before the objective was named for what it computes (the
     advantage is from Monte-Carlo returns: AWR-style), is read as ``awr_bc``.
@@ -197,8 +203,10 @@ def make_loss(loss: DictConfig, actor: nn.Module, value: nn.Module, domain: Pert
             beta=loss.beta, filter_crashes=bool(loss.get("filter_crashes", False)), lambda_aux=lambda_aux,
             aux_loss=CrashHingeRepulsion(actor, margin=float(loss.get("hinge_margin", 0.5))) if lambda_aux > 0 else None,
         ), data, {})
+    if kind == "failure_critic_bc":
+        return _failure_critic_setup(loss, actor, domain, data, start)
     if kind != "offline_ppo":
-        raise ValueError(f"loss.type must be 'awr_bc' or 'offline_ppo', got {kind!r}")
+        raise ValueError(f"loss.type must be 'awr_bc', 'offline_ppo' or 'failure_critic_bc', got {kind!r}")
     data = data.copy()
     with torch.no_grad():
         log_prob = torch.cat([start.get_dist(chunk.copy()).log_prob(chunk["action"]).reshape(chunk.numel(), -1).sum(-1)
@@ -215,6 +223,36 @@ def make_loss(loss: DictConfig, actor: nn.Module, value: nn.Module, domain: Pert
     loss_fn = OfflinePPOLoss(actor, value, clip_epsilon=float(loss.get("clip_epsilon", 0.2)),
                              lambda_bc=float(loss.lambda_bc), lambda_v=float(loss.lambda_v), task_weights=weights)
     return LossSetup(loss_fn, data, {"task_weights": weights.tolist()})
+
+
+def _failure_critic_setup(loss: DictConfig, actor: nn.Module, domain: PerturbationDomain, data: TensorDictBase,
+                          start: nn.Module) -> LossSetup:
+    """:class:`FailureCriticBCLoss` on the domain's candidates and ``P``; ``data`` gains ``start_action``.
+
+    Minibatches are uniform over transitions (``loss.sampling``): the critic conditions on the
+    step's perturbation, so its targets need no likelihood ratio, and drawing by episode weight
+    would only hide the guided episodes' failures from it.
+    """
+    from torchrl.modules import MLP
+    from torchrl.objectives import HardUpdate
+
+    from torchrl_crit.objectives import FailureCriticBCLoss
+
+    data = data.copy()
+    with torch.no_grad():
+        data["start_action"] = torch.cat([start.get_dist(chunk.copy()).deterministic_sample
+                                          for chunk in data.select(*start.in_keys).split(65536)])
+    state_keys = tuple(domain.crit_state_keys)
+    state_dim = sum(data[key][:1].reshape(1, -1).shape[-1] for key in state_keys)
+    qvalue = MLP(in_features=state_dim + domain.space.dim + domain.action_dim, out_features=1,
+                 num_cells=list(loss.get("qvalue_hidden", [64, 64])), activation_class=nn.Tanh)
+    loss_fn = FailureCriticBCLoss(actor, qvalue, domain.space.candidates, domain.space.natural_probs(),
+                                  action_low=domain.action_low, action_high=domain.action_high, state_keys=state_keys,
+                                  lambda_q=float(loss.get("lambda_q", 1.0)), lambda_bc=float(loss.lambda_bc),
+                                  log_failure=bool(loss.get("log_failure", False)),
+                                  normalize=bool(loss.get("normalize", True)))
+    updater = HardUpdate(loss_fn, value_network_update_interval=int(loss.get("target_update_interval", 100)))
+    return LossSetup(loss_fn, data, {}, str(loss.get("sampling", "uniform")), updater)
 
 
 def make_proposal(perturbation: DictConfig) -> ProposalConfig:

@@ -20,7 +20,7 @@ import torch
 from omegaconf import DictConfig
 from tensordict import TensorDictBase
 from torch import nn
-from torchrl.data import LazyMemmapStorage, TensorDictReplayBuffer
+from torchrl.data import LazyMemmapStorage, RandomSampler, TensorDictReplayBuffer
 from tqdm.auto import tqdm
 
 from torchrl_crit.data.samplers import EpisodeWeightSampler
@@ -65,23 +65,28 @@ def finetune(start: nn.Module, data: TensorDictBase, *, episode_id: torch.Tensor
     torch.manual_seed(seed)
     actor = copy.deepcopy(start)
     value = domain.make_value(value_hidden)
-    loss_fn, data, metadata = make_loss(loss, actor, value, domain, data, start, episode_id=episode_id)
+    loss_fn, data, metadata, sampling, target_updater = make_loss(loss, actor, value, domain, data, start,
+                                                                   episode_id=episode_id)
+    if sampling not in ("episode_weight", "uniform"):
+        raise ValueError(f"loss.sampling={sampling!r}: use 'episode_weight' or 'uniform'")
     shutil.rmtree(scratch_dir, ignore_errors=True)  # left over by a run killed mid-training
     rb = TensorDictReplayBuffer(storage=LazyMemmapStorage(data.numel(), scratch_dir=scratch_dir),
-                                sampler=EpisodeWeightSampler(), batch_size=optim.batch_size,
-                                generator=torch.Generator().manual_seed(seed))
+                                sampler=EpisodeWeightSampler() if sampling == "episode_weight" else RandomSampler(),
+                                batch_size=optim.batch_size, generator=torch.Generator().manual_seed(seed))
     rb.extend(data)
     optimizer = torch.optim.Adam(loss_fn.parameters(), lr=optim.lr)
     history = []
+    warmup = int(optim.get("critic_warmup", 0))  # steps that train everything but the policy term
     for step in tqdm(range(optim.steps), desc=tag, disable=not progress, leave=False):
         out = loss_fn(rb.sample())
-        total = sum(v for k, v in out.items() if k.startswith("loss_"))
+        total = sum(v for k, v in out.items() if k.startswith("loss_") and (step >= warmup or k != "loss_policy"))
         optimizer.zero_grad()
         total.backward()
         optimizer.step()
+        if target_updater is not None:
+            target_updater.step()
         if step % 50 == 0 or step == optim.steps - 1:
-            history.append({"step": step, "loss_policy": out["loss_policy"].item(),
-                            "loss_value": out["loss_value"].item()})
+            history.append({"step": step, **{k: float(v.detach()) for k, v in out.items() if v.numel() == 1}})
             if logger is not None:
                 logger.log_scalar(f"{tag}/loss_policy", out["loss_policy"].item(), step=step)
     shutil.rmtree(scratch_dir, ignore_errors=True)

@@ -7,10 +7,11 @@ Units (each resumable, see :class:`~torchrl_crit.evolve.rundir.RunDir`):
    first criticality model (best validation AP);
 3. ``baseline_eval``: IS evaluation with that model plus uniform episodes on shared seeds;
 4. per arm (``guided``, ``control``) and round ``r``: ``collect`` (guided: the eps-mixture
-   proposal; control: uniform), ``finetune`` (AWR-style BC from the previous round's policy on all
-   rounds merged, transitions drawn by episode weight), ``eval`` (IS + shared-seed episodes);
-   the guided arm re-fits the criticality model on the fresh uniform evaluation rollouts of its
-   new policy (``criticality``); the control arm runs the same rounds, steps and settings;
+   proposal; control: uniform), ``finetune`` (the ``loss`` group's objective from the previous
+   round's policy on all rounds merged), ``eval`` (IS + shared-seed episodes, plus the domain's
+   exact Monte Carlo where ``eval.exact_episodes > 0``); the guided arm re-fits the criticality
+   model on its new policy's evaluation rollouts, uniform and IS (``criticality``); the control
+   arm runs the same rounds, steps and settings;
 5. ``routing``: the routed policy's failure rate for each tau on validation seeds, the best tau,
    then ``routed_eval``;
 6. ``report``.
@@ -30,7 +31,7 @@ from torch import nn
 from torchrl.envs.utils import ExplorationType
 
 from torchrl_crit.core import keys
-from torchrl_crit.core.estimate import failure_rate
+from torchrl_crit.core.estimate import failure_rate, paired_outcomes
 from torchrl_crit.core.fit import fit_criticality, load_criticality, save_criticality
 from torchrl_crit.core.io import atomic_torch_save, atomic_write_json
 from torchrl_crit.core.labels import episode_failed
@@ -70,6 +71,7 @@ SEEDS: dict[str, _Seed] = {
     "finetune": _Seed(0, 1),
     "routing": _Seed(5_000),
     "routed_eval": _Seed(999),
+    "eval_exact": _Seed(8_000),        # the exact Monte Carlo every evaluation shares (common random numbers)
 }
 WORKER_SEED_STRIDE = 1009
 
@@ -175,9 +177,13 @@ class Evolve:
         self.run.save_rollouts("round0", rec.steps)
         return {"episodes": len(rec), "failures": int(rec.failed.sum())}
 
-    def _fit_criticality(self, rollouts: str, rnd: int) -> dict[str, Any]:
-        """Fit the round-``rnd`` criticality model on the saved rollouts ``rollouts``."""
-        steps = self.run.load_rollouts(rollouts).to_tensordict()
+    def _fit_criticality(self, rollouts: list[str], rnd: int) -> dict[str, Any]:
+        """Fit the round-``rnd`` criticality model on the saved rollouts ``rollouts`` (merged)."""
+        parts = [self.run.load_rollouts(name).to_tensordict() for name in rollouts]
+        offsets = torch.tensor([0, *(int(p["episode"].max()) + 1 for p in parts[:-1])]).cumsum(0)
+        for part, offset in zip(parts, offsets.tolist(), strict=True):  # distinct, ordered episode ids
+            part["episode"] = part["episode"] + offset
+        steps = torch.cat([p.select(*parts[0].keys(True, True)) for p in parts]) if len(parts) > 1 else parts[0]
         labels = self.domain.labeling(steps["episode"], steps["step"], _episode_failed(steps).long())
         inputs = self.domain.criticality_inputs(steps)[labels.step_index]
         seed = self._seed("criticality_fit", rnd)
@@ -194,12 +200,14 @@ class Evolve:
     def _evaluate(self, unit: str, policy: nn.Module, criticality: nn.Module, seed: int) -> dict[str, Any]:
         """IS estimate plus uniform episodes on the shared evaluation seeds (saved per episode)."""
         ev = self.cfg.eval
-        guided = self.episodes(policy, criticality, mode="guided", n=ev.is_episodes, seed=seed, desc=f"{unit} IS")
+        guided = self.episodes(policy, criticality, mode="guided", n=ev.is_episodes, seed=seed, desc=f"{unit} IS",
+                               keep_steps=True)
         paired = self.episodes(policy, criticality, mode="uniform", n=ev.paired_episodes,
                                seed=self._seed("eval_paired"), desc=f"{unit} MC", keep_steps=True)
         self.run.save_tensors(unit, {"is_failed": guided.failed, "is_log_weight": guided.log_weight,
                                      "mc_failed": paired.failed})
         self.run.save_rollouts(f"{unit}_uniform", paired.steps)
+        self.run.save_rollouts(f"{unit}_guided", guided.steps)  # the new policy's failures, for the refit
         task_ids = None
         if self.domain.num_tasks > 1 and paired.steps is not None:
             first = paired.steps[paired.steps["step"] == 0]  # one row per episode, in episode order
@@ -209,8 +217,31 @@ class Evolve:
             baseline_failed = paired.failed
         elif self.run.is_done("baseline_eval"):
             baseline_failed = self.run.load_tensors("baseline_eval")["mc_failed"]
-        return evaluation_metrics(guided, paired, seed=seed, task_ids=task_ids, task_names=self.domain.task_names,
-                                  baseline_failed=baseline_failed)
+        metrics = evaluation_metrics(guided, paired, seed=seed, task_ids=task_ids, task_names=self.domain.task_names,
+                                     baseline_failed=baseline_failed)
+        if int(ev.get("exact_episodes", 0)) > 0:
+            metrics.update(self._exact(unit, policy, criticality))
+        return metrics
+
+    def _exact_outcomes(self, policy: nn.Module, criticality: nn.Module, seed: int, routed_episodes: int) -> torch.Tensor:
+        """The domain's exact Monte Carlo of ``policy`` (a routed policy: fewer episodes, it scores every candidate)."""
+        if isinstance(policy, RoutedPolicy):
+            return self.domain.exact_outcomes(policy, routed_episodes, seed=seed, criticality=criticality,
+                                              progress=self.progress)
+        return self.domain.exact_outcomes(policy, int(self.cfg.eval.exact_episodes), seed=seed, progress=self.progress)
+
+    def _exact(self, unit: str, policy: nn.Module, criticality: nn.Module) -> dict[str, Any]:
+        """``exact``: the domain's exact MC on the shared seed, paired with the baseline's (McNemar)."""
+        ev = self.cfg.eval
+        failed = self._exact_outcomes(policy, criticality, self._seed("eval_exact"),
+                                      int(ev.get("exact_routed_episodes", ev.exact_episodes)))
+        self.run.save_tensors(f"{unit}_exact", {"failed": failed})
+        out: dict[str, Any] = {"exact": failure_rate(failed).as_dict()}
+        if unit != "baseline_eval" and self.run.is_done("baseline_eval"):
+            base = self.run.load_tensors("baseline_eval_exact")["failed"]
+            n = min(base.numel(), failed.numel())  # episode i is the same episode in both (common random numbers)
+            out["exact_paired_vs_baseline"] = paired_outcomes(base[:n], failed[:n]).as_dict()
+        return out
 
     def _evaluate_round(self, tag: str, rnd: int) -> dict[str, Any]:
         """Evaluate the round-``rnd`` policy ``tag`` with the criticality model of round ``rnd - 1``."""
@@ -231,8 +262,10 @@ class Evolve:
     def _finetune(self, arm: str, rnd: int, policy_name: str) -> dict[str, Any]:
         """Finetune from ``policy_name`` on rounds 0..rnd of ``arm`` merged, drawn by episode weight."""
         names = ["round0"] + [f"{arm}_r{i}" for i in range(1, rnd + 1)]
+        state_keys = [k for k in self.domain.crit_state_keys if k != "observation"]
         parts = [self.run.load_rollouts(name).to_tensordict().select(
-            "observation", "action", "episode", "step", ("next", "terminated"), ("next", "done"),
+            "observation", "action", "episode", "step", keys.PERTURBATION, *state_keys, ("next", "observation"),
+            *(("next", k) for k in state_keys), ("next", "terminated"), ("next", "done"),
             keys.EPISODE_FINAL_LOG_WEIGHT) for name in names]
         episode_id = torch.cat([p["episode"] + 1_000_000 * i for i, p in enumerate(parts)])
         actor, info = finetune(
@@ -246,13 +279,17 @@ class Evolve:
     def _routing(self, final: str, crit_name: str) -> dict[str, Any]:
         """Routed failure rate per tau on validation seeds (uniform episodes); pick the best."""
         crit = self.criticality(crit_name)
-        taus = [float(t) for t in self.cfg.eval.routing_taus]
+        ev = self.cfg.eval
+        taus = [float(t) for t in ev.routing_taus]
         rates = []
         for tau in taus:
             routed = RoutedPolicy(self.baseline(), self.policy(final), tau=tau)
-            rec = self.episodes(routed, crit, mode="uniform", n=self.cfg.eval.routing_episodes,
-                                seed=self._seed("routing"), desc=f"routing tau={tau}")
-            rates.append(failure_rate(rec.failed).as_dict())
+            if int(ev.get("exact_episodes", 0)) > 0:  # the truth on validation seeds, not a 1,000-episode sample
+                failed = self._exact_outcomes(routed, crit, self._seed("routing"), int(ev.routing_episodes))
+            else:
+                failed = self.episodes(routed, crit, mode="uniform", n=ev.routing_episodes,
+                                       seed=self._seed("routing"), desc=f"routing tau={tau}").failed
+            rates.append(failure_rate(failed).as_dict())
         return {"taus": taus, "rates": rates, "tau": taus[best_threshold(taus, [r["rate"] for r in rates])],
                 "policy": final}
 
@@ -277,8 +314,10 @@ class Evolve:
             self._unit(f"{tag}_finetune", functools.partial(self._finetune, arm, rnd, policy_name))
             # both arms' round-r policies are evaluated with the model the guided arm used in round r
             record = self._unit(f"{tag}_eval", functools.partial(self._evaluate_round, tag, rnd))
-            if arm == "guided":  # re-fit on the fresh uniform evaluation rollouts of the new policy
-                self._unit(f"{tag}_criticality", functools.partial(self._fit_criticality, f"{tag}_eval_uniform", rnd))
+            if arm == "guided":  # re-fit on the new policy's evaluation rollouts: uniform ones and (where
+                # failures are rare, the only ones that fail) the IS episodes, guided by the previous model
+                self._unit(f"{tag}_criticality", functools.partial(
+                    self._fit_criticality, [f"{tag}_eval_uniform", f"{tag}_eval_guided"], rnd))
                 crit_name = f"r{rnd}"
             policy_name = tag
             rate = record["is"]["rate"]
@@ -293,7 +332,7 @@ class Evolve:
         cfg = self.cfg
         self._unit("baseline_mc", self._baseline_mc)
         self._unit("round0_collect", self._round0_collect)
-        self._unit("round0_criticality", functools.partial(self._fit_criticality, "round0", 0))
+        self._unit("round0_criticality", functools.partial(self._fit_criticality, ["round0"], 0))
         self._unit("baseline_eval", lambda: self._evaluate("baseline_eval", self.baseline(), self.criticality("r0"),
                                                            self._seed("eval_is", 0)))
         guided_rounds = self._run_arm("guided", cfg.loop.rounds)

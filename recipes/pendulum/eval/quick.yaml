@@ -1,5 +1,7 @@
-is_episodes: 2000
-paired_episodes: 2000
-mc_episodes: 20000          # the exact truth is monte_carlo_failure_rate (seconds for 10^6)
-routing_taus: [0.0, 0.5, 0.8]
-routing_episodes: 1000
+is_episodes: 1000
+paired_episodes: 1000
+mc_episodes: 5000           # the loop's TorchRL cross-check; the truth is exact_episodes below
+exact_episodes: 1000000     # the truth of every evaluated policy (domain.exact_outcomes: seconds), on shared seeds
+exact_routed_episodes: 50000    # a routed policy scores all 121 candidates per step: ~20x dearer per episode
+routing_taus: [0.0, 0.2, 1.0]   # 0: always the finetuned policy; 1: always the baseline
+routing_episodes: 30000     # validation seeds of the tau sweep (exact MC)
