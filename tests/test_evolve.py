@@ -168,6 +168,19 @@ def test_go2_recipe_end_to_end_at_tiny_scale(tmp_path):
     assert "| baseline |" in (run_dir / "report.md").read_text() and "| baseline |" in result.stdout
 
 
+@pytest.mark.slow
+def test_failure_critic_loss_runs_on_a_mujoco_recipe(tmp_path):
+    """loss=failure_critic_bc on gym_force (3-D force candidates, 6-D actions): the pipeline, not an effect."""
+    overrides = [o for o in TINY if not o.startswith(("optim.", "loop.rounds"))]
+    overrides += ["loop.rounds=1", "loss=failure_critic_bc", "optim=critic", "optim.steps=40", "optim.critic_warmup=20"]
+    run_dir = tmp_path / "critic"
+    _run(run_dir, overrides=overrides)
+    metrics = {m["unit"]: m for m in _metrics(run_dir)}
+    history = metrics["guided_r1_finetune"]["history"]
+    assert history[-1]["step"] == 39 and "loss_qvalue" in history[0] and "failure_value" in history[-1]
+    assert "routed_eval" in metrics and "exact" not in metrics["guided_r1_eval"]  # gym_force has no exact MC
+
+
 PENDULUM_TINY = [
     "loop.round0_episodes=400", "loop.episodes_per_round=200", "eval.is_episodes=200", "eval.paired_episodes=200",
     "eval.mc_episodes=1000", "eval.routing_episodes=2000", "eval.exact_episodes=20000", "eval.exact_routed_episodes=2000",
