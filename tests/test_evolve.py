@@ -181,6 +181,23 @@ def test_failure_critic_loss_runs_on_a_mujoco_recipe(tmp_path):
     assert "routed_eval" in metrics and "exact" not in metrics["guided_r1_eval"]  # gym_force has no exact MC
 
 
+@pytest.mark.slow
+def test_one_class_round0_and_a_corrupted_state_are_reported_with_a_way_on(tmp_path):
+    """A round 0 without failures stops with exit 2, the setting to raise and no traceback; a damaged
+    state.json is named with the ways on (its previous version is kept)."""
+    run_dir = tmp_path / "calm"
+    overrides = [o for o in TINY if not o.startswith("perturbation.force_scale")] + ["perturbation.force_scale=0.0"]
+    result = _run(run_dir, overrides=overrides, check=False)
+    assert result.returncode == 2, result.stderr[-2000:]
+    assert "loop.round0_episodes" in result.stderr and "Traceback" not in result.stderr
+    state = json.loads((run_dir / "state.json").read_text())["completed"]
+    assert state[-1] == "round0_collect" and (run_dir / "state.json.prev").exists()
+    (run_dir / "state.json").write_text('{"completed": ["baseline_mc", ')  # a torn write
+    result = _run(run_dir, "--resume", check=False)
+    assert result.returncode == 2 and "state.json is corrupted" in result.stderr
+    assert "state.json.prev" in result.stderr and "Traceback" not in result.stderr
+
+
 PENDULUM_TINY = [
     "loop.round0_episodes=400", "loop.episodes_per_round=200", "eval.is_episodes=200", "eval.paired_episodes=200",
     "eval.mc_episodes=1000", "eval.routing_episodes=2000", "eval.exact_episodes=20000", "eval.exact_routed_episodes=2000",

@@ -79,7 +79,13 @@ def main(argv: list[str] | None = None) -> None:
             parser.error(f"{run_dir} already holds a run: pass --resume to continue it, or a new --run-dir")
         with initialize_config_dir(config_dir=str(recipe_dir), version_base=None):
             cfg = compose(config_name="config", overrides=args.overrides)
-    report = Evolve(cfg, run_dir, recipe_dir=recipe_dir, progress=not args.no_progress).run_all()
+    from torchrl_crit.evolve.loop import OneClassRollouts
+    from torchrl_crit.evolve.rundir import CorruptRunState
+
+    try:
+        report = Evolve(cfg, run_dir, recipe_dir=recipe_dir, progress=not args.no_progress).run_all()
+    except (OneClassRollouts, CorruptRunState) as err:  # user-fixable: the message, no traceback
+        parser.exit(2, f"crit-evolve: {err}\n")
     print(report.read_text())
     print(f"run directory: {run_dir}")
 

@@ -50,7 +50,7 @@ from torchrl_crit.evolve.finetune import finetune
 from torchrl_crit.evolve.rundir import RunDir
 from torchrl_crit.modules import RoutedPolicy
 
-__all__ = ["SEEDS", "Evolve", "unit_seed"]
+__all__ = ["SEEDS", "Evolve", "OneClassRollouts", "unit_seed"]
 
 
 class _Seed(NamedTuple):
@@ -184,7 +184,10 @@ class Evolve:
         for part, offset in zip(parts, offsets.tolist(), strict=True):  # distinct, ordered episode ids
             part["episode"] = part["episode"] + offset
         steps = torch.cat([p.select(*parts[0].keys(True, True)) for p in parts]) if len(parts) > 1 else parts[0]
-        labels = self.domain.labeling(steps["episode"], steps["step"], _episode_failed(steps).long())
+        failed = _episode_failed(steps)
+        if int(failed.sum()) in (0, failed.numel()):
+            raise OneClassRollouts(self._one_class_message(rollouts, failed, rnd))
+        labels = self.domain.labeling(steps["episode"], steps["step"], failed.long())
         inputs = self.domain.criticality_inputs(steps)[labels.step_index]
         seed = self._seed("criticality_fit", rnd)
         torch.manual_seed(seed)
@@ -196,6 +199,19 @@ class Evolve:
                                                           "probs": torch.as_tensor(result.val_probs)})
         return {"val": result.val_metrics, "best_epoch": result.best_epoch, "samples": int(labels.label.numel()),
                 "positives": int(labels.label.sum())}
+
+    def _one_class_message(self, rollouts: list[str], failed: torch.Tensor, rnd: int) -> str:
+        kind = "failure" if int(failed.sum()) == 0 else "success"
+        where = f"round {rnd}'s rollouts {rollouts}: {failed.numel()} episodes, {int(failed.sum())} failures"
+        if rnd == 0:
+            n = int(self.cfg.loop.round0_episodes)
+            way = (f"raise loop.round0_episodes (now {n}; at a failure rate mu about 5 / mu episodes give 5 "
+                   f"failures), e.g. a new run with loop.round0_episodes={4 * n}, or stress the env "
+                   "(a larger perturbation scale)")
+        else:
+            way = "raise eval.is_episodes / eval.paired_episodes (the refit's rollouts), or stop at an earlier round"
+        return (f"no {kind} in {where}: a criticality model needs both classes. Way on: {way}. "
+                f"Every unit completed so far is kept in {self.run.path}")
 
     def _evaluate(self, unit: str, policy: nn.Module, criticality: nn.Module, seed: int) -> dict[str, Any]:
         """IS estimate plus uniform episodes on the shared evaluation seeds (saved per episode)."""
@@ -349,6 +365,10 @@ class Evolve:
         report = write_report(self.run)
         self.run.mark_done("report", {"path": str(report)})
         return report
+
+
+class OneClassRollouts(ValueError):
+    """Rollouts whose episodes all fail or all succeed: no criticality model can be fitted on them."""
 
 
 def _episode_failed(steps) -> torch.Tensor:

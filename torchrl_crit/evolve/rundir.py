@@ -21,7 +21,11 @@ from tensordict import TensorDict, TensorDictBase
 
 from torchrl_crit.core.io import atomic_torch_save, atomic_write_json, atomic_write_text
 
-__all__ = ["RunDir"]
+__all__ = ["CorruptRunState", "RunDir"]
+
+
+class CorruptRunState(RuntimeError):
+    """``state.json`` of a run directory cannot be read."""
 
 
 class RunDir:
@@ -41,11 +45,30 @@ class RunDir:
     def state_file(self) -> Path:
         return self.path / "state.json"
 
+    @property
+    def previous_state_file(self) -> Path:
+        """The state before the last completed unit (``state.json.prev``)."""
+        return self.path / "state.json.prev"
+
     def completed(self) -> list[str]:
-        """Names of the completed units, in completion order."""
+        """Names of the completed units, in completion order.
+
+        Raises:
+            CorruptRunState: if ``state.json`` is not a valid state (with the path and the ways on).
+        """
         if not self.state_file.exists():
             return []
-        return list(json.loads(self.state_file.read_text())["completed"])
+        try:
+            completed = json.loads(self.state_file.read_text())["completed"]
+            if not isinstance(completed, list) or not all(isinstance(u, str) for u in completed):
+                raise TypeError("'completed' is not a list of unit names")
+        except (ValueError, KeyError, TypeError) as err:
+            raise CorruptRunState(
+                f"{self.state_file} is corrupted ({type(err).__name__}: {err}). Ways on: restore the state "
+                f"before the last unit with `cp {self.previous_state_file} {self.state_file}` and --resume "
+                f"(that unit runs again), or delete {self.state_file} to run every unit again"
+            ) from None
+        return list(completed)
 
     def is_done(self, unit: str) -> bool:
         return unit in self.completed()
@@ -59,6 +82,8 @@ class RunDir:
             records = [r for r in self.metrics() if r.get("unit") != unit]  # drop a half-written twin
             records.append({"unit": unit, **metrics})
             atomic_write_text(self.path / "metrics.jsonl", "".join(json.dumps(r) + "\n" for r in records))
+        if self.state_file.exists():  # the way back should state.json ever be damaged
+            atomic_write_text(self.previous_state_file, self.state_file.read_text())
         atomic_write_json(self.state_file, {"completed": [*done, unit]})
 
     def metrics(self) -> list[dict[str, Any]]:
