@@ -74,7 +74,8 @@ def write_curated_dataset(
         The curated ``LeRobotDataset`` (reloaded from disk).
 
     Raises:
-        ValueError: if ``output_dir`` exists or the selection names unknown episodes.
+        ValueError: if ``output_dir`` exists, ``repo_id`` is the source dataset's, or the selection
+            names unknown episodes.
     """
     from lerobot.datasets.dataset_tools import delete_episodes
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
@@ -84,6 +85,12 @@ def write_curated_dataset(
         raise ValueError(f"stats must be 'source' or 'subset', got {stats!r}")
     if output_dir.exists():
         raise ValueError(f"{output_dir} exists: choose a new folder for the curated dataset")
+    source_ids = {str(dataset.repo_id), str(selection.source.get("repo_id", dataset.repo_id))}
+    if repo_id in source_ids:
+        raise ValueError(
+            f"repo_id {repo_id!r} is the source dataset's: a curated subset needs a repo id of its own "
+            f"(e.g. {repo_id + '_crit'!r}), or it would overwrite the source on the hub and lerobot-crit-train "
+            "could no longer tell the subset from the full dataset")
     total = int(dataset.meta.total_episodes)
     keep = sorted(int(e) for e in selection.episode_index)
     unknown = [e for e in keep if not 0 <= e < total]

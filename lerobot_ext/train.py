@@ -28,6 +28,16 @@ __all__ = ["main", "make_bound_sampler", "split_crit_args"]
 
 _CRIT_FLAGS = ("manifest", "replay_fraction", "trace")
 
+CRIT_HELP = """torchrl-crit options (lerobot-crit-train; every lerobot-train option below works as well):
+  --crit.manifest PATH         selection manifest whose multiplicities weight the episodes
+                               (default: <dataset.root>/meta/crit_manifest.json when it exists)
+  --crit.replay_fraction F     share of draws replayed uniformly from all frames, in [0, 1)
+                               (default: the manifest's)
+  --crit.trace PATH            append every sampled frame index to PATH (audits, tests)
+  --sample_weighting.type=crit weigh per-sample losses by the manifest instead (policies whose
+                               forward takes reduction=...: SmolVLA, pi0; ACT does not)
+"""
+
 
 def split_crit_args(argv: list[str]) -> tuple[dict[str, str], list[str]]:
     """Separate ``--crit.*`` flags from the ``lerobot-train`` flags.
@@ -85,6 +95,8 @@ def make_bound_sampler(selection: Selection, *, curated: bool, replay_fraction: 
 def main(argv: list[str] | None = None) -> None:
     """Console entry point ``lerobot-crit-train``."""
     argv = list(sys.argv[1:] if argv is None else argv)
+    if "-h" in argv or "--help" in argv:  # ours first; lerobot-train then prints its own and exits
+        print(CRIT_HELP)
     crit, rest = split_crit_args(argv)
     manifest = crit.get("manifest")
     root = _flag(rest, "dataset.root")

@@ -23,7 +23,7 @@ from lerobot.utils.sample_weighting import SampleWeighter
 from lerobot_ext.sampler import episode_weights_for
 from lerobot_ext.selection import Selection
 
-__all__ = ["CritSampleWeighter", "install_sample_weighter"]
+__all__ = ["CritSampleWeighter", "check_per_sample_loss", "install_sample_weighter"]
 
 
 class CritSampleWeighter(SampleWeighter):
@@ -62,6 +62,23 @@ class CritSampleWeighter(SampleWeighter):
         return {"crit_weight_table_max": float(self.table.max()), "replay_fraction": self.replay_fraction}
 
 
+def check_per_sample_loss(policy: object) -> None:
+    """Raise unless ``policy.forward`` takes ``reduction=`` (LeRobot's per-sample losses).
+
+    Raises:
+        ValueError: naming the policy and the way on (the manifest's sampler alone).
+    """
+    import inspect
+
+    forward = getattr(policy, "forward", None)
+    parameters = inspect.signature(forward).parameters if forward is not None else {}
+    if "reduction" not in parameters and not any(p.kind is p.VAR_KEYWORD for p in parameters.values()):
+        raise ValueError(
+            f"--sample_weighting.type=crit weighs per-sample losses, which needs a policy whose forward takes "
+            f"reduction= (SmolVLA, pi0); {type(policy).__name__}.forward does not. Drop the flag: "
+            "lerobot-crit-train's sampler already draws the episodes by the manifest's weights")
+
+
 def install_sample_weighter(selection: Selection, *, curated: bool) -> None:
     """Teach ``lerobot.utils.sample_weighting.make_sample_weighter`` the type ``"crit"``."""
     import lerobot.utils.sample_weighting as sw
@@ -72,6 +89,7 @@ def install_sample_weighter(selection: Selection, *, curated: bool) -> None:
     def make_sample_weighter(config, policy, device, dataset_root=None, dataset_repo_id=None):
         if config is None or config.type != "crit":
             return original(config, policy, device, dataset_root=dataset_root, dataset_repo_id=dataset_repo_id)
+        check_per_sample_loss(policy)
         from lerobot.datasets.dataset_metadata import LeRobotDatasetMetadata
 
         meta = LeRobotDatasetMetadata(dataset_repo_id, root=dataset_root)

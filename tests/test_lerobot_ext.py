@@ -3,6 +3,8 @@
 import json
 import math
 import os
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -211,6 +213,9 @@ def test_curated_dataset_loads_with_manifest_and_card(tmp_path, dataset):
     assert not np.allclose(subset.meta.stats["observation.state"]["mean"], source_state)
     with pytest.raises(ValueError, match="stats must be"):
         write_curated_dataset(dataset, sel, tmp_path / "bad", repo_id="local/bad", stats="mean")
+    with pytest.raises(ValueError, match="is the source dataset's.*_crit"):  # would overwrite the source
+        write_curated_dataset(dataset, sel, tmp_path / "same", repo_id=dataset.repo_id)
+    assert not (tmp_path / "same").exists() and not list(tmp_path.glob(".*partial"))
 
 
 def test_push_uses_env_token_and_lerobot_push(tmp_path, dataset, monkeypatch):
@@ -492,3 +497,29 @@ def test_lerobot_crit_train_with_tiny_smolvla_and_sample_weighting(tmp_path):
 def test_weighted_sampler_rejects_non_finite_or_negative_weights_at_construction(bad):
     with pytest.raises(ValueError, match="finite and >= 0"):
         WeightedEpisodeSampler([0, 10], [10, 20], episode_weights={0: 1.0, 1: bad})
+
+
+def test_sample_weighting_names_the_policies_it_needs():
+    """--sample_weighting.type=crit on a policy without per-sample losses (ACT) says so, not a TypeError mid-step."""
+    from lerobot_ext.weighting import check_per_sample_loss
+
+    class NoReduction:  # ACTPolicy.forward(batch)
+        def forward(self, batch):
+            return batch
+
+    class PerSample:  # SmolVLA / pi0: forward(batch, noise=None, time=None, reduction="mean")
+        def forward(self, batch, noise=None, time=None, reduction="mean"):
+            return batch
+
+    check_per_sample_loss(PerSample())
+    with pytest.raises(ValueError, match=r"NoReduction\.forward does not.*Drop the flag"):
+        check_per_sample_loss(NoReduction())
+
+
+def test_lerobot_crit_train_help_lists_the_crit_flags():
+    result = subprocess.run([sys.executable, "-m", "lerobot_ext.train", "--help"], capture_output=True, text=True,
+                            timeout=300)
+    assert result.returncode == 0, result.stderr[-2000:]
+    for flag in ("--crit.manifest", "--crit.replay_fraction", "--crit.trace", "--sample_weighting.type=crit"):
+        assert flag in result.stdout, flag
+    assert "--dataset.repo_id" in result.stdout  # lerobot-train's own options follow
