@@ -138,6 +138,7 @@ def plot(results: dict[str, Any], path: Path) -> None:
                 yerr=[[routed["rate"] - routed["low"]], [routed["high"] - routed["rate"]]],
                 fmt="s", color=colors["routed"], label="routed")
     ax.set_yscale("log")
+    ax.set_xticks(range(results["rounds"] + 1))
     ax.set_xlabel("round")
     ax.set_ylabel("failure rate (exact MC)")
     ax.set_title(f"pendulum, {results['seeds']} seeds")
