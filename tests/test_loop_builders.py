@@ -74,8 +74,8 @@ def test_make_loss_offline_ppo_writes_behaviour_log_prob_task_ids_and_task_weigh
     episode_id = torch.tensor([0, 0, 0, 1, 1, 1])
     cfg = OmegaConf.load(RECIPES / "maniskill/loss/offline_ppo.yaml")
     given = data.clone()
-    loss, data, meta = make_loss(cfg, actor, value, domain, given, actor, episode_id=episode_id)
-    assert isinstance(loss, OfflinePPOLoss)
+    loss, data, meta, sampling, updater = make_loss(cfg, actor, value, domain, given, actor, episode_id=episode_id)
+    assert isinstance(loss, OfflinePPOLoss) and sampling == "episode_weight" and updater is None
     assert "task_id" not in given.keys() and "action_log_prob" not in given.keys()  # the input is not written
     assert data["task_id"].tolist() == [0, 0, 0, 1, 1, 1]
     expected = actor.get_dist(data.clone()).log_prob(data["action"]).detach()
@@ -84,8 +84,8 @@ def test_make_loss_offline_ppo_writes_behaviour_log_prob_task_ids_and_task_weigh
     torch.testing.assert_close(torch.tensor(meta["task_weights"]), torch.tensor([2 / 1.1, 0.2 / 1.1]))
     out = loss(data.clone())
     assert torch.isfinite(out["loss_policy"] + out["loss_bc"] + out["loss_value"])
-    awac, _, _ = make_loss(OmegaConf.load(RECIPES / "maniskill/loss/awr_bc.yaml"), actor, value, domain, data, actor,
-                        episode_id=episode_id)
+    awac, *_ = make_loss(OmegaConf.load(RECIPES / "maniskill/loss/awr_bc.yaml"), actor, value, domain, data, actor,
+                         episode_id=episode_id)
     assert isinstance(awac, AWRBCLoss)
     with pytest.raises(ValueError, match="loss.type must be"):
         make_loss(OmegaConf.create({"type": "sac"}), actor, value, domain, data, actor, episode_id=episode_id)

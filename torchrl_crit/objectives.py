@@ -553,6 +553,11 @@ class FailureCriticBCLoss(LossModule):
         state_keys: entries forming the critic's state, flattened in order.
         lambda_q: weight of the normalised failure term.
         lambda_bc: weight of the anchor to the starting policy's action.
+        log_failure: minimise ``E[log U]`` instead (every state's relative reduction alike).
+        normalize: divide the failure term by ``sg(E[U])`` (scale-free, TD3+BC's); ``False``
+            keeps ``E[U]``, whose step shrinks with the evidence of failure (measured on the
+            pendulum: the normalised step turns a critic fitted on a few failures' noise into a
+            much worse policy, benchmarks/README.md).
 
     Examples:
         >>> from torch import nn

@@ -22,6 +22,7 @@ from __future__ import annotations
 import functools
 import json
 import math
+import shutil
 from pathlib import Path
 from typing import Any, NamedTuple
 
@@ -200,6 +201,14 @@ class Evolve:
         return {"val": result.val_metrics, "best_epoch": result.best_epoch, "samples": int(labels.label.numel()),
                 "positives": int(labels.label.sum())}
 
+    def _refit_criticality(self, rollouts: list[str], rnd: int) -> dict[str, Any]:
+        """The guided arm's refit; rollouts of one class keep the previous round's model (it still guides)."""
+        try:
+            return self._fit_criticality(rollouts, rnd)
+        except OneClassRollouts as err:
+            shutil.copyfile(self.run.checkpoint(f"criticality_r{rnd - 1}.pt"), self.run.checkpoint(f"criticality_r{rnd}.pt"))
+            return {"kept_previous": True, "reason": str(err)}
+
     def _one_class_message(self, rollouts: list[str], failed: torch.Tensor, rnd: int) -> str:
         kind = "failure" if int(failed.sum()) == 0 else "success"
         where = f"round {rnd}'s rollouts {rollouts}: {failed.numel()} episodes, {int(failed.sum())} failures"
@@ -333,7 +342,7 @@ class Evolve:
             if arm == "guided":  # re-fit on the new policy's evaluation rollouts: uniform ones and (where
                 # failures are rare, the only ones that fail) the IS episodes, guided by the previous model
                 self._unit(f"{tag}_criticality", functools.partial(
-                    self._fit_criticality, [f"{tag}_eval_uniform", f"{tag}_eval_guided"], rnd))
+                    self._refit_criticality, [f"{tag}_eval_uniform", f"{tag}_eval_guided"], rnd))
                 crit_name = f"r{rnd}"
             policy_name = tag
             rate = record["is"]["rate"]

@@ -53,6 +53,11 @@ def _save(fig, path: Path) -> None:
         fig.savefig(tmp, dpi=100, bbox_inches="tight", format="png")
 
 
+def _yerr(estimates: list[dict[str, Any]]) -> list[list[float]]:
+    """Error bars of interval estimates, >= 0 (an interval's bound can sit a rounding error inside the rate)."""
+    return [[max(0.0, e["rate"] - e["low"]) for e in estimates], [max(0.0, e["high"] - e["rate"]) for e in estimates]]
+
+
 def write_report(run: RunDir) -> Path:
     """Write ``report.md`` and the plots of :data:`PLOTS`; returns the report's path."""
     import matplotlib
@@ -101,7 +106,8 @@ def write_report(run: RunDir) -> Path:
         f"- Importance sampling, {base_is['n']} guided episodes: {_fmt(base_is)}; episodes for a 20% relative "
         f"CI half-width: {needed(base_is):,.0f}",
         "", "## Criticality model", "",
-        *[f"- {u}: val AP {r['val']['average_precision']:.3f}, ROC AUC {r['val']['roc_auc']:.3f}, ECE "
+        *[f"- {u}: the previous round's model kept ({r['reason']})" if r.get("kept_previous") else
+          f"- {u}: val AP {r['val']['average_precision']:.3f}, ROC AUC {r['val']['roc_auc']:.3f}, ECE "
           f"{r['val']['ece']:.3f} ({r['samples']} samples, {r['positives']} positive)"
           for u, r in done.items() if u.endswith("criticality")],
         "", "Plots: " + ", ".join(f"[{p}](plots/{p})" for p in PLOTS), "",
@@ -153,7 +159,7 @@ def write_report(run: RunDir) -> Path:
     routing = done["routing"]
     rates = routing["rates"]
     ax.errorbar(routing["taus"], [r["rate"] for r in rates],
-                yerr=[[r["rate"] - r["low"] for r in rates], [r["high"] - r["rate"] for r in rates]], fmt="o-")
+                yerr=_yerr(rates), fmt="o-")
     ax.axvline(routing["tau"], color="tab:red", ls="--", label=f"chosen tau = {routing['tau']:g}")
     ax.set_xlabel("tau")
     ax.set_ylabel("routed failure rate (validation, MC)")
@@ -166,7 +172,7 @@ def write_report(run: RunDir) -> Path:
     for k, (key, color) in enumerate((("is", "tab:red"), ("mc", "tab:gray"))):
         vals = [r[key] for r in rows]
         ax.errorbar(x + (k - 0.5) * 0.2, [v["rate"] for v in vals],
-                    yerr=[[v["rate"] - v["low"] for v in vals], [v["high"] - v["rate"] for v in vals]],
+                    yerr=_yerr(vals),
                     fmt="o", color=color, label=key.upper())
     ax.set_xticks(x, [r["name"] for r in rows], rotation=30, ha="right")
     ax.set_ylabel("failure rate (95% CI)")
