@@ -25,7 +25,7 @@ from dataclasses import dataclass
 import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModule
-from tensordict.utils import NestedKey
+from tensordict.utils import NestedKey, unravel_key
 from torchrl.objectives import LossModule
 from torchrl.objectives.value.functional import reward2go
 
@@ -626,13 +626,13 @@ class FailureCriticBCLoss(LossModule):
     @property
     def in_keys(self) -> list[NestedKey]:
         k = self.tensor_keys
-        states = [*self.state_keys, *(("next", *((s,) if isinstance(s, str) else s)) for s in self.state_keys)]
+        states = [*self.state_keys, *(unravel_key(("next", s)) for s in self.state_keys)]
         return [k.action, k.perturbation, k.start_action, k.terminated, k.done, *states]
 
     # -- helpers ----------------------------------------------------------------------------
     def _state(self, tensordict: TensorDictBase, prefix: tuple[str, ...] = ()) -> torch.Tensor:
         n = tensordict.numel()
-        keys = [(*prefix, *((s,) if isinstance(s, str) else s)) for s in self.state_keys]
+        keys = [unravel_key((*prefix, s)) for s in self.state_keys]
         return torch.cat([tensordict.get(key).float().reshape(n, -1) for key in keys], -1)
 
     def _scaled(self, action: torch.Tensor) -> torch.Tensor:
