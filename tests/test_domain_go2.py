@@ -99,22 +99,28 @@ def test_bumps_never_bury_a_standing_foot():
 
 @pytest.mark.parametrize("height", [1.0, -1.0])
 def test_a_large_bump_or_depression_in_the_path_fails(height):
-    """One 0.15 m bump (or hole) of radius 0.3 m centred 0.31 m ahead, placed at the start."""
-    env = Go2TerrainEnv(height_range=(-0.15, 0.15), bump_mode="accumulate")
+    """One 0.18 m bump (or hole) of radius 0.3 m centred 0.31 m ahead, placed at the start, on 3 seeds.
 
-    def place_once(env, t):
-        if t == 0:
-            env.add_bump(np.array([-0.2, 0.0, 0.0, height]))
-
-    steps, info, terminated = rollout(env, before_step=place_once)
-    assert terminated and info["failure"] in FAILURES[1:] and steps < env.config.max_steps
-    _, info, terminated = rollout(Go2TerrainEnv(height_range=(-0.15, 0.15)))  # same robot, flat: succeeds
+    (A 0.15 m hole is borderline under the pyramidal cone: on 6 seeds 4 fail, 2 end short of the
+    destination at the step limit.)
+    """
+    for seed in range(3):
+        env = Go2TerrainEnv(height_range=(-0.18, 0.18), bump_mode="accumulate")
+        env.reset(seed=seed)
+        env.add_bump(np.array([-0.2, 0.0, 0.0, height]))
+        terminated = truncated = False
+        steps = 0
+        while not (terminated or truncated):
+            _, _, terminated, truncated, info = env.step(np.zeros(12))
+            steps += 1
+        assert terminated and info["failure"] in FAILURES[1:] and steps < env.config.max_steps, (seed, info)
+    _, info, terminated = rollout(Go2TerrainEnv(height_range=(-0.18, 0.18)))  # same robot, flat: succeeds
     assert not terminated and info["reached"]
 
 
 def test_every_failure_type_can_be_triggered():
     seen = {}
-    _, info, _ = rollout(Go2TerrainEnv(kp=5.0))  # legs give way: the base hits the ground hard
+    _, info, _ = rollout(Go2TerrainEnv(kp=5.0, kd=0.5))  # legs give way fast: the base hits the ground hard
     seen["contact_force"] = info["failure"]
     _, info, _ = rollout(Go2TerrainEnv(kp=8.0, stuck_grace_steps=1_000))  # sinks slowly
     seen["base_height"] = info["failure"]
@@ -205,3 +211,40 @@ def test_labeling_is_the_paper_rule():
     domain = Go2Domain()
     assert domain.labeling.last_k == 4 and domain.labeling.negative_keep == 0.01
     assert domain.labeling.full_length == 40
+
+
+def test_actuators_apply_the_pd_law_and_sensors_report_the_largest_terrain_contact_force():
+    """MuJoCo's actuators compute clip(kp (q* - q) - kd qdot); the contact sensors equal mj_contactForce."""
+    bodies = ("base", "FL_thigh", "FR_thigh", "RL_thigh", "RR_thigh")
+    touching = 0
+    # the trot over bumps, and soft legs that let the base and thighs hit the ground
+    for env in (Go2TerrainEnv(height_range=(-0.08, 0.08)), Go2TerrainEnv(kp=5.0, kd=0.5, stuck_grace_steps=1_000)):
+        env.reset(seed=1)
+        model, data, cfg = env.model, env.data, env.config
+        low, high = model.actuator_forcerange.T
+        assert np.all(high > 20.0) and np.allclose(low, -high)  # the motors' torque limits
+        watched = [model.body(b).id for b in bodies]
+        rng = np.random.default_rng(0)
+        force = np.zeros(6)
+        for _ in range(12):
+            env.add_bump(rng.uniform(-1, 1, 4))
+            env.step(np.zeros(12))
+            target = env._targets(np.array([data.time]), np.zeros(12))[0]
+            data.ctrl[:] = target
+            mujoco.mj_forward(model, data)
+            expected = np.clip(cfg.kp * (target - data.qpos[7:19]) - cfg.kd * data.qvel[6:18], low, high)
+            np.testing.assert_allclose(data.actuator_force, expected, atol=1e-9)
+            peak = np.zeros(len(bodies))
+            for i in range(data.ncon):
+                geoms = data.contact.geom[i]
+                if env._terrain_geom not in geoms:
+                    continue
+                for body in model.geom_bodyid[geoms]:
+                    if body in watched:
+                        mujoco.mj_contactForce(model, data, i, force)
+                        slot = watched.index(body)
+                        peak[slot] = max(peak[slot], np.linalg.norm(force[:3]))
+                        touching += 1
+            sensed = np.linalg.norm(data.sensordata[env._force_address].reshape(-1, 3), axis=-1)
+            np.testing.assert_allclose(sensed, peak, rtol=1e-6, atol=1e-6)
+    assert touching > 0  # the comparison saw watched bodies on the terrain

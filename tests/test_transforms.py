@@ -169,6 +169,58 @@ def test_uniform_mode_frequencies_match_natural_chi_square():
     torch.testing.assert_close(td[keys.LOG_STEP_WEIGHT], torch.zeros(n, dtype=torch.float64))
 
 
+@pytest.mark.parametrize("two_stage", [False, True])
+def test_uniform_mode_scores_only_when_asked_and_draws_the_same_either_way(two_stage, monkeypatch):
+    from torchrl_crit.core.two_stage import CellPartition
+
+    calls = []
+    for name in ("logits", "subset_logits"):  # every scoring path of CandidateScorer
+        original = getattr(CandidateScorer, name)
+        monkeypatch.setattr(CandidateScorer, name,
+                            lambda self, *a, _f=original, _n=name, **k: calls.append(_n) or _f(self, *a, **k))
+
+    space = PerturbationSpace.grid(4, dims=2)  # 16 candidates; two-stage: 4 cells of 4
+    partition = CellPartition.from_grid(space, 2) if two_stage else None
+    torch.manual_seed(0)
+    model = CriticalityMLP(OBS + 2, (16,)).eval()
+    obs = TensorDict({"observation": torch.randn(500, OBS)}, [500])
+    plain = CriticalPerturbation(space, model, mode="uniform", seed=3, partition=partition)
+    out = plain(obs.clone())
+    assert calls == []  # nothing reads the scores: the model never runs
+    assert out[keys.CRITICALITY].isnan().all() and out[keys.MAX_CRITICALITY].isnan().all()
+    scored = CriticalPerturbation(space, model, mode="uniform", seed=3, partition=partition, score_uniform=True)
+    got = scored(obs.clone())
+    assert calls
+    torch.testing.assert_close(got[keys.PERTURBATION_INDEX], out[keys.PERTURBATION_INDEX])  # same numbers
+    torch.testing.assert_close(got[keys.LOG_STEP_WEIGHT], torch.zeros(500, dtype=torch.float64))
+    with torch.no_grad():
+        full = CandidateScorer(model, space.candidates)(obs["observation"])  # [500, 16]
+    index = got[keys.PERTURBATION_INDEX]
+    torch.testing.assert_close(got[keys.CRITICALITY], full.gather(1, index[:, None]).squeeze(1))
+    if two_stage:  # as the two-stage draw reports it: max over the cell representatives and the drawn cell
+        cell_max = full[torch.arange(500)[:, None], partition.members[partition.cell_of()[index]]].amax(1)
+        with torch.no_grad():
+            reps = CandidateScorer(model, partition.representatives_for(space.candidates))(obs["observation"])
+        torch.testing.assert_close(got[keys.MAX_CRITICALITY], torch.maximum(reps.amax(1), cell_max))
+    else:
+        torch.testing.assert_close(got[keys.MAX_CRITICALITY], full.amax(1))
+
+
+def test_routed_policy_refuses_unscored_max_criticality():
+    from tensordict.nn import TensorDictModule
+
+    from torchrl_crit import RoutedPolicy
+
+    def const(value):
+        return TensorDictModule(lambda obs: torch.full((*obs.shape[:-1], 1), float(value)),
+                                in_keys=["observation"], out_keys=["action"])
+
+    policy = RoutedPolicy(const(0), const(1), tau=0.5)
+    td = TensorDict({"observation": torch.zeros(3, OBS), keys.MAX_CRITICALITY: torch.full((3,), float("nan"))}, [3])
+    with pytest.raises(ValueError, match="score_uniform=True"):
+        policy(td)
+
+
 def test_guided_mode_frequencies_match_q_chi_square():
     model = _model(3)
     with torch.no_grad():

@@ -85,6 +85,11 @@ class RoutedPolicy(TensorDictModuleBase):
                 f"RoutedPolicy needs {self.criticality_key!r} in the tensordict: wrap the env with "
                 "CriticalPerturbation (which writes the max criticality of each state)"
             )
+        if torch.isnan(criticality).any():
+            raise ValueError(
+                f"RoutedPolicy read NaN in {self.criticality_key!r}: the env's CriticalPerturbation does not score "
+                "in uniform mode; build it with score_uniform=True (domain.make_env(..., score_uniform=True))"
+            )
         use_finetuned = route(criticality, self.tau).reshape(tensordict.batch_size)
         base_out = self.base_policy(tensordict.copy())
         fine_out = self.finetuned_policy(tensordict.copy())

@@ -38,7 +38,7 @@ class PerturbationDraw(NamedTuple):
     Attributes:
         perturbation: the drawn candidate's value, ``[N, D]``.
         perturbation_index: its index in the candidate set, ``[N]`` int64 (``-1``: no draw).
-        criticality: its score ``C(s, a_i)``, ``[N]`` float32 (0 without a model).
+        criticality: its score ``C(s, a_i)``, ``[N]`` float32 (NaN when not scored).
         max_criticality: ``max_a C(s, a)`` (two-stage: a lower bound), ``[N]`` float32.
         log_step_weight: ``log w = log P(i) - log q(i)``, ``[N]`` float64.
         episode_log_weight: ``log W`` after this draw, ``[N]`` float64.
@@ -98,6 +98,7 @@ class PerturbationSampler:
         self.rep_scorer = (CandidateScorer(scorer.model, partition.representatives_for(space.candidates))
                            if partition is not None and scorer is not None else None)
         self._two_stage: dict[bool, TwoStageProposal] = {}
+        self._cell_of = partition.cell_of() if partition is not None else None
 
     @property
     def state_dim(self) -> int | None:
@@ -127,12 +128,7 @@ class PerturbationSampler:
         prior = (torch.zeros(rows, dtype=torch.float64, device=device) if episode_log_weight is None
                  else episode_log_weight.reshape(-1).to(torch.float64))
         if self.scorer is None:  # no model: i ~ P, nothing to score
-            cdf = self._natural_cdf  # one 1-D cdf for every row: i = #{k: cdf_k <= u cdf_K}
-            uniform = torch.rand(rows, dtype=torch.float64, generator=generator)
-            index = torch.searchsorted(cdf, uniform * cdf[-1], right=True).clamp_max_(cdf.numel() - 1)
-            zeros = torch.zeros(rows, device=device)
-            return PerturbationDraw(self.space.candidates[index], index, zeros, zeros,
-                                    torch.zeros(rows, dtype=torch.float64, device=device), prior)
+            return self.draw_natural(None, rows=rows, episode_log_weight=prior, generator=generator)
         if self.partition is not None:
             out = self._two_stage_proposal(proposal, guided).draw(self.rep_scorer, self.scorer, state,
                                                                   episode_log_weight=prior, generator=generator)
@@ -148,6 +144,47 @@ class PerturbationSampler:
         return PerturbationDraw(self.space.candidates[sample.index], sample.index,
                                 scores.gather(-1, sample.index[:, None]).squeeze(-1), scores.amax(-1),
                                 sample.log_step_weight, prior + sample.log_step_weight)
+
+    def draw_natural(self, state: torch.Tensor | None, *, rows: int | None = None,
+                     episode_log_weight: torch.Tensor | None = None,
+                     generator: torch.Generator | None = None) -> PerturbationDraw:
+        """One draw from ``P`` per row, scored only when ``state`` is given (all weights 1).
+
+        The index comes from the same random numbers whether or not the draw is scored, so policies
+        evaluated on shared seeds see the same perturbations with and without scoring.
+
+        Args:
+            state: criticality states ``[N, S]`` to score (``None``: no scoring; ``criticality`` and
+                ``max_criticality`` are NaN).
+
+        Keyword Args:
+            rows: ``N`` when ``state`` is ``None``.
+            episode_log_weight: ``log W`` before this draw, ``[N]`` (default zeros); unchanged.
+            generator: seeded generator (default: torch's global RNG).
+
+        Returns:
+            A :class:`PerturbationDraw` with ``log_step_weight = 0``.
+        """
+        rows = state.shape[0] if state is not None else int(rows)
+        device = state.device if state is not None else self._natural_cdf.device
+        prior = (torch.zeros(rows, dtype=torch.float64, device=device) if episode_log_weight is None
+                 else episode_log_weight.reshape(-1).to(torch.float64))
+        cdf = self._natural_cdf  # one 1-D cdf for every row: i = #{k: cdf_k <= u cdf_K}
+        uniform = torch.rand(rows, dtype=torch.float64, generator=generator)
+        index = torch.searchsorted(cdf, uniform * cdf[-1], right=True).clamp_max_(cdf.numel() - 1)
+        if state is None or self.scorer is None:
+            criticality = max_criticality = torch.full((rows,), float("nan"), device=device)
+        elif self.partition is not None:  # as the two-stage draw reports: representatives and the drawn cell
+            cell = self._cell_of[index]
+            cell_scores = self.scorer.subset(state, self.partition.members[cell])  # [N, S]
+            slot = (self.partition.members[cell] == index[:, None]).int().argmax(-1, keepdim=True)
+            criticality = cell_scores.gather(1, slot).squeeze(-1)
+            max_criticality = torch.maximum(self.rep_scorer(state).amax(-1), cell_scores.amax(-1))
+        else:
+            scores = self.scorer(state)  # [N, K]
+            criticality, max_criticality = scores.gather(-1, index[:, None]).squeeze(-1), scores.amax(-1)
+        return PerturbationDraw(self.space.candidates[index], index, criticality, max_criticality,
+                                torch.zeros(rows, dtype=torch.float64, device=device), prior)
 
     def null(self, episode_log_weight: torch.Tensor) -> PerturbationDraw:
         """No draw (a terminal state): zero perturbation, index -1, ``log w = 0``, ``log W`` kept."""

@@ -139,9 +139,14 @@ class PerturbationDomain(abc.ABC):
         proposal: ProposalConfig | None = None,
         seed: int = 0,
         num_envs: int = 1,
+        score_uniform: bool = False,
     ) -> Any:
         """The perturbed env: ``num_envs`` sub-envs (``SerialEnv``, or ``ParallelEnv`` when
         :attr:`parallel`) under one ``CriticalPerturbation`` that scores them in one batch.
+
+        ``score_uniform=True`` scores in uniform mode too (for a policy that reads
+        ``max_criticality``, e.g. a :class:`~torchrl_crit.RoutedPolicy`); otherwise a uniform-mode
+        env never runs the criticality model.
         """
         from torchrl.envs import TransformedEnv
 
@@ -149,7 +154,7 @@ class PerturbationDomain(abc.ABC):
 
         env = TransformedEnv(self.make_batched_env(seed, num_envs), CriticalPerturbation(
             self.space, criticality, proposal=proposal or ProposalConfig(), mode=mode, seed=seed,
-            partition=self.partition, in_keys=list(self.crit_state_keys)))
+            partition=self.partition, in_keys=list(self.crit_state_keys), score_uniform=score_uniform))
         if num_envs > 1:
             env.set_seed(seed)
         return env

@@ -122,7 +122,7 @@ class CriticalPerturbation(Transform):
         space: the candidate set and its natural distribution ``P``.
         criticality: a :class:`~torchrl_crit.CandidateScorer`, or a criticality network on
             ``[state, perturbation]`` (a factored scorer over ``space`` is built from it), or
-            ``None`` in uniform mode (draws from ``P`` without scoring; criticality outputs 0).
+            ``None`` in uniform mode (draws from ``P`` without scoring; criticality outputs NaN).
         proposal: proposal settings (default: ``ProposalConfig()``, the Go2 setting).
         mode: ``"guided"`` (draw from ``q``) or ``"uniform"`` (draw from ``P``, all weights 1);
             switch later with :attr:`mode` without rebuilding the env.
@@ -138,6 +138,11 @@ class CriticalPerturbation(Transform):
             exact. ``max_criticality`` is then the larger of the stage-1 maximum over cell
             representatives and the maximum over the chosen cell: a lower bound of the true max.
         cell_epsilon: stage-1 floor of the two-stage proposal (default: ``proposal.epsilon``).
+        score_uniform: in uniform mode, score the candidates anyway so that ``criticality`` and
+            ``max_criticality`` are recorded (a :class:`~torchrl_crit.RoutedPolicy` reads the
+            latter). Off by default: a Monte Carlo run of a policy that does not route pays nothing
+            for the model and the entries hold NaN. The draw uses the same random numbers either
+            way (shared seeds give the same perturbations).
 
     Examples:
         >>> from torchrl.envs import GymEnv, TransformedEnv, Compose
@@ -185,6 +190,7 @@ class CriticalPerturbation(Transform):
         seed: int | None = None,
         partition: CellPartition | None = None,
         cell_epsilon: float | None = None,
+        score_uniform: bool = False,
     ) -> None:
         if out_keys is not None and not isinstance(out_keys, Mapping):
             raise ValueError(f"out_keys must map entry names to keys, e.g. {{'episode_log_weight': 'log_W'}} "
@@ -202,6 +208,8 @@ class CriticalPerturbation(Transform):
         self.mode = mode
         self.state_fn = state_fn
         self.generator = torch.Generator().manual_seed(seed) if seed is not None else None
+        #: score the candidates in uniform mode too (for a policy that routes on ``max_criticality``).
+        self.score_uniform = bool(score_uniform)
         #: wall time spent scoring and drawing (seconds), for evaluators that report it.
         self.draw_seconds = 0.0
 
@@ -261,12 +269,15 @@ class CriticalPerturbation(Transform):
 
     def _sample(self, tensordict: TensorDictBase, episode_log_weight: torch.Tensor | None) -> PerturbationDraw:
         start = time.perf_counter()
-        state = None
-        if self.sampler.scorer is not None:
-            state = self._state(tensordict).reshape(-1, self.sampler.state_dim)
-        drawn = self.sampler.draw(state, self.active_proposal, rows=tensordict.batch_size.numel(),
-                                  episode_log_weight=episode_log_weight, generator=self.generator,
-                                  guided=self._mode == "guided")
+        rows = tensordict.batch_size.numel()
+        scored = self.sampler.scorer is not None and (self._mode == "guided" or self.score_uniform)
+        state = self._state(tensordict).reshape(-1, self.sampler.state_dim) if scored else None
+        if self._mode == "uniform":  # i ~ P: the same random numbers with or without scoring
+            drawn = self.sampler.draw_natural(state, rows=rows, episode_log_weight=episode_log_weight,
+                                              generator=self.generator)
+        else:
+            drawn = self.sampler.draw(state, self.active_proposal, rows=rows, episode_log_weight=episode_log_weight,
+                                      generator=self.generator, guided=True)
         self.draw_seconds += time.perf_counter() - start
         return drawn
 

@@ -144,10 +144,12 @@ class Evolve:
                  desc: str, keep_steps: bool = False, explore: bool = False) -> EpisodeRecords:
         """``n`` complete episodes; evaluation acts deterministically, collection (``explore``) samples."""
         domain, proposal = self.domain, self.proposal
+        # score in uniform mode only for a policy that reads the scores (a routed one)
+        reads_scores = any(key in getattr(policy, "in_keys", ()) for key in (keys.MAX_CRITICALITY, keys.CRITICALITY))
 
         def make_env(worker: int) -> Any:
             return domain.make_env(criticality, mode=mode, proposal=proposal, seed=seed + WORKER_SEED_STRIDE * worker,
-                                   num_envs=self.cfg.collector.num_envs)
+                                   num_envs=self.cfg.collector.num_envs, score_uniform=reads_scores)
 
         exploration = ExplorationType.RANDOM if explore else ExplorationType.DETERMINISTIC
         torch.manual_seed(seed)

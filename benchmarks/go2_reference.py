@@ -1,0 +1,182 @@
+"""Monte Carlo reference of the Go2 recipe's baseline: resumable, seeded, one worker process per core.
+
+Runs the shipped baseline (deterministic) under bumps drawn from ``P`` (uniform over the 10^4 grid)
+in blocks of episodes; block ``b`` uses seed ``seed + b`` for the env (reset noise) and the draws,
+so any block can be rerun alone. After every finished block the output JSON is rewritten
+atomically (temp file, then rename) with all blocks so far, so an interrupted run resumes where it
+stopped (``--resume``, the default when the file exists with the same settings). The summary holds
+episodes, failures, the rate with its Clopper-Pearson CI and relative half-width, the seeds, the
+settings (the perturbation group, env overrides, the baseline's sha256) and the code version.
+
+Usage:
+    python benchmarks/go2_reference.py [--perturbation rare] [--episodes 32000] [--block 500]
+        [--workers 2] [--seed 0] [--out benchmarks/reference/go2_rare.json] [--fresh]
+    python benchmarks/go2_reference.py --perturbation bump_grid --set height_range=[-0.04,0.04] \
+        --episodes 2000 --out /tmp/scan.json        # a scan point while choosing the regime
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import subprocess
+import sys
+import time
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from multiprocessing import get_context
+from pathlib import Path
+from typing import Any
+
+from tqdm.auto import tqdm
+
+ROOT = Path(__file__).resolve().parents[1]
+RECIPE = ROOT / "recipes" / "go2"
+
+
+def recipe_settings(perturbation: str, overrides: list[str]) -> dict[str, Any]:
+    """The env, perturbation and criticality groups of the go2 recipe with ``key=value`` overrides
+    applied to the perturbation group (YAML values), as plain dicts."""
+    import yaml
+    from omegaconf import OmegaConf
+
+    pert = OmegaConf.load(RECIPE / "perturbation" / f"{perturbation}.yaml")
+    for item in overrides:
+        key, _, value = item.partition("=")
+        if not value:
+            raise SystemExit(f"--set takes key=value (a perturbation setting), got {item!r}")
+        if key not in pert:
+            raise SystemExit(f"--set {key}: the perturbation group {perturbation!r} has no such setting "
+                             f"(it has {sorted(pert)})")
+        OmegaConf.update(pert, key, yaml.safe_load(value))
+    return {
+        "env": OmegaConf.to_container(OmegaConf.load(RECIPE / "env" / "go2_quick.yaml")),
+        "perturbation": OmegaConf.to_container(pert),
+        "criticality": OmegaConf.to_container(OmegaConf.load(RECIPE / "criticality" / "go2.yaml")),
+    }
+
+
+def make_domain_and_baseline(settings: dict[str, Any]):
+    """The Go2 domain and the shipped baseline actor for ``settings``."""
+    import torch
+    from omegaconf import OmegaConf
+
+    from torchrl_crit.evolve.builders import make_domain
+
+    domain = make_domain(*(OmegaConf.create(settings[k]) for k in ("env", "perturbation", "criticality")))
+    actor = domain.make_actor(tuple(settings["env"]["actor_hidden"]))
+    actor.load_state_dict(torch.load(RECIPE / settings["env"]["baseline"], weights_only=True)["actor"])
+    return domain, actor.eval()
+
+
+def run_block(settings: dict[str, Any], block: int, seed: int, episodes: int) -> dict[str, Any]:
+    """``episodes`` Monte Carlo episodes of the baseline with seed ``seed`` (one env, first episodes)."""
+    import torch
+    from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+    from torchrl_crit.envs.transforms import CriticalPerturbation
+
+    torch.set_num_threads(1)
+    torch.manual_seed(seed)
+    domain, actor = make_domain_and_baseline(settings)
+    env = domain.make_base_env(seed)
+    from torchrl.envs import TransformedEnv
+
+    env = TransformedEnv(env, CriticalPerturbation(domain.space, None, mode="uniform", seed=seed,
+                                                   in_keys=list(domain.crit_state_keys)))
+    max_steps = domain.env_config.max_steps
+    failures = steps = 0
+    start = time.perf_counter()
+    with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+        for _ in range(episodes):
+            data = env.rollout(max_steps, actor, break_when_any_done=True)  # one episode from a reset
+            failures += int(data["next", "terminated"][-1].item())
+            steps += data.numel()
+    env.close()
+    return {"block": block, "seed": seed, "episodes": episodes, "failures": failures, "steps": steps,
+            "seconds": time.perf_counter() - start}
+
+
+def code_version() -> str:
+    try:
+        rev = subprocess.run(["git", "rev-parse", "HEAD"], cwd=ROOT, capture_output=True, text=True, check=True)
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=ROOT,
+                               capture_output=True, text=True, check=True).stdout.strip()
+        return rev.stdout.strip() + ("+dirty" if dirty else "")
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown"
+
+
+def summary(blocks: list[dict[str, Any]]) -> dict[str, Any]:
+    import torch
+
+    from torchrl_crit.core.estimate import failure_rate
+
+    episodes = sum(b["episodes"] for b in blocks)
+    failures = sum(b["failures"] for b in blocks)
+    est = failure_rate(torch.tensor([1] * failures + [0] * (episodes - failures)))
+    seconds = sum(b["seconds"] for b in blocks)
+    return {"episodes": episodes, "failures": failures, "rate": est.rate, "low": est.low, "high": est.high,
+            "rel_half_width": (est.high - est.low) / 2 / est.rate if est.rate > 0 else None,
+            "worker_seconds": seconds, "episodes_per_worker_second": episodes / seconds if seconds else None,
+            "steps": sum(b["steps"] for b in blocks)}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--perturbation", default="rare", help="perturbation group of recipes/go2")
+    parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                        help="override a perturbation setting (e.g. height_range=[-0.04,0.04])")
+    parser.add_argument("--episodes", type=int, default=32_000)
+    parser.add_argument("--block", type=int, default=500, help="episodes per block (one seed each)")
+    parser.add_argument("--workers", type=int, default=2, help="worker processes (one per core)")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "reference" / "go2_rare.json")
+    parser.add_argument("--fresh", action="store_true", help="discard the blocks already in --out")
+    parser.add_argument("--no-progress", action="store_true")
+    args = parser.parse_args()
+    if args.episodes < 1 or args.block < 1 or args.workers < 1:
+        raise SystemExit("--episodes, --block and --workers must be >= 1")
+    from torchrl_crit.core.io import atomic_write_json
+
+    settings = recipe_settings(args.perturbation, args.set)
+    baseline = RECIPE / settings["env"]["baseline"]
+    identity = {"perturbation_group": args.perturbation, "settings": settings, "seed": args.seed,
+                "block": args.block, "baseline_sha256": hashlib.sha256(baseline.read_bytes()).hexdigest()}
+    blocks: list[dict[str, Any]] = []
+    if args.out.exists() and not args.fresh:
+        previous = json.loads(args.out.read_text())
+        if previous.get("identity") != identity:
+            raise SystemExit(f"{args.out} holds a reference with other settings (or another baseline): "
+                             "pass --fresh to start over, or another --out")
+        blocks = previous["blocks"]
+    n_blocks = -(-args.episodes // args.block)
+    todo = [b for b in range(n_blocks) if b not in {x["block"] for x in blocks}]
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+
+    def write() -> dict[str, Any]:
+        record = {"what": "Monte Carlo failure rate of recipes/go2's baseline (deterministic) under P",
+                  "identity": identity, "seeds": f"block b uses seed {args.seed} + b (env reset noise and draws)",
+                  "code_version": code_version(), "python": sys.version.split()[0],
+                  "blocks": sorted(blocks, key=lambda x: x["block"]), **(summary(blocks) if blocks else {})}
+        atomic_write_json(args.out, record)
+        return record
+
+    start = time.perf_counter()
+    bar = tqdm(total=n_blocks * args.block, initial=len(blocks) * args.block, desc="Go2 MC reference",
+               disable=args.no_progress)
+    with ProcessPoolExecutor(args.workers, mp_context=get_context("spawn")) as pool:
+        futures = [pool.submit(run_block, settings, b, args.seed + b, args.block) for b in todo]
+        for future in as_completed(futures):
+            blocks.append(future.result())
+            record = write()
+            bar.update(args.block)
+            bar.set_postfix(rate=f"{record['rate']:.3g}", ci=f"[{record['low']:.3g}, {record['high']:.3g}]")
+    bar.close()
+    record = write()
+    print(json.dumps({k: record[k] for k in ("episodes", "failures", "rate", "low", "high", "rel_half_width")}),
+          f"wall {time.perf_counter() - start:.0f} s for {len(todo)} new blocks")
+
+
+if __name__ == "__main__":
+    main()
