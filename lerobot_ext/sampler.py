@@ -1,16 +1,25 @@
 r"""A drop-in replacement for LeRobot's ``EpisodeAwareSampler`` that draws episodes by weight.
 
-Every frame of episode ``e`` carries the episode's weight ``m_e`` (its multiplicity in a
-selection manifest), so frames are drawn as if the selected episodes were duplicated ``m_e``
-times, mixed with a uniform replay of all frames:
+An epoch is a permutation of a weighted multiset of frames: every frame of episode ``e`` appears
+``m'_e`` times, the episode's weight ``m_e`` (its multiplicity in a selection manifest) mixed with
+a uniform replay of all frames,
 
 .. math::
 
-    p(\text{frame of } e) = (1 - \rho)\, \frac{m_e}{\sum_f m_{e(f)}} + \rho\, \frac{1}{N_{frames}}
+    m'_e = (1 - \rho)\, m_e + \rho\, \frac{\sum_f m_{e(f)}}{N_{frames}}, \qquad
+    p(\text{frame of } e) = \frac{m'_e}{\sum_f m'_{e(f)}}
+        = (1 - \rho)\, \frac{m_e}{\sum_f m_{e(f)}} + \rho\, \frac{1}{N_{frames}}
 
-An epoch has ``len(sampler)`` draws (the number of usable frames, like the parent). The draws
-of an epoch are a pure function of ``(seed, epoch)`` and ``state_dict`` / ``load_state_dict``
-resume at the saved offset, exactly as ``EpisodeAwareSampler`` does; ``drop_n_first_frames`` /
+Fractional multiplicities are rounded systematically per frame with the remainder carried across
+epochs, ``n_k(t) = floor((t + 1) m'_k + u_k) - floor(t m'_k + u_k)``, so that after ``T`` epochs
+every frame has appeared ``T m'_k`` times to within one: long-run frequencies are exactly
+proportional to ``m'``. An epoch has ``M = sum_f m'_{e(f)}`` frames when every multiplicity is an
+integer (e.g. integer manifest multiplicities, or uniform weights); otherwise close to ``M``,
+varying a little from epoch to epoch (``len(sampler)`` is the coming epoch's). With ``shuffle`` the epoch is permuted by the
+parent's ``(seed, epoch)`` generator, otherwise it runs in frame order; ``state_dict`` /
+``load_state_dict`` resume at the saved offset. With uniform weights of 1 (the default without
+``episode_weights``) the multiset is every usable frame once and the sampler yields exactly
+what ``EpisodeAwareSampler`` yields, order included; ``drop_n_first_frames`` /
 ``drop_n_last_frames`` and ``episode_indices_to_use`` keep their meaning.
 """
 
@@ -27,6 +36,8 @@ from lerobot_ext.selection import Selection
 from torchrl_crit.core.weights import frame_probabilities
 
 __all__ = ["WeightedEpisodeSampler", "episode_weights_for"]
+
+_GOLDEN = (math.sqrt(5.0) - 1.0) / 2.0  # per-frame rounding offsets frac(k phi): a low-discrepancy spread
 
 
 def episode_weights_for(selection: Selection, *, curated: bool) -> dict[int, float]:
@@ -46,7 +57,7 @@ def episode_weights_for(selection: Selection, *, curated: bool) -> dict[int, flo
 
 
 class WeightedEpisodeSampler(EpisodeAwareSampler):
-    """``EpisodeAwareSampler`` whose frames are drawn by episode weight with uniform replay.
+    """``EpisodeAwareSampler`` whose epochs hold each frame as often as its episode's weight says.
 
     Args:
         dataset_from_indices: start frame of each episode (as for the parent).
@@ -54,16 +65,18 @@ class WeightedEpisodeSampler(EpisodeAwareSampler):
         episode_indices_to_use: episodes to use; None means all.
         drop_n_first_frames: frames dropped at each episode's start.
         drop_n_last_frames: frames dropped at each episode's end.
-        shuffle: kept for signature compatibility; draws are always random.
-        seed: seed; the epoch's draws depend on ``(seed, epoch)`` only.
+        shuffle: permute each epoch (seeded by ``(seed, epoch)``), as the parent.
+        seed: seed of the permutations.
         absolute_to_relative_idx: as for the parent.
-        episode_weights: ``{episode_index: weight}``; missing episodes weigh 0.
-        replay_fraction: share ``rho`` of draws taken uniformly over all usable frames.
+        episode_weights: ``{episode_index: m_e}``; missing episodes weigh 0; ``None``: every
+            episode weighs 1 (LeRobot's sampler).
+        replay_fraction: share ``rho`` of the mass spread uniformly over all usable frames.
 
     Examples:
-        >>> s = WeightedEpisodeSampler([0, 10], [10, 20], episode_weights={1: 1.0}, seed=0)
-        >>> all(i >= 10 for i in s)
-        True
+        >>> s = WeightedEpisodeSampler([0, 10], [10, 20], episode_weights={1: 2.0}, shuffle=True, seed=0)
+        >>> frames = list(s)
+        >>> len(frames), sorted(set(frames)) == list(range(10, 20)), frames.count(15)
+        (20, True, 2)
     """
 
     def __init__(
@@ -98,32 +111,52 @@ class WeightedEpisodeSampler(EpisodeAwareSampler):
         self.episode_starts = torch.as_tensor(starts[used])
         self.episode_lengths = torch.as_tensor(lengths[used])
         self.absolute_to_relative_idx = absolute_to_relative_idx
-        weights = episode_weights or {}
-        unknown = sorted(set(int(k) for k in weights) - set(range(len(from_i))))
-        if unknown:
-            raise ValueError(f"episode_weights name episodes {unknown[:10]} the dataset does not have")
-        w = torch.as_tensor([float(weights.get(int(e), 0.0)) for e in self.used_episodes], dtype=torch.float64)
+        if episode_weights is None:
+            w = torch.ones(len(self.used_episodes), dtype=torch.float64)
+        else:
+            unknown = sorted(set(int(k) for k in episode_weights) - set(range(len(from_i))))
+            if unknown:
+                raise ValueError(f"episode_weights name episodes {unknown[:10]} the dataset does not have")
+            w = torch.as_tensor([float(episode_weights.get(int(e), 0.0)) for e in self.used_episodes],
+                                dtype=torch.float64)
         if not bool(torch.isfinite(w).all()) or bool((w < 0).any()):
             bad = {int(e): float(v) for e, v in zip(self.used_episodes, w, strict=True)
                    if not (math.isfinite(v) and v >= 0)}
             raise ValueError(f"episode weights must be finite and >= 0; got {dict(list(bad.items())[:5])}")
-        # every frame of e weighs m_e, mixed with uniform replay (the core formula of both samplers;
-        # it rejects a replay_fraction outside [0, 1) and all-zero weights without replay)
+        # p_e = (1 - rho) m_e L_e / sum m L + rho L_e / N (the core formula of both samplers; it
+        # rejects a replay_fraction outside [0, 1) and all-zero weights without replay)
         self.episode_probs = frame_probabilities(w.log(), self.episode_lengths, replay_fraction=replay_fraction)
         self.replay_fraction = replay_fraction
+        lengths_f = self.episode_lengths.to(torch.float64)
+        weighted_mass = float((w * lengths_f).sum())
+        #: frame copies per epoch on average, M = sum_f m'_{e(f)} (pure replay: the frame count)
+        self.epoch_mass = weighted_mass if weighted_mass > 0 else float(lengths_f.sum())
+        frame_mass = (self.episode_probs * self.epoch_mass / lengths_f).numpy()  # m'_e = p_e M / L_e
+        nearest = np.rint(frame_mass)
+        #: copies of each frame of each episode per epoch, m'_e (integers kept exact against rounding)
+        self.frame_multiplicity = np.where(np.abs(frame_mass - nearest) < 1e-9, nearest, frame_mass)
 
-    def _epoch_draws(self, epoch: int) -> torch.Tensor:
-        # the parent's (seed, epoch) generator: the one hook it offers for epoch-pure draws
-        generator = self._epoch_generator(epoch)
-        draws = len(self)  # as many draws as usable frames, like the parent
-        episode = torch.multinomial(self.episode_probs, draws, replacement=True, generator=generator)
-        offset = (torch.rand(draws, dtype=torch.float64, generator=generator)
-                  * self.episode_lengths.to(torch.float64)[episode]).long()
-        return self.episode_starts[episode] + offset
+    def _epoch_counts(self, epoch: int) -> np.ndarray:
+        """Copies of every usable frame (logical position order) in epoch ``epoch``.
+
+        ``n_k(t) = floor((t + 1) m_k + u_k) - floor(t m_k + u_k)`` with a fixed offset
+        ``u_k = frac((k + 1) phi)`` per frame (golden ratio: offsets spread evenly): over ``T``
+        epochs a frame appears ``floor(T m_k + u_k) - floor(u_k)`` times, ``T m_k`` to within one.
+        """
+        multiplicity = np.repeat(self.frame_multiplicity, self.episode_lengths.numpy())
+        offset = np.modf((np.arange(multiplicity.size, dtype=np.float64) + 1.0) * _GOLDEN)[0]
+        return (np.floor((epoch + 1) * multiplicity + offset) - np.floor(epoch * multiplicity + offset)).astype(np.int64)
+
+    def __len__(self) -> int:
+        """Frames of the coming epoch (``M`` when every multiplicity is an integer, else close to it)."""
+        if np.all(self.frame_multiplicity == np.rint(self.frame_multiplicity)):
+            return int(round(float((self.frame_multiplicity * self.episode_lengths.numpy()).sum())))
+        return int(self._epoch_counts(self._epoch).sum())
 
     def _iter_epoch(self, epoch: int, start: int) -> Iterator[int]:  # the parent's per-epoch iteration hook
-        frames = self._epoch_draws(epoch)
-        mapping = self.absolute_to_relative_idx
-        for k in range(start, len(frames)):
-            absolute = int(frames[k])
-            yield mapping[absolute] if mapping is not None else absolute
+        counts = self._epoch_counts(epoch)
+        positions = np.repeat(np.arange(counts.size), counts)  # the multiset in frame order
+        if self.shuffle:  # the parent's (seed, epoch) permutation: identical to it at uniform weights
+            positions = positions[torch.randperm(len(positions), generator=self._epoch_generator(epoch)).numpy()]
+        for k in range(start, len(positions)):
+            yield self._frame_index(int(positions[k]))

@@ -120,6 +120,134 @@ def test_set_keys_renames_one_entry_and_keeps_the_others():
     assert keys.EPISODE_LOG_WEIGHT not in td.keys()
 
 
+# -- TorchRL's transform contract for ApplyPerturbation alone (no CriticalPerturbation) ----------
+class TestApplyPerturbationContract:
+    """The 11 checks of TorchRL's ``TransformBase`` test class, for :class:`ApplyPerturbation`."""
+
+    @staticmethod
+    def _alone(applier=None):
+        applier = applier if applier is not None else MujocoBodyForce("torso", scale=30.0)
+        return TransformedEnv(GymEnv("Hopper-v5"), ApplyPerturbation(applier, SPACE))
+
+    def test_single_trans_env_check(self):
+        env = self._alone()
+        check_env_specs(env)
+        td = env.rollout(5)
+        assert td["perturbation"].shape == (5, 3) and td["next", "perturbation"].shape == (5, 3)
+
+    def test_serial_trans_env_check(self):
+        check_env_specs(SerialEnv(2, self._alone))  # was keys_in_fake_not_in_real={'perturbation'}
+
+    @pytest.mark.slow
+    def test_parallel_trans_env_check(self):
+        env = ParallelEnv(2, self._alone, mp_start_method="fork")
+        try:
+            check_env_specs(env)
+        finally:
+            env.close()
+
+    def test_trans_serial_env_check(self):
+        # an applier that acts on the step's input works over a batched env (a body force needs the sub-env)
+        env = TransformedEnv(SerialEnv(2, lambda: GymEnv("Hopper-v5")), ApplyPerturbation(ActionNoise(0.1), SPACE))
+        check_env_specs(env)
+
+    @pytest.mark.slow
+    def test_trans_parallel_env_check(self):
+        env = TransformedEnv(ParallelEnv(2, lambda: GymEnv("Hopper-v5"), mp_start_method="fork"),
+                             ApplyPerturbation(ActionNoise(0.1), SPACE))
+        try:
+            check_env_specs(env)
+        finally:
+            env.close()
+
+    def test_transform_no_env(self):
+        transform = ApplyPerturbation(ActionNoise(0.5), SPACE)
+        td = TensorDict({"action": torch.zeros(2, 3), "perturbation": torch.ones(2, 3)}, [2])
+        assert transform(td.clone())["action"].abs().sum() == 0  # forward: nothing to write
+        with pytest.raises(RuntimeError, match="TransformedEnv"):
+            transform.inv(td)  # applying needs the simulator behind an env
+
+    def test_transform_compose(self):
+        env = TransformedEnv(GymEnv("Hopper-v5"), Compose(ApplyPerturbation(ActionNoise(0.5), SPACE)))
+        check_env_specs(env)
+        td = env.reset()
+        td["action"], td["perturbation"] = torch.zeros(3), torch.tensor([1.0, -1.0, 0.0])
+        torch.testing.assert_close(env.transform.inv(td)["action"], torch.tensor([0.5, -0.5, 0.0]))
+
+    def test_transform_env(self):
+        env = self._alone(MujocoBodyForce("torso", scale=200.0))
+        assert env.full_state_spec["perturbation"] == env.observation_spec["perturbation"]
+        env.set_seed(0)
+        td = env.reset()
+        assert torch.equal(td["perturbation"], torch.zeros(3))  # a zero perturbation at reset
+        td["perturbation"] = torch.tensor([1.0, 0.0, 0.0])
+        td["action"] = torch.zeros(3)
+        out = env.step(td)
+        assert torch.equal(out["next", "perturbation"], torch.tensor([1.0, 0.0, 0.0]))  # carried to next
+        pushed = env.base_env._env.unwrapped.data.qvel[0]
+        env.set_seed(0)
+        td = env.reset()
+        td["action"] = torch.zeros(3)
+        env.step(td)
+        assert pushed > env.base_env._env.unwrapped.data.qvel[0] + 0.01  # the force acted
+
+    def test_transform_model(self):
+        transform = ApplyPerturbation(ActionNoise(0.5), SPACE)
+        model = torch.nn.Sequential(transform)
+        td = TensorDict({"action": torch.zeros(3), "perturbation": torch.ones(3)}, [])
+        assert torch.equal(model(td)["action"], torch.zeros(3))  # no outputs outside an env
+
+    def test_transform_rb(self):
+        from torchrl.data import LazyTensorStorage, ReplayBuffer
+
+        rb = ReplayBuffer(storage=LazyTensorStorage(10), transform=ApplyPerturbation(ActionNoise(0.5), SPACE))
+        data = TensorDict({"action": torch.zeros(4, 3), "perturbation": torch.ones(4, 3)}, [4])
+        with pytest.raises(RuntimeError, match="TransformedEnv"):  # writing inverts: no simulator to apply it to
+            rb.extend(data)
+        assert len(rb) == 0  # nothing half-written
+
+    def test_transform_inverse(self):
+        env = TransformedEnv(GymEnv("Hopper-v5"), ApplyPerturbation(ActionNoise(0.5), SPACE))
+        td = env.reset()
+        td["action"] = torch.zeros(3)
+        td["perturbation"] = torch.tensor([1.0, 1.0, -1.0])
+        torch.testing.assert_close(env.transform.inv(td.clone())["action"], torch.tensor([0.5, 0.5, -0.5]))
+        del td["perturbation"]
+        torch.testing.assert_close(env.transform.inv(td)["action"], torch.zeros(3))  # none given: zero
+
+
+# -- the rest of the contract for CriticalPerturbation --------------------------------------------
+def test_transform_env():
+    env = _full()
+    td = env.rollout(20, break_when_any_done=False)
+    for name in ("perturbation", "perturbation_index", "criticality", "max_criticality", "log_step_weight",
+                 "episode_log_weight"):
+        assert name in env.observation_spec.keys() and ("next", name) in td.keys(True)
+        assert env.observation_spec[name].is_in(td["next", name][0])
+
+
+def test_transform_model():
+    model = torch.nn.Sequential(_crit())
+    td = model(TensorDict({"observation": torch.randn(5, OBS)}, [5]))
+    assert td[keys.PERTURBATION].shape == (5, 3) and td[keys.LOG_STEP_WEIGHT].dtype == torch.float64
+
+
+def test_transform_rb():
+    from torchrl.data import LazyTensorStorage, ReplayBuffer
+
+    rb = ReplayBuffer(storage=LazyTensorStorage(20), transform=_crit())
+    rb.extend(TensorDict({"observation": torch.randn(10, OBS)}, [10]))
+    sample = rb.sample(6)  # draws for the sampled states (e.g. relabelling stored states)
+    assert sample[keys.PERTURBATION_INDEX].shape == (6,) and (sample[keys.PERTURBATION_INDEX] >= 0).all()
+
+
+def test_transform_inverse():
+    transform = _crit()
+    td = TensorDict({"observation": torch.randn(3, OBS), "action": torch.zeros(3, 3)}, [3])
+    out = transform.inv(td.clone())  # nothing to invert: the input passes unchanged
+    assert set(out.keys()) == set(td.keys()) and torch.equal(out["action"], td["action"])
+
+
 # -- behaviour ---------------------------------------------------------------------------------
 def test_rollout_log_weights_are_exact_and_accumulate():
     model = _model()

@@ -372,6 +372,47 @@ def test_value_iteration_on_stressed_episodes_gives_a_near_zero_variance_proposa
     assert relative_variance < 0.05, relative_variance
 
 
+def test_sampled_value_targets_are_unbiased_and_the_sampled_fit_matches_the_exact_one():
+    """Targets from m draws of P average to the exact sum (z-test over replications); fits agree."""
+    from torchrl_crit.core.criticality.models import CriticalityMLP
+    from torchrl_crit.core.criticality.value import (
+        bootstrapped_value_targets,
+        fit_value_by_bootstrapping,
+    )
+
+    torch.manual_seed(0)
+    transitions = _stressed_chain_transitions(300, seed=5)
+    model = CriticalityMLP(3, (16,), head="logit")
+    with torch.no_grad():
+        model.head.bias.fill_(-1.0)
+    exact = bootstrapped_value_targets(model, STEPS[:, None], NATURAL, transitions)
+    generator = torch.Generator().manual_seed(1)
+    draws = torch.stack([bootstrapped_value_targets(model, STEPS[:, None], NATURAL, transitions, candidate_samples=2,
+                                                    generator=generator) for _ in range(400)])
+    live = ~transitions.ended
+    assert (draws[:, ~live] == exact[~live]).all()  # ended steps: the outcome, no sampling
+    z = (draws[:, live].mean(0) - exact[live]) / (draws[:, live].std(0) / 400 ** 0.5 + 1e-12)
+    assert z.abs().mean() < 1.0 and z.abs().max() < 5.0, (z.abs().mean(), z.abs().max())  # E|N(0,1)| = 0.80
+    assert draws[:, live].std(0).max() > 0  # the targets do vary: they are sampled
+    with pytest.raises(ValueError, match="candidate_samples"):
+        bootstrapped_value_targets(model, STEPS[:, None], NATURAL, transitions, candidate_samples=0)
+    # the whole fit: sampled targets (m = 2 of 4 candidates) reach the exact fit's U(s0)
+    fits = []
+    for samples in (None, 2):
+        torch.manual_seed(0)
+        fitted = CriticalityMLP(3, (32, 32), head="logit", activation="silu")
+        fit_value_by_bootstrapping(fitted, STEPS[:, None], NATURAL, _stressed_chain_transitions(2000, seed=3),
+                                   iterations=30, epochs=3, seed=0, candidate_samples=samples)
+        with torch.no_grad():
+            start = torch.stack([torch.ones(len(STEPS)), torch.full((len(STEPS),), START / LEVEL), STEPS], -1)
+            fits.append(float((NATURAL * torch.sigmoid(fitted(start.float()).reshape(-1)).double()).sum()))
+    _, fail_at = exact_value()
+    mu = float(fail_at[0, START])
+    # (this small fit, 30 sweeps of a 32-wide net, lands within 5x of the truth; the slow test above
+    # shows what a full fit reaches) the sampled fit is the exact one's to 30%
+    assert fits[1] == pytest.approx(fits[0], rel=0.3) and mu / 5 < fits[1] < 5 * mu, (fits, mu)
+
+
 def test_value_iteration_rejects_transitions_without_a_failure():
     from torchrl_crit.core.criticality.models import CriticalityMLP
     from torchrl_crit.core.criticality.value import BootstrapTransitions, fit_value_by_bootstrapping

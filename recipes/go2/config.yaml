@@ -12,6 +12,7 @@ defaults:
   - loop: quick
   - eval: quick
   - logger: csv
+  - evaluation: value
   - _self_
 seed: 0
 hydra:

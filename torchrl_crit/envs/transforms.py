@@ -48,8 +48,12 @@ _UNIFORM = ProposalConfig.uniform()
 class ApplyPerturbation(Transform):
     """Apply the perturbation found in the step's input through a domain applier.
 
-    Declares ``in_key`` (default ``"perturbation"``) in the env's state spec with the space's
-    bounds; at reset it clears the applier and writes a zero perturbation.
+    Declares ``in_key`` (default ``"perturbation"``) with the space's bounds the way TorchRL's
+    ``TensorDictPrimer`` declares its entries: in the state spec (an input of every step, which
+    ``ParallelEnv`` ships to its workers) and in the observation spec (carried into ``"next"`` at
+    every step, so it is there at every step of a rollout without an outer transform). At reset it
+    clears the applier and writes a zero perturbation; a step without a new value keeps the last
+    one. An outer :class:`CriticalPerturbation` overwrites it with each step's draw.
 
     Args:
         applier: a :class:`~torchrl_crit.envs.appliers.PerturbationApplier`.
@@ -93,6 +97,19 @@ class ApplyPerturbation(Transform):
         state_spec[self.in_key] = self._spec(input_spec.shape)
         input_spec["full_state_spec"] = state_spec
         return input_spec
+
+    def transform_observation_spec(self, observation_spec: Composite) -> Composite:
+        """Add the perturbation to the observation spec (carried from step to step, as a primer)."""
+        observation_spec[self.in_key] = self._spec(observation_spec.shape)
+        return observation_spec
+
+    def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
+        if self.in_key not in next_tensordict.keys(True):  # carry the step's perturbation into "next"
+            perturbation = tensordict.get(self.in_key, None)
+            if perturbation is None:
+                perturbation = torch.zeros((*next_tensordict.batch_size, self.space.dim))
+            next_tensordict.set(self.in_key, perturbation.clone())
+        return next_tensordict
 
     def _inv_call(self, tensordict: TensorDictBase) -> TensorDictBase:
         perturbation = tensordict.get(self.in_key, None)

@@ -318,6 +318,8 @@ class ValueFitConfig:
             ``U(s_{t+1})`` under ``P``).
         bootstrap_iterations: value-iteration sweeps per refit (``"bootstrap"``; reach the horizon).
         bootstrap_epochs: BCE epochs per sweep.
+        candidate_samples: per step, estimate the target's expectation under ``P`` from this many
+            draws instead of summing over every candidate (``None``: exact; large candidate sets).
     """
 
     proxy_episodes: int = 200
@@ -332,6 +334,7 @@ class ValueFitConfig:
     targets: str = "bootstrap"  # measured: relative variance 0.7 vs 39 per episode at 1e-2 (benchmarks/README.md)
     bootstrap_iterations: int = 40
     bootstrap_epochs: int = 2
+    candidate_samples: int | None = None
 
     def __post_init__(self) -> None:
         if self.proxy_episodes < 1 or self.rounds < 0 or (self.rounds and self.round_episodes < 1):
@@ -342,6 +345,8 @@ class ValueFitConfig:
             raise ValueError(f"proxy_temperature must lie in (0, 1], got {self.proxy_temperature}")
         if self.targets not in ("outcome", "bootstrap"):
             raise ValueError(f"targets must be 'outcome' or 'bootstrap', got {self.targets!r}")
+        if self.candidate_samples is not None and self.candidate_samples < 1:
+            raise ValueError(f"candidate_samples must be >= 1 or None, got {self.candidate_samples}")
         if self.fit.select_by != "log_loss":
             raise ValueError("a value model is used in absolute terms: fit.select_by must be 'log_loss'")
 
@@ -486,4 +491,4 @@ def _bootstrap(model: nn.Module, space: PerturbationSpace, parts: list[Bootstrap
     transitions = BootstrapTransitions(*(torch.cat(column) for column in zip(*parts, strict=True)))
     return fit_value_by_bootstrapping(model, space.candidates, space.natural_probs(), transitions,
                                       iterations=config.bootstrap_iterations, epochs=config.bootstrap_epochs,
-                                      lr=config.fit.lr, seed=seed)
+                                      lr=config.fit.lr, seed=seed, candidate_samples=config.candidate_samples)

@@ -206,33 +206,56 @@ class BootstrapTransitions(NamedTuple):
 
 @torch.no_grad()
 def bootstrapped_value_targets(model: nn.Module, candidates: torch.Tensor, natural: torch.Tensor,
-                               transitions: BootstrapTransitions, *, chunk: int = 4096) -> torch.Tensor:
+                               transitions: BootstrapTransitions, *, max_rows: int = 1 << 20,
+                               candidate_samples: int | None = None,
+                               generator: torch.Generator | None = None) -> torch.Tensor:
     r"""``y_t = 1[fail_t]`` where the step ends its episode, else ``U(s_{t+1}) = sum_a P(a) sigmoid(f([s_{t+1}, a]))``.
+
+    With ``candidate_samples = m`` the expectation is estimated from ``m`` perturbations drawn
+    from ``P`` per step, :math:`\hat U(s') = \frac1m \sum_{j} V(s', a_j)`, ``a_j ~ P`` (unbiased:
+    ``E[\hat U] = U``; the BCE gradient is linear in the target, so the fitted value iteration's
+    expected update is the exact one). For large candidate sets (Go2: 10^4) where scoring every
+    candidate for every step of every sweep does not fit the budget.
 
     Args:
         model: the value network on ``[state, perturbation]`` (logit head).
         candidates: ``[K, D]`` perturbations.
         natural: ``[K]`` their natural probabilities ``P``.
         transitions: the steps.
-        chunk: next states scored per call (``chunk * K`` rows).
+        max_rows: ``[state, perturbation]`` rows per network call (bounds the memory).
+        candidate_samples: ``m`` draws from ``P`` per step (``None``: the exact sum over all ``K``).
+        generator: seeds the draws.
 
     Returns:
         ``[N]`` float32 targets in ``[0, 1]``.
     """
+    if candidate_samples is not None and candidate_samples < 1:
+        raise ValueError(f"candidate_samples must be >= 1 (or None for the exact sum), got {candidate_samples}")
     candidates = candidates.float()
     natural = natural.to(torch.float32)
     targets = transitions.failed.float().clone()
     todo = torch.nonzero(~transitions.ended).reshape(-1)
-    for start in range(0, todo.numel(), chunk):
-        rows = todo[start:start + chunk]
-        values = torch.sigmoid(score_candidates_naive(model, transitions.next_states[rows].float(), candidates))
-        targets[rows] = values @ natural  # U(s_{t+1}) = sum_a P(a) V(s_{t+1}, a)
+    if candidate_samples is None:
+        per_call = max(1, max_rows // candidates.shape[0])
+        for start in range(0, todo.numel(), per_call):
+            rows = todo[start:start + per_call]
+            values = torch.sigmoid(score_candidates_naive(model, transitions.next_states[rows].float(), candidates))
+            targets[rows] = values @ natural  # U(s_{t+1}) = sum_a P(a) V(s_{t+1}, a)
+        return targets
+    per_call = max(1, max_rows // candidate_samples)
+    for start in range(0, todo.numel(), per_call):
+        rows = todo[start:start + per_call]
+        drawn = torch.multinomial(natural, rows.numel() * candidate_samples, replacement=True, generator=generator)
+        states = transitions.next_states[rows].float().repeat_interleave(candidate_samples, 0)
+        logits = model(torch.cat([states, candidates[drawn]], -1)).reshape(rows.numel(), candidate_samples)
+        targets[rows] = torch.sigmoid(logits).mean(-1)  # U(s') ~ (1/m) sum_j V(s', a_j), a_j ~ P
     return targets
 
 
 def fit_value_by_bootstrapping(model: nn.Module, candidates: torch.Tensor, natural: torch.Tensor,
                                transitions: BootstrapTransitions, *, iterations: int = 40, epochs: int = 2,
                                batch_size: int = 512, lr: float = 3e-3, seed: int = 0,
+                               candidate_samples: int | None = None,
                                progress: bool = False) -> list[dict[str, float]]:
     r"""Fitted value iteration for ``V``: ``iterations`` x (targets from the current model, ``epochs`` of BCE).
 
@@ -255,7 +278,9 @@ def fit_value_by_bootstrapping(model: nn.Module, candidates: torch.Tensor, natur
         epochs: BCE epochs per refresh.
         batch_size: minibatch rows.
         lr: Adam learning rate (kept across refreshes).
-        seed: seeds the minibatch order.
+        seed: seeds the minibatch order (and the draws of ``candidate_samples``).
+        candidate_samples: estimate each target's expectation under ``P`` from this many draws
+            (see :func:`bootstrapped_value_targets`; ``None``: the exact sum over all candidates).
         progress: a tqdm bar over iterations.
 
     Returns:
@@ -279,7 +304,8 @@ def fit_value_by_bootstrapping(model: nn.Module, candidates: torch.Tensor, natur
     history = []
     for _ in tqdm(range(iterations), desc="value iteration", disable=not progress, leave=False):
         model.eval()
-        targets = bootstrapped_value_targets(model, candidates, natural, transitions)
+        targets = bootstrapped_value_targets(model, candidates, natural, transitions,
+                                             candidate_samples=candidate_samples, generator=generator)
         model.train()
         total = 0.0
         for _ in range(epochs):
