@@ -9,8 +9,8 @@ from torchrl_crit.core.lazy import lazy_exports
 lazy_exports(globals(), {
     "lerobot_ext.initial_state": ["EpisodeInitialStates", "extract_initial_states", "state_hash"],
     "lerobot_ext.selection": ["RoboTwinConfig", "Selection", "SelectionConfig", "audit_seed_disjoint",
-                              "demonstration_proposal", "failure_density", "random_selection", "robotwin_selection",
-                              "select_demonstrations"],
+                              "demonstration_proposal", "episode_list_hash", "failure_density", "random_selection",
+                              "robotwin_selection", "select_demonstrations"],
     "lerobot_ext.hub": ["push_curated_dataset", "write_curated_dataset"],
     "lerobot_ext.sampler": ["WeightedEpisodeSampler"],
     "lerobot_ext.weighting": ["CritSampleWeighter"],

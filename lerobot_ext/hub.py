@@ -14,7 +14,7 @@ import shutil
 from pathlib import Path
 from typing import Any, Literal
 
-from lerobot_ext.selection import MANIFEST_NAME, Selection
+from lerobot_ext.selection import MANIFEST_NAME, Selection, episode_list_hash
 from torchrl_crit.core.io import atomic_write_json, atomic_write_text
 
 __all__ = ["TOKEN_ENV_VARS", "dataset_card", "push_curated_dataset", "write_curated_dataset"]
@@ -113,6 +113,9 @@ def write_curated_dataset(
         for entry in manifest["episodes"]:
             entry["curated_episode_index"] = position[entry["episode_index"]]
         manifest["curated_repo_id"] = repo_id
+        from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
+
+        manifest["curated_episodes_sha256"] = episode_list_hash(LeRobotDatasetMetadata(repo_id, root=staging))
         atomic_write_json(staging / "meta" / MANIFEST_NAME, manifest)
         atomic_write_text(staging / "README.md", _FRONT_MATTER + dataset_card(selection, repo_id))
         os.replace(staging, output_dir)  # the curated dataset appears whole, or not at all

@@ -9,7 +9,11 @@ Demonstration-level proposal (METHOD.md), per task ``t`` with ``N_t`` demos:
 
 Per-task stratification allocates the draws to tasks in proportion to their demos, so that no
 task dominates; without it ``q`` is one mixture over all demos. The random-control arm draws
-the same number uniformly without replacement.
+the same number uniformly without replacement, stratified the same way (so the two arms hold the
+same number of demos of every task). A per-task split's remainder goes to tasks by a seeded draw
+among the tied ones, not always the first. The manifest records a hash of the source dataset's
+episode list and tasks (and of the curated dataset's), and training refuses a dataset whose hash
+differs.
 
 RoboTwin variant: ``score = (1 - alpha) C + alpha f_fail`` with ``f_fail`` a per-task normalised
 nearest-neighbour failure density; priorities ``1 + strength * sigmoid((score - center) / T)``
@@ -36,6 +40,7 @@ from torchrl_crit.core.proposal import ProposalConfig, mixture_proposal
 
 __all__ = [
     "MANIFEST_NAME",
+    "episode_list_hash",
     "RoboTwinConfig",
     "Selection",
     "SelectionConfig",
@@ -50,6 +55,24 @@ __all__ = [
 
 #: File name of a selection manifest inside a curated dataset's ``meta/`` folder.
 MANIFEST_NAME = "crit_manifest.json"
+
+
+def episode_list_hash(meta: Any) -> str:
+    """sha256 of a LeRobot dataset's episode list: every episode's index, tasks and length.
+
+    Args:
+        meta: a ``LeRobotDatasetMetadata`` (``dataset.meta``).
+
+    Returns:
+        A hex digest; equal for two datasets with the same episodes and tasks in the same order.
+    """
+    import hashlib
+
+    episodes = meta.episodes
+    rows = [[int(e), list(t) if isinstance(t, (list, tuple)) else [str(t)], int(b) - int(a)]
+            for e, t, a, b in zip(episodes["episode_index"], episodes["tasks"], episodes["dataset_from_index"],
+                                  episodes["dataset_to_index"], strict=True)]
+    return hashlib.sha256(json.dumps(rows, sort_keys=True).encode()).hexdigest()
 
 
 @dataclass
@@ -141,6 +164,8 @@ class Selection:
         source: source dataset description (repo id, revision, episodes).
         pool_size: number of demonstrations scored.
         curated_episode_index: index of each episode in the curated dataset, once written.
+        curated_episodes_sha256: :func:`episode_list_hash` of the curated dataset, once written
+            (the source's is ``source["episodes_sha256"]``).
     """
 
     episode_index: np.ndarray
@@ -156,6 +181,7 @@ class Selection:
     source: dict[str, Any] = field(default_factory=dict)
     pool_size: int = 0
     curated_episode_index: np.ndarray | None = None
+    curated_episodes_sha256: str | None = None
 
     @property
     def num_draws(self) -> int:
@@ -181,6 +207,7 @@ class Selection:
             "created": datetime.now(UTC).isoformat(timespec="seconds"),
             "arm": self.arm, "config": self.config, "replay_fraction": self.replay_fraction,
             "source": self.source, "pool_size": self.pool_size, "num_draws": self.num_draws,
+            **({"curated_episodes_sha256": self.curated_episodes_sha256} if self.curated_episodes_sha256 else {}),
             "episodes": episodes,
         }
 
@@ -208,7 +235,32 @@ class Selection:
             pool_size=int(data.get("pool_size", 0)),
             curated_episode_index=(col("curated_episode_index", np.int64)
                                    if eps and "curated_episode_index" in eps[0] else None),
+            curated_episodes_sha256=data.get("curated_episodes_sha256"),
         )
+
+    def check_dataset(self, meta: Any, *, curated: bool, name: str = "the dataset") -> None:
+        """Refuse a dataset that is not the one this manifest was drawn from (or written to).
+
+        Args:
+            meta: the ``LeRobotDatasetMetadata`` of the dataset about to be trained on.
+            curated: whether it is the curated dataset (else the source).
+            name: how to name it in the message.
+
+        Raises:
+            ValueError: naming both datasets, when the episode-list hashes differ (a manifest
+                without a hash, from an older version, is accepted).
+        """
+        expected = self.curated_episodes_sha256 if curated else self.source.get("episodes_sha256")
+        if expected is None:
+            return
+        got = episode_list_hash(meta)
+        if got != expected:
+            drawn_from = self.source.get("repo_id", "an unnamed dataset")
+            kind = "curated dataset written from" if curated else "dataset"
+            raise ValueError(
+                f"the selection manifest belongs to the {kind} {drawn_from!r} (episode list sha256 "
+                f"{expected[:12]}...), but {name} ({int(meta.total_episodes)} episodes, sha256 {got[:12]}...) "
+                "has other episodes or tasks: select again on this dataset, or train on the one it was drawn from")
 
 
 def _task_groups(tasks: Sequence[str]) -> dict[str, np.ndarray]:
@@ -218,15 +270,29 @@ def _task_groups(tasks: Sequence[str]) -> dict[str, np.ndarray]:
     return {t: np.asarray(v) for t, v in groups.items()}
 
 
-def _allocate(total: int, sizes: Sequence[int]) -> np.ndarray:
-    """Split ``total`` draws in proportion to ``sizes`` (largest remainder, deterministic)."""
+def _allocate(total: int, sizes: Sequence[int], generator: torch.Generator | None = None) -> np.ndarray:
+    """Split ``total`` draws in proportion to ``sizes`` (largest remainder; ties broken by a seeded draw)."""
     sizes = np.asarray(sizes, dtype=np.float64)
     exact = total * sizes / sizes.sum()
     base = np.floor(exact).astype(np.int64)
     remainder = total - base.sum()
-    order = np.argsort(-(exact - base), kind="stable")
+    shuffle = (torch.randperm(len(sizes), generator=generator).numpy() if generator is not None
+               else np.arange(len(sizes)))
+    fraction = np.round(exact - base, 12)  # equal remainders compare equal
+    order = shuffle[np.argsort(-fraction[shuffle], kind="stable")]  # largest first, ties in shuffled order
     base[order[:remainder]] += 1
     return base
+
+
+def _check_pool(pool: EpisodeInitialStates, num_demos: int, stratify: bool) -> None:
+    if len(pool) == 0:
+        raise ValueError("the pool holds no demonstrations: extract_initial_states found no episodes to select from")
+    if isinstance(num_demos, bool) or int(num_demos) != num_demos or num_demos < 1:
+        raise ValueError(f"num_demos must be a whole number >= 1, got {num_demos!r}")
+    tasks = len(set(pool.task))
+    if stratify and num_demos < tasks:
+        raise ValueError(f"num_demos={num_demos} is smaller than the pool's {tasks} tasks: a stratified draw gives "
+                         "every task at least one demonstration; raise num_demos or pass stratify=False")
 
 
 def demonstration_proposal(
@@ -281,7 +347,7 @@ def _source_info(dataset: Any | None) -> dict[str, Any]:
     fingerprint = hashlib.sha1(info_path.read_bytes()).hexdigest()[:16] if info_path.exists() else None
     return {"repo_id": dataset.repo_id, "revision": getattr(dataset, "revision", None),
             "info_sha1": fingerprint, "total_episodes": int(meta.total_episodes),
-            "total_frames": int(meta.total_frames)}
+            "total_frames": int(meta.total_frames), "episodes_sha256": episode_list_hash(meta)}
 
 
 def _selection_from_draws(
@@ -307,7 +373,7 @@ def _selection_from_draws(
 def _stratified_draws(pool, within: dict[str, torch.Tensor], total: int, replacement: bool,
                       generator: torch.Generator) -> torch.Tensor:
     groups = _task_groups(pool.task)
-    counts = _allocate(total, [len(m) for m in groups.values()])
+    counts = _allocate(total, [len(m) for m in groups.values()], generator)
     draws = []
     for (task, members), count in zip(groups.items(), counts, strict=True):
         local = _draw_within(within[task], int(count), replacement=replacement, generator=generator)
@@ -335,6 +401,7 @@ def select_demonstrations(
         The :class:`Selection`.
     """
     config = config or SelectionConfig()
+    _check_pool(pool, config.num_demos, config.stratify)
     scores = criticality if isinstance(criticality, torch.Tensor) else criticality(pool.states)
     scores = torch.as_tensor(scores, dtype=torch.float64).reshape(-1).detach()
     if scores.numel() != len(pool):
@@ -350,16 +417,31 @@ def select_demonstrations(
 
 
 def random_selection(
-    pool: EpisodeInitialStates, num_demos: int, *, seed: int = 0, dataset: Any | None = None
+    pool: EpisodeInitialStates, num_demos: int, *, seed: int = 0, dataset: Any | None = None, stratify: bool = True,
 ) -> Selection:
-    """The random-control arm: ``num_demos`` demos uniformly without replacement."""
+    """The random-control arm: ``num_demos`` demos uniformly without replacement.
+
+    ``stratify`` (default, as :class:`SelectionConfig`) allocates them to tasks exactly as the
+    criticality arm does (in proportion to each task's demos), then draws uniformly within each
+    task; ``q(i) = (N_t / N)(1 / N_t) = 1 / N`` either way, so every weight is 1.
+
+    Raises:
+        ValueError: on an empty pool, ``num_demos < 1``, more demos than the pool (or a task)
+            holds, or fewer demos than tasks when stratified.
+    """
+    _check_pool(pool, num_demos, stratify)
     n = len(pool)
     if num_demos > n:
         raise ValueError(f"cannot draw {num_demos} of {n} demonstrations without replacement")
     q = torch.full((n,), 1.0 / n, dtype=torch.float64)
-    draws = torch.randperm(n, generator=torch.Generator().manual_seed(seed))[:num_demos]
+    generator = torch.Generator().manual_seed(seed)
+    if stratify:
+        within = {t: torch.full((len(m),), 1.0 / len(m), dtype=torch.float64) for t, m in _task_groups(pool.task).items()}
+        draws = _stratified_draws(pool, within, num_demos, False, generator)
+    else:
+        draws = torch.randperm(n, generator=generator)[:num_demos]
     return _selection_from_draws(pool, draws, torch.zeros(n, dtype=torch.float64), q, arm="random",
-                                 config={"num_demos": num_demos, "seed": seed}, dataset=dataset)
+                                 config={"num_demos": num_demos, "seed": seed, "stratify": stratify}, dataset=dataset)
 
 
 def failure_density(

@@ -92,6 +92,22 @@ def make_bound_sampler(selection: Selection, *, curated: bool, replay_fraction: 
     return ManifestSampler
 
 
+def _check_dataset(selection: Selection, repo_id: str, root: str | None, *, curated: bool) -> None:
+    """Stop (exit 2) when the dataset to train on is not the manifest's (episode-list hash)."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
+
+    try:
+        meta = LeRobotDatasetMetadata(repo_id, root=root)
+    except Exception:  # noqa: BLE001 - not readable here (e.g. on the hub only): lerobot-train reports it
+        return
+    try:
+        selection.check_dataset(meta, curated=curated, name=f"--dataset.repo_id={repo_id}"
+                                + (f" --dataset.root={root}" if root else ""))
+    except ValueError as err:
+        print(f"lerobot-crit-train: {err}", file=sys.stderr)
+        raise SystemExit(2) from None
+
+
 def main(argv: list[str] | None = None) -> None:
     """Console entry point ``lerobot-crit-train``."""
     argv = list(sys.argv[1:] if argv is None else argv)
@@ -111,6 +127,8 @@ def main(argv: list[str] | None = None) -> None:
         repo_id = _flag(rest, "dataset.repo_id")
         curated = selection.curated_episode_index is not None and (
             repo_id is None or repo_id != selection.source.get("repo_id"))
+        if repo_id is not None:
+            _check_dataset(selection, repo_id, root, curated=curated)
         lerobot_train.EpisodeAwareSampler = make_bound_sampler(
             selection, curated=curated, replay_fraction=crit.get("replay_fraction"), trace=crit.get("trace"))
         install_sample_weighter(selection, curated=curated)

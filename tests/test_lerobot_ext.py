@@ -5,6 +5,7 @@ import math
 import os
 import subprocess
 import sys
+from collections import Counter
 from pathlib import Path
 
 import numpy as np
@@ -523,3 +524,77 @@ def test_lerobot_crit_train_help_lists_the_crit_flags():
     for flag in ("--crit.manifest", "--crit.replay_fraction", "--crit.trace", "--sample_weighting.type=crit"):
         assert flag in result.stdout, flag
     assert "--dataset.repo_id" in result.stdout  # lerobot-train's own options follow
+
+
+# -- selection arms and manifests (#22 item 5) ----------------------------------------------------
+def test_random_arm_is_stratified_like_the_guided_arm(dataset):
+    pool = extract_initial_states(dataset)  # 12 demos, 3 tasks of 4
+    for seed in range(6):
+        control = random_selection(pool, 6, seed=seed)
+        guided = select_demonstrations(pool, torch.rand(12, dtype=torch.float64),
+                                       SelectionConfig(num_demos=6, replacement=False, seed=seed))
+        per_task = Counter(control.task)
+        assert per_task == Counter(guided.task) == Counter({t: 2 for t in TASKS})  # 6 / 3 tasks: 2 each, both arms
+        assert np.allclose(control.weight, 1.0)
+    flat = random_selection(pool, 6, seed=0, stratify=False)
+    assert flat.config["stratify"] is False and len(flat.episode_index) == 6
+
+
+def test_split_remainder_goes_to_random_tasks(dataset):
+    pool = extract_initial_states(dataset)  # 3 equal tasks: 7 = 2 + 2 + 2 + one extra
+    extra = Counter()
+    for seed in range(60):
+        counts = Counter(random_selection(pool, 7, seed=seed).task)
+        assert sorted(counts.values()) == [2, 2, 3]
+        extra[max(counts, key=counts.get)] += 1
+    assert len(extra) == 3 and min(extra.values()) >= 8  # every task gets the extra one sometimes
+
+
+def test_selection_input_errors(dataset):
+    pool = extract_initial_states(dataset)
+    with pytest.raises(ValueError, match="num_demos must be a whole number >= 1"):
+        random_selection(pool, -1)
+    with pytest.raises(ValueError, match="smaller than the pool's 3 tasks"):
+        random_selection(pool, 2)
+    with pytest.raises(ValueError, match="smaller than the pool's 3 tasks"):
+        select_demonstrations(pool, torch.rand(12), SelectionConfig(num_demos=2))
+    empty = type(pool)(episode_index=np.zeros(0, dtype=np.int64), task=[], states=torch.zeros(0, 6), source="table")
+    with pytest.raises(ValueError, match="no demonstrations"):
+        random_selection(empty, 1)
+    with pytest.raises(ValueError, match="no demonstrations"):
+        select_demonstrations(empty, torch.zeros(0), SelectionConfig(num_demos=1))
+
+
+@pytest.mark.slow
+def test_manifest_hash_refuses_another_pool(tmp_path):
+    import subprocess
+    import sys
+
+    from lerobot_ext.selection import episode_list_hash
+
+    source = build_dataset(tmp_path / "src", episodes=6, repo_id="local/hash_src", image=False)
+    other = build_dataset(tmp_path / "other", episodes=9, repo_id="local/hash_other", image=False)
+    sel = select_demonstrations(extract_initial_states(source), torch.rand(6, dtype=torch.float64),
+                                SelectionConfig(num_demos=6, seed=0), dataset=source)
+    assert sel.source["episodes_sha256"] == episode_list_hash(source.meta) != episode_list_hash(other.meta)
+    sel.check_dataset(source.meta, curated=False)  # its own dataset passes
+    with pytest.raises(ValueError, match="local/hash_src"):
+        sel.check_dataset(other.meta, curated=False, name="local/hash_other")
+    curated = write_curated_dataset(source, sel, tmp_path / "cur", repo_id="local/hash_cur")
+    loaded = Selection.load(tmp_path / "cur" / "meta" / "crit_manifest.json")
+    assert loaded.curated_episodes_sha256 == episode_list_hash(curated.meta)
+    loaded.check_dataset(curated.meta, curated=True)
+    with pytest.raises(ValueError, match="curated dataset written from 'local/hash_src'"):
+        loaded.check_dataset(other.meta, curated=True)
+    # lerobot-crit-train with the manifest on another dataset stops before training, exit 2, nothing written
+    manifest = tmp_path / "cur" / "meta" / "crit_manifest.json"
+    out = tmp_path / "out"
+    result = subprocess.run([sys.executable, "-m", "lerobot_ext.train", f"--crit.manifest={manifest}",
+                             "--dataset.repo_id=local/hash_other", f"--dataset.root={tmp_path / 'other'}",
+                             "--policy.type=act", "--policy.device=cpu", "--policy.push_to_hub=false",
+                             "--steps=1", f"--output_dir={out}"],
+                            capture_output=True, text=True, timeout=300,
+                            env={**os.environ, "HF_HUB_OFFLINE": "1", "HF_DATASETS_OFFLINE": "1"})
+    assert result.returncode == 2, result.stderr[-2000:]
+    assert "local/hash_src" in result.stderr and "local/hash_other" in result.stderr and "Traceback" not in result.stderr
+    assert not out.exists()
