@@ -258,3 +258,26 @@ def test_maniskill_recipe_end_to_end_at_tiny_scale(tmp_path):
     assert sorted(per_task) == ["PegInsertionSide-v1", "StackCube-v1"] and all(e["n"] == 2 for e in per_task.values())
     report = (run_dir / "report.md").read_text()
     assert "| baseline |" in report and "| baseline |" in result.stdout and "## Per task" in report
+
+
+@pytest.mark.slow
+def test_one_class_round0_tops_up_on_resume_and_keeps_what_was_collected(tmp_path):
+    """Round 0 of 1 episode (one class) stops; --resume with a larger loop.round0_episodes collects
+    only the missing episodes (its own seed) and the run goes on; other overrides are refused."""
+    run_dir = tmp_path / "small"
+    overrides = [o for o in TINY if not o.startswith(("loop.round0_episodes", "loop.rounds", "optim.steps"))]
+    overrides += ["loop.round0_episodes=1", "loop.rounds=1", "optim.steps=40"]
+    result = _run(run_dir, overrides=overrides, check=False)
+    assert result.returncode == 2 and "--resume --run-dir" in result.stderr and "loop.round0_episodes=4" in result.stderr
+    assert (run_dir / "rollouts" / "round0").exists()  # what was collected
+    for bad, why in ((["loop.rounds=3"], "accepts only"), (["loop.round0_episodes=1"], "can only grow"),
+                     (["loop.round0_episodes=x"], "whole number")):
+        refused = _run(run_dir, "--resume", *bad, check=False)
+        assert refused.returncode == 2 and why in refused.stderr, refused.stderr[-1000:]
+    resumed = _run(run_dir, "--resume", "loop.round0_episodes=40", check=False)
+    assert resumed.returncode == 0, resumed.stdout[-2000:] + resumed.stderr[-2000:]
+    metrics = {m["unit"]: m for m in _metrics(run_dir)}
+    assert metrics["round0_collect"]["episodes"] == 1 and metrics["round0_topup0"]["episodes"] == 39
+    assert "round0_criticality" in metrics and "report" in metrics
+    assert "round0_episodes: 40" in (run_dir / "config.yaml").read_text()  # the run records its new size
+    assert (run_dir / "rollouts" / "round0").exists() and (run_dir / "rollouts" / "round0_topup0").exists()

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 from pathlib import Path
+from typing import Any
 
 __all__ = ["main", "recipe_path", "shipped_recipes"]
 
@@ -71,9 +72,9 @@ def main(argv: list[str] | None = None) -> None:
     run_dir = args.run_dir or Path("runs") / recipe_dir.name
     saved = run_dir / "config.yaml"
     if args.resume:
-        if args.overrides:
-            parser.error("--resume continues the saved config; drop the overrides")
         cfg = OmegaConf.load(saved)
+        if args.overrides:
+            cfg = _resume_overrides(parser, cfg, args.overrides, run_dir)
     else:
         if (run_dir / "state.json").exists():
             parser.error(f"{run_dir} already holds a run: pass --resume to continue it, or a new --run-dir")
@@ -88,6 +89,36 @@ def main(argv: list[str] | None = None) -> None:
         parser.exit(2, f"crit-evolve: {err}\n")
     print(report.read_text())
     print(f"run directory: {run_dir}")
+
+
+def _resume_overrides(parser: argparse.ArgumentParser, cfg: Any, overrides: list[str], run_dir: Path) -> Any:
+    """Apply the overrides a resumed run accepts: sizes not yet consumed (``loop.round0_episodes``
+    while round 0's model is not fitted); save them into the run's config (atomically).
+    """
+    from omegaconf import OmegaConf
+
+    from torchrl_crit.core.io import atomic_write_text
+    from torchrl_crit.evolve.rundir import RunDir
+
+    allowed = {"loop.round0_episodes"}
+    for item in overrides:
+        key, _, value = item.partition("=")
+        if key not in allowed or not value:
+            parser.error(f"--resume continues the saved config; it accepts only {sorted(allowed)} (sizes not yet "
+                         f"consumed), got {item!r}")
+        if RunDir(run_dir).is_done("round0_criticality"):
+            parser.error(f"--resume {item}: round 0's criticality model is already fitted in {run_dir}; a larger "
+                         "round 0 would not change it. Start a new run")
+        try:
+            number = int(value)
+        except ValueError:
+            parser.error(f"--resume {item}: {key} takes a whole number of episodes")
+        current = int(OmegaConf.select(cfg, key))
+        if number <= current:
+            parser.error(f"--resume {item}: {key} can only grow (now {current}): the collected episodes are kept")
+        OmegaConf.update(cfg, key, number)
+    atomic_write_text(run_dir / "config.yaml", OmegaConf.to_yaml(cfg))
+    return cfg
 
 
 if __name__ == "__main__":

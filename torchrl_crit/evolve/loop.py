@@ -64,6 +64,7 @@ class _Seed(NamedTuple):
 SEEDS: dict[str, _Seed] = {
     "baseline_mc": _Seed(1),
     "round0_collect": _Seed(2),
+    "round0_topup": _Seed(3_000, 1),   # k-th top-up of round 0 (a resumed run with a larger loop.round0_episodes)
     "criticality_fit": _Seed(0, 1),    # round 0's model: seed; the guided arm's refit in round r: seed + r
     "eval_is": _Seed(3, 10),           # baseline_eval (round 0) and each round's IS episodes
     "eval_paired": _Seed(7_000),       # the uniform episodes every evaluation shares
@@ -180,6 +181,33 @@ class Evolve:
         self.run.save_rollouts("round0", rec.steps)
         return {"episodes": len(rec), "failures": int(rec.failed.sum())}
 
+    def _round0_topups(self) -> list[str]:
+        """Round 0's rollouts: the first collection plus top-ups up to ``loop.round0_episodes``.
+
+        A run whose round 0 held one class resumes with a larger ``loop.round0_episodes``
+        (``crit-evolve --resume --run-dir D loop.round0_episodes=N``): what was collected is kept
+        and only the missing episodes are collected, each top-up with its own seed.
+        """
+        names = ["round0"]
+        collected = int(self.run.metric("round0_collect")["episodes"])
+        k = 0
+        while self.run.is_done(f"round0_topup{k}") or collected < int(self.cfg.loop.round0_episodes):
+            name = f"round0_topup{k}"
+            missing = max(int(self.cfg.loop.round0_episodes) - collected, 0)
+            metrics = self._unit(name, functools.partial(self._round0_topup, name, missing, k))
+            collected += int(metrics["episodes"])
+            names.append(name)
+            k += 1
+        return names
+
+    def _round0_topup(self, name: str, episodes: int, k: int) -> dict[str, Any]:
+        placeholder = self._placeholder()
+        rec = self.episodes(self.baseline(), placeholder, mode="uniform", n=episodes,
+                            seed=self._seed("round0_topup", k), desc=f"round 0 top-up {k}", keep_steps=True,
+                            explore=True)
+        self.run.save_rollouts(name, rec.steps)
+        return {"episodes": len(rec), "failures": int(rec.failed.sum())}
+
     def _fit_criticality(self, rollouts: list[str], rnd: int) -> dict[str, Any]:
         """Fit the round-``rnd`` criticality model on the saved rollouts ``rollouts`` (merged)."""
         parts = [self.run.load_rollouts(name).to_tensordict() for name in rollouts]
@@ -217,8 +245,9 @@ class Evolve:
         if rnd == 0:
             n = int(self.cfg.loop.round0_episodes)
             way = (f"raise loop.round0_episodes (now {n}; at a failure rate mu about 5 / mu episodes give 5 "
-                   f"failures), e.g. a new run with loop.round0_episodes={4 * n}, or stress the env "
-                   "(a larger perturbation scale)")
+                   f"failures) and keep what was collected: crit-evolve --resume --run-dir {self.run.path} "
+                   f"loop.round0_episodes={4 * n} (only the missing episodes are collected); or stress the env "
+                   "(a larger perturbation scale) in a new run")
         else:
             way = "raise eval.is_episodes / eval.paired_episodes (the refit's rollouts), or stop at an earlier round"
         return (f"no {kind} in {where}: a criticality model needs both classes. Way on: {way}. "
@@ -359,7 +388,8 @@ class Evolve:
         cfg = self.cfg
         self._unit("baseline_mc", self._baseline_mc)
         self._unit("round0_collect", self._round0_collect)
-        self._unit("round0_criticality", functools.partial(self._fit_criticality, ["round0"], 0))
+        round0 = self._round0_topups()
+        self._unit("round0_criticality", functools.partial(self._fit_criticality, round0, 0))
         self._unit("baseline_eval", lambda: self._evaluate("baseline_eval", self.baseline(), self.criticality("r0"),
                                                            self._seed("eval_is", 0)))
         guided_rounds = self._run_arm("guided", cfg.loop.rounds)
