@@ -40,15 +40,31 @@ def recipe_path(recipe: str) -> Path:
                      f"recipes {shipped_recipes()} (crit-evolve --list)")
 
 
+def _recipes_help() -> str:
+    """The shipped recipes, their groups and each group's options (for ``--help``)."""
+    lines = ["shipped recipes (choose a group's option with group=option, a setting with group.key=value):"]
+    shared = _recipes_root() / "shared"
+    for name in shipped_recipes():
+        lines.append(f"  {name}:")
+        folder = _recipes_root() / name
+        groups = sorted({p.name for p in folder.iterdir() if p.is_dir() and any(p.glob("*.yaml"))}
+                        | {p.name for p in shared.iterdir() if p.is_dir()})
+        for group in groups:
+            options = sorted({f.stem for base in (folder, shared) for f in (base / group).glob("*.yaml")})
+            lines.append(f"    {group}: {', '.join(options)}")
+    return "\n".join(lines)
+
+
 def main(argv: list[str] | None = None) -> None:
     """Console entry point."""
-    parser = argparse.ArgumentParser(prog="crit-evolve", description=__doc__,
+    parser = argparse.ArgumentParser(prog="crit-evolve", description=__doc__, epilog=_recipes_help(),
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--recipe", default=None,
                         help="recipe folder or shipped recipe name (--list; default go2; --resume: the run's own)")
     parser.add_argument("--run-dir", type=Path, help="run directory (default runs/<recipe>)")
     parser.add_argument("--resume", action="store_true", help="continue the run in --run-dir")
-    parser.add_argument("--no-progress", action="store_true")
+    parser.add_argument("--no-progress", action="store_true",
+                        help="no tqdm bars (for logs and CI); the run and its report are the same")
     parser.add_argument("--list", action="store_true", help="print the shipped recipes and exit")
     parser.add_argument("overrides", nargs="*", help="Hydra overrides, e.g. loop=paper eval.is_episodes=500")
     args = parser.parse_args(argv)
@@ -78,8 +94,21 @@ def main(argv: list[str] | None = None) -> None:
     else:
         if (run_dir / "state.json").exists():
             parser.error(f"{run_dir} already holds a run: pass --resume to continue it, or a new --run-dir")
-        with initialize_config_dir(config_dir=str(recipe_dir), version_base=None):
-            cfg = compose(config_name="config", overrides=args.overrides)
+        from hydra.errors import HydraException
+        from omegaconf.errors import OmegaConfBaseException
+
+        try:
+            with initialize_config_dir(config_dir=str(recipe_dir), version_base=None):
+                cfg = compose(config_name="config", overrides=args.overrides)
+        except (HydraException, OmegaConfBaseException) as err:
+            parser.exit(2, f"crit-evolve: the overrides {args.overrides} do not compose with recipe "
+                           f"{recipe_dir.name}: {str(err).splitlines()[0]} (crit-evolve --help lists its groups)\n")
+    from torchrl_crit.evolve.schema import RecipeConfigError, validate_recipe_config
+
+    try:
+        validate_recipe_config(cfg, recipe_dir)
+    except RecipeConfigError as err:  # before anything runs or is written
+        parser.exit(2, f"crit-evolve: {err}\n")
     from torchrl_crit.evolve.loop import OneClassRollouts
     from torchrl_crit.evolve.rundir import CorruptRunState
 

@@ -1,0 +1,67 @@
+"""crit-evolve validates a recipe's settings before it runs or writes anything (#22 item 2)."""
+
+import subprocess
+import sys
+
+import pytest
+from hydra import compose, initialize_config_dir
+
+from torchrl_crit.evolve.cli import recipe_path, shipped_recipes
+from torchrl_crit.evolve.schema import RecipeConfigError, validate_recipe_config
+
+
+def _options(folder, group):
+    shared = folder.parent / "shared" / group
+    return sorted({f.stem for base in (folder / group, shared) for f in base.glob("*.yaml")})
+
+
+@pytest.mark.parametrize("recipe", shipped_recipes())
+def test_every_shipped_recipe_and_group_option_validates(recipe):
+    folder = recipe_path(recipe)
+    with initialize_config_dir(config_dir=str(folder), version_base=None):
+        validate_recipe_config(compose(config_name="config"), folder)
+        for group in ("loop", "eval", "collector", "optim"):
+            for option in _options(folder, group):
+                validate_recipe_config(compose(config_name="config", overrides=[f"{group}={option}"]), folder)
+
+
+@pytest.mark.parametrize("override, message", [
+    ("loop.rounds=-1", "loop.rounds=-1: must be a whole number >= 0"),
+    ("loop.rounds=true", "loop.rounds"),
+    ("eval.is_episodes=abc", "eval.is_episodes: Value 'abc'"),
+    ("+no_such_group=x", "no such group or setting in recipe gym_force"),
+    ("+loop.nope=3", "loop.nope"),
+    ("no_such.key=1", "do not compose with recipe gym_force"),
+    ("loop=nonexistent", "Could not find 'loop/nonexistent'"),
+    ("eval.routing_taus=[2.0]", "eval.routing_taus=[2.0]: must be a non-empty list of thresholds in [0, 1]"),
+    ("collector.backend=dask", "collector.backend='dask': must be 'local' or 'ray'"),
+    ("optim.lr=0", "optim.lr=0"),
+])
+def test_bad_settings_stop_before_anything_runs(tmp_path, capsys, override, message):
+    from torchrl_crit.evolve.cli import main
+
+    run_dir = tmp_path / "run"
+    with pytest.raises(SystemExit) as stop:  # the console entry point, in process
+        main(["--recipe", "gym_force", "--run-dir", str(run_dir), "--no-progress", override])
+    err = capsys.readouterr().err
+    assert stop.value.code == 2, err[-2000:]
+    assert message in err and "Traceback" not in err, err[-2000:]
+    assert not run_dir.exists()  # nothing written
+
+
+def test_schema_messages_name_key_value_and_what_is_allowed():
+    folder = recipe_path("gym_force")
+    with initialize_config_dir(config_dir=str(folder), version_base=None):
+        bad = compose(config_name="config", overrides=["optim=critic", "optim.steps=100"])
+    with pytest.raises(RecipeConfigError, match="optim.critic_warmup=3000 exceeds optim.steps=100"):
+        validate_recipe_config(bad, folder)
+
+
+def test_help_lists_recipes_groups_options_and_no_progress():
+    result = subprocess.run([sys.executable, "-m", "torchrl_crit.evolve.cli", "--help"], capture_output=True,
+                            text=True, timeout=120)
+    assert result.returncode == 0
+    for recipe in shipped_recipes():
+        assert f"  {recipe}:" in result.stdout, recipe
+    assert "perturbation: bump_grid, paper, rare" in result.stdout  # go2's options
+    assert "--no-progress" in result.stdout and "no tqdm bars" in result.stdout
