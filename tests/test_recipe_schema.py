@@ -36,6 +36,8 @@ def test_every_shipped_recipe_and_group_option_validates(recipe):
     ("eval.routing_taus=[2.0]", "eval.routing_taus=[2.0]: must be a non-empty list of thresholds in [0, 1]"),
     ("collector.backend=dask", "collector.backend='dask': must be 'local' or 'ray'"),
     ("optim.lr=0", "optim.lr=0"),
+    ("perturbation.proposal.epsilon=2.0", "do not make a gym_force domain"),
+    ("env.horizon=0", "do not make a gym_force domain"),
 ])
 def test_bad_settings_stop_before_anything_runs(tmp_path, capsys, override, message):
     from torchrl_crit.evolve.cli import main

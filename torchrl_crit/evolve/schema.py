@@ -120,8 +120,15 @@ def _recipe_keys(recipe_dir: Path) -> set[str]:
     return keys | {"seed"}
 
 
-def validate_recipe_config(cfg: Any, recipe_dir: str | Path) -> None:
+def validate_recipe_config(cfg: Any, recipe_dir: str | Path, *, build_domain: bool = True) -> None:
     """Check the composed config of ``recipe_dir`` before anything runs or is written.
+
+    Args:
+        cfg: the composed config.
+        recipe_dir: the recipe folder (its groups are the allowed top-level keys).
+        build_domain: also build the domain, the proposal and the criticality fit settings from
+            the ``env`` / ``perturbation`` / ``criticality`` groups (their dataclasses check them;
+            no env is made).
 
     Raises:
         RecipeConfigError: naming the key, the value and what is allowed.
@@ -148,3 +155,15 @@ def validate_recipe_config(cfg: Any, recipe_dir: str | Path) -> None:
             detail = str(err).splitlines()[0]
             raise RecipeConfigError(f"{group}.{key}: {detail} ({group} takes {fields})"
                                     if key else f"{group}: {detail} ({group} takes {fields})") from None
+    if build_domain and all(group in cfg for group in ("env", "perturbation", "criticality")):
+        from torchrl_crit.evolve.builders import make_domain, make_fit_config, make_proposal
+
+        try:
+            make_domain(cfg.env, cfg.perturbation, cfg.criticality)
+            if "proposal" in cfg.perturbation:
+                make_proposal(cfg.perturbation)
+            if "fit" in cfg.criticality:
+                make_fit_config(cfg.criticality, 0)
+        except (ValueError, TypeError, KeyError, AttributeError, OmegaConfBaseException) as err:
+            raise RecipeConfigError(f"the env / perturbation / criticality groups do not make a "
+                                    f"{cfg.env.get('domain', 'gym_force')} domain: {str(err).splitlines()[0]}") from None
