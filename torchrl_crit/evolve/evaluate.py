@@ -73,9 +73,9 @@ EnvFactory = Callable[[int], Any]
 
 def _find_transform(env: Any, cls: type) -> Any:
     """The first ``cls`` transform of ``env`` or of the envs it wraps (None if there is none)."""
-    from torchrl.envs import Compose
+    from torchrl.envs import Compose, TransformedEnv
 
-    while hasattr(env, "transform"):
+    while isinstance(env, TransformedEnv):  # (hasattr on a SerialEnv asks its sub-envs, recursively)
         parts = list(env.transform) if isinstance(env.transform, Compose) else [env.transform]
         found = next((part for part in parts if isinstance(part, cls)), None)
         if found is not None:
