@@ -20,7 +20,7 @@ def test_every_shipped_recipe_and_group_option_validates(recipe):
     folder = recipe_path(recipe)
     with initialize_config_dir(config_dir=str(folder), version_base=None):
         validate_recipe_config(compose(config_name="config"), folder)
-        for group in ("loop", "eval", "collector", "optim"):
+        for group in ("loop", "eval", "collector", "optim", "loss", "logger"):
             for option in _options(folder, group):
                 validate_recipe_config(compose(config_name="config", overrides=[f"{group}={option}"]), folder)
 
@@ -38,6 +38,10 @@ def test_every_shipped_recipe_and_group_option_validates(recipe):
     ("optim.lr=0", "optim.lr=0"),
     ("perturbation.proposal.epsilon=2.0", "do not make a gym_force domain"),
     ("env.horizon=0", "do not make a gym_force domain"),
+    ("loss.beta=0", "loss.beta=0.0: the advantage temperature must be > 0"),
+    ("+loss.lambda_typo=1", "loss.lambda_typo"),
+    ("loss.type=sac", "loss.type='sac': one of"),
+    ("logger.backend=paper", "logger.backend='paper'"),
 ])
 def test_bad_settings_stop_before_anything_runs(tmp_path, capsys, override, message):
     from torchrl_crit.evolve.cli import main

@@ -1,10 +1,11 @@
 """Typed schemas of the ``crit-evolve`` groups that every recipe shares, checked before any work.
 
 Each group is a dataclass merged under OmegaConf's structured-config rules (wrong types and
-unknown keys are refused by OmegaConf) and then built, so that ``__post_init__`` checks ranges.
-:func:`validate_recipe_config` also refuses top-level keys that are no group of the recipe
-(``+no_such_group=x``). Domain groups (``env``, ``perturbation``, ``criticality``, ``loss``) are
-checked by their builders when the domain is made, which also happens before any rollout.
+unknown keys are refused by OmegaConf) and then built, so that ``__post_init__`` checks ranges:
+``loop``, ``eval``, ``collector``, ``optim``, ``logger`` and ``loss`` (one schema per
+``loss.type``). :func:`validate_recipe_config` also refuses top-level keys that are no group of
+the recipe (``+no_such_group=x``), and builds the domain from the domain groups (``env``,
+``perturbation``, ``criticality``), whose config dataclasses check them; no env is made.
 """
 
 from __future__ import annotations
@@ -14,8 +15,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-__all__ = ["CollectorSchema", "EvalSchema", "LoopSchema", "OptimSchema", "RecipeConfigError",
-           "validate_recipe_config"]
+__all__ = ["AWRBCLossSchema", "CollectorSchema", "EvalSchema", "FailureCriticBCLossSchema", "LoggerSchema",
+           "LoopSchema", "OfflinePPOLossSchema", "OptimSchema", "RecipeConfigError", "validate_recipe_config"]
 
 
 class RecipeConfigError(ValueError):
@@ -100,8 +101,101 @@ class OptimSchema:
             raise RecipeConfigError(f"optim.critic_warmup={self.critic_warmup} exceeds optim.steps={self.steps}")
 
 
+def _gamma(value: float) -> None:
+    if not 0.0 < value <= 1.0:
+        raise RecipeConfigError(f"loss.gamma={value!r}: must lie in (0, 1]")
+
+
+@dataclass
+class AWRBCLossSchema:
+    """``loss`` with ``type: awr_bc`` (:class:`~torchrl_crit.AWRBCLoss`)."""
+
+    type: str = "awr_bc"
+    lambda_aw: float = 1.0
+    lambda_bc: float = 1.0
+    lambda_v: float = 1.0
+    beta: float = 1.0
+    gamma: float = 0.99
+    failure_reward: float = -1.0
+    filter_crashes: bool = False
+    crash_steps: int = 4
+    lambda_aux: float = 0.0
+    hinge_margin: float = 0.5
+
+    def __post_init__(self) -> None:
+        _gamma(self.gamma)
+        if not self.beta > 0:
+            raise RecipeConfigError(f"loss.beta={self.beta!r}: the advantage temperature must be > 0")
+        for name in ("lambda_aw", "lambda_bc", "lambda_v", "lambda_aux", "hinge_margin"):
+            if getattr(self, name) < 0:
+                raise RecipeConfigError(f"loss.{name}={getattr(self, name)!r}: must be >= 0")
+        _whole("loss.crash_steps", self.crash_steps, 0)
+
+
+@dataclass
+class FailureCriticBCLossSchema:
+    """``loss`` with ``type: failure_critic_bc`` (:class:`~torchrl_crit.objectives.FailureCriticBCLoss`)."""
+
+    type: str = "failure_critic_bc"
+    lambda_q: float = 1.0
+    lambda_bc: float = 0.001
+    log_failure: bool = False
+    normalize: bool = True
+    qvalue_hidden: list[int] = field(default_factory=lambda: [64, 64])
+    target_update_interval: int = 50
+    sampling: str = "uniform"
+    failure_reward: float = -1.0
+    gamma: float = 0.99
+
+    def __post_init__(self) -> None:
+        _gamma(self.gamma)
+        if self.lambda_q < 0 or self.lambda_bc < 0:
+            raise RecipeConfigError(f"loss.lambda_q={self.lambda_q!r}, loss.lambda_bc={self.lambda_bc!r}: must be >= 0")
+        _whole("loss.target_update_interval", self.target_update_interval, 1)
+        if self.sampling not in ("uniform", "episode_weight"):
+            raise RecipeConfigError(f"loss.sampling={self.sampling!r}: must be 'uniform' or 'episode_weight'")
+        if not self.qvalue_hidden or any(isinstance(w, bool) or int(w) < 1 for w in self.qvalue_hidden):
+            raise RecipeConfigError(f"loss.qvalue_hidden={list(self.qvalue_hidden)}: a non-empty list of widths >= 1")
+
+
+@dataclass
+class OfflinePPOLossSchema:
+    """``loss`` with ``type: offline_ppo`` (:class:`~torchrl_crit.OfflinePPOLoss`)."""
+
+    type: str = "offline_ppo"
+    clip_epsilon: float = 0.2
+    lambda_bc: float = 1.0
+    lambda_v: float = 1.0
+    task_weights: bool = True
+    task_weight_floor: float = 0.1
+    gamma: float = 0.95
+    failure_reward: float = -1.0
+
+    def __post_init__(self) -> None:
+        _gamma(self.gamma)
+        if not self.clip_epsilon > 0:
+            raise RecipeConfigError(f"loss.clip_epsilon={self.clip_epsilon!r}: must be > 0")
+        if not 0.0 <= self.task_weight_floor <= 1.0:
+            raise RecipeConfigError(f"loss.task_weight_floor={self.task_weight_floor!r}: must lie in [0, 1]")
+
+
+LOSS_SCHEMAS: dict[str, type] = {"awr_bc": AWRBCLossSchema, "failure_critic_bc": FailureCriticBCLossSchema,
+                                 "offline_ppo": OfflinePPOLossSchema}
+
+
+@dataclass
+class LoggerSchema:
+    """``logger``: a TorchRL logger backend (``torchrl.record.loggers.get_logger``)."""
+
+    backend: str = "csv"
+
+    def __post_init__(self) -> None:
+        if self.backend not in ("csv", "tensorboard", "wandb", "mlflow"):
+            raise RecipeConfigError(f"logger.backend={self.backend!r}: one of csv, tensorboard, wandb, mlflow")
+
+
 SCHEMAS: dict[str, type] = {"loop": LoopSchema, "eval": EvalSchema, "collector": CollectorSchema,
-                            "optim": OptimSchema}
+                            "optim": OptimSchema, "logger": LoggerSchema}
 
 
 def _recipe_keys(recipe_dir: Path) -> set[str]:
@@ -141,7 +235,13 @@ def validate_recipe_config(cfg: Any, recipe_dir: str | Path, *, build_domain: bo
     if unknown:
         raise RecipeConfigError(f"{unknown}: no such group or setting in recipe {Path(recipe_dir).name} "
                                 f"(it has {sorted(allowed)}); a group is chosen with group=option")
-    for group, schema in SCHEMAS.items():
+    groups = dict(SCHEMAS)
+    if "loss" in cfg:
+        kind = cfg.loss.get("type", "awr_bc")
+        if kind not in LOSS_SCHEMAS:
+            raise RecipeConfigError(f"loss.type={kind!r}: one of {sorted(LOSS_SCHEMAS)}")
+        groups["loss"] = LOSS_SCHEMAS[kind]
+    for group, schema in groups.items():
         if group not in cfg:
             continue
         try:
