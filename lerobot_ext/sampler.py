@@ -108,9 +108,7 @@ class WeightedEpisodeSampler(EpisodeAwareSampler):
         lengths = to_i - drop_n_last_frames - starts
         used &= lengths > 0  # the parent's rule (it warns about and skips the others)
         self.used_episodes = np.flatnonzero(used)  # episode ids of the frames drawn from
-        self.episode_starts = torch.as_tensor(starts[used])
         self.episode_lengths = torch.as_tensor(lengths[used])
-        self.absolute_to_relative_idx = absolute_to_relative_idx
         if episode_weights is None:
             w = torch.ones(len(self.used_episodes), dtype=torch.float64)
         else:

@@ -123,12 +123,13 @@ class PerturbationSampler:
         Returns:
             A :class:`PerturbationDraw`.
         """
-        rows = state.shape[0] if state is not None else int(rows)
-        device = state.device if state is not None else self._natural_cdf.device
+        if self.scorer is None:  # no model: i ~ P, nothing to score
+            return self.draw_natural(None, rows=state.shape[0] if state is not None else rows,
+                                     episode_log_weight=episode_log_weight, generator=generator)
+        rows = state.shape[0]
+        device = state.device
         prior = (torch.zeros(rows, dtype=torch.float64, device=device) if episode_log_weight is None
                  else episode_log_weight.reshape(-1).to(torch.float64))
-        if self.scorer is None:  # no model: i ~ P, nothing to score
-            return self.draw_natural(None, rows=rows, episode_log_weight=prior, generator=generator)
         if self.partition is not None:
             out = self._two_stage_proposal(proposal, guided).draw(self.rep_scorer, self.scorer, state,
                                                                   episode_log_weight=prior, generator=generator)

@@ -174,11 +174,15 @@ class Evolve:
         self.run.save_tensors("baseline_mc", {"failed": rec.failed})
         return {"mc": failure_rate(rec.failed).as_dict()}
 
-    def _round0_collect(self) -> dict[str, Any]:
+    def _round0_collect(self, name: str = "round0", episodes: int | None = None, seed: int | None = None,
+                        desc: str = "round 0") -> dict[str, Any]:
+        """Uniform, exploring rollouts of the baseline saved as ``name`` (round 0 or one of its top-ups)."""
         placeholder = self._placeholder()
-        rec = self.episodes(self.baseline(), placeholder, mode="uniform", n=self.cfg.loop.round0_episodes,
-                            seed=self._seed("round0_collect"), desc="round 0", keep_steps=True, explore=True)
-        self.run.save_rollouts("round0", rec.steps)
+        rec = self.episodes(self.baseline(), placeholder, mode="uniform",
+                            n=self.cfg.loop.round0_episodes if episodes is None else episodes,
+                            seed=self._seed("round0_collect") if seed is None else seed, desc=desc, keep_steps=True,
+                            explore=True)
+        self.run.save_rollouts(name, rec.steps)
         return {"episodes": len(rec), "failures": int(rec.failed.sum())}
 
     def _round0_topups(self) -> list[str]:
@@ -194,19 +198,12 @@ class Evolve:
         while self.run.is_done(f"round0_topup{k}") or collected < int(self.cfg.loop.round0_episodes):
             name = f"round0_topup{k}"
             missing = max(int(self.cfg.loop.round0_episodes) - collected, 0)
-            metrics = self._unit(name, functools.partial(self._round0_topup, name, missing, k))
+            metrics = self._unit(name, functools.partial(self._round0_collect, name, missing,
+                                                         self._seed("round0_topup", k), f"round 0 top-up {k}"))
             collected += int(metrics["episodes"])
             names.append(name)
             k += 1
         return names
-
-    def _round0_topup(self, name: str, episodes: int, k: int) -> dict[str, Any]:
-        placeholder = self._placeholder()
-        rec = self.episodes(self.baseline(), placeholder, mode="uniform", n=episodes,
-                            seed=self._seed("round0_topup", k), desc=f"round 0 top-up {k}", keep_steps=True,
-                            explore=True)
-        self.run.save_rollouts(name, rec.steps)
-        return {"episodes": len(rec), "failures": int(rec.failed.sum())}
 
     def _fit_criticality(self, rollouts: list[str], rnd: int) -> dict[str, Any]:
         """Fit the round-``rnd`` criticality model on the saved rollouts ``rollouts`` (merged)."""
