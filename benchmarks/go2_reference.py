@@ -13,6 +13,9 @@ Usage:
         [--workers 2] [--seed 0] [--out benchmarks/reference/go2_rare.json] [--fresh]
     python benchmarks/go2_reference.py --perturbation bump_grid --set height_range=[-0.04,0.04] \
         --episodes 2000 --out /tmp/scan.json        # a scan point while choosing the regime
+    python benchmarks/go2_reference.py --proxy-linear-tilt -5 0 5 0 --proxy-abs-tilt 0 0 0 5 \
+        --episodes 600 --block 300 --out /tmp/proxy.json   # failures under a stressed proxy P' (crit-eval's
+                                                           # evaluation.fit.proxy_*_tilt), not under P
 """
 
 from __future__ import annotations
@@ -69,8 +72,13 @@ def make_domain_and_baseline(settings: dict[str, Any]):
     return domain, actor.eval()
 
 
-def run_block(settings: dict[str, Any], block: int, seed: int, episodes: int) -> dict[str, Any]:
-    """``episodes`` Monte Carlo episodes of the baseline with seed ``seed`` (one env, first episodes)."""
+def run_block(settings: dict[str, Any], block: int, seed: int, episodes: int,
+              proxy: dict[str, Any] | None = None) -> dict[str, Any]:
+    """``episodes`` Monte Carlo episodes of the baseline with seed ``seed`` (one env, first episodes).
+
+    ``proxy`` (``{"linear_tilt": [...], "abs_tilt": [...]}``) draws from the stressed ``P'`` of
+    :func:`torchrl_crit.evolve.evaluate.fit_value_criticality`'s proxy round instead of ``P``.
+    """
     import torch
     from torchrl.envs.utils import ExplorationType, set_exploration_type
 
@@ -82,7 +90,12 @@ def run_block(settings: dict[str, Any], block: int, seed: int, episodes: int) ->
     env = domain.make_base_env(seed)
     from torchrl.envs import TransformedEnv
 
-    env = TransformedEnv(env, CriticalPerturbation(domain.space, None, mode="uniform", seed=seed,
+    space = domain.space
+    if proxy:
+        from torchrl_crit.evolve.evaluate import _stressed
+
+        space = _stressed(space, 1.0, 0.0, proxy.get("linear_tilt"), proxy.get("abs_tilt"))
+    env = TransformedEnv(env, CriticalPerturbation(space, None, mode="uniform", seed=seed,
                                                    in_keys=list(domain.crit_state_keys)))
     max_steps = domain.env_config.max_steps
     failures = steps = 0
@@ -133,6 +146,10 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "reference" / "go2_rare.json")
     parser.add_argument("--fresh", action="store_true", help="discard the blocks already in --out")
+    parser.add_argument("--proxy-linear-tilt", type=float, nargs=4, default=None, metavar="L",
+                        help="draw from the stressed proxy P' ~ P e^{sum_d L_d a_d} (a scan, not the reference)")
+    parser.add_argument("--proxy-abs-tilt", type=float, nargs=4, default=None, metavar="N",
+                        help="... and e^{sum_d N_d |a_d|}")
     parser.add_argument("--no-progress", action="store_true")
     args = parser.parse_args()
     if args.episodes < 1 or args.block < 1 or args.workers < 1:
@@ -143,6 +160,11 @@ def main() -> None:
     baseline = RECIPE / settings["env"]["baseline"]
     identity = {"perturbation_group": args.perturbation, "settings": settings, "seed": args.seed,
                 "block": args.block, "baseline_sha256": hashlib.sha256(baseline.read_bytes()).hexdigest()}
+    proxy = {k: v for k, v in (("linear_tilt", args.proxy_linear_tilt), ("abs_tilt", args.proxy_abs_tilt)) if v}
+    if proxy:
+        if args.out == ROOT / "benchmarks" / "reference" / "go2_rare.json":
+            raise SystemExit("--proxy-*-tilt draws from a stressed P', not P: give another --out than the reference")
+        identity["proxy"] = proxy
     blocks: list[dict[str, Any]] = []
     if args.out.exists() and not args.fresh:
         previous = json.loads(args.out.read_text())
@@ -155,7 +177,8 @@ def main() -> None:
     args.out.parent.mkdir(parents=True, exist_ok=True)
 
     def write() -> dict[str, Any]:
-        record = {"what": "Monte Carlo failure rate of recipes/go2's baseline (deterministic) under P",
+        under = f"the stressed proxy P' ({proxy})" if proxy else "P"
+        record = {"what": f"Monte Carlo failure rate of recipes/go2's baseline (deterministic) under {under}",
                   "identity": identity, "seeds": f"block b uses seed {args.seed} + b (env reset noise and draws)",
                   "code_version": code_version(), "python": sys.version.split()[0],
                   "blocks": sorted(blocks, key=lambda x: x["block"]), **(summary(blocks) if blocks else {})}
@@ -166,7 +189,7 @@ def main() -> None:
     bar = tqdm(total=n_blocks * args.block, initial=len(blocks) * args.block, desc="Go2 MC reference",
                disable=args.no_progress)
     with ProcessPoolExecutor(args.workers, mp_context=get_context("spawn")) as pool:
-        futures = [pool.submit(run_block, settings, b, args.seed + b, args.block) for b in todo]
+        futures = [pool.submit(run_block, settings, b, args.seed + b, args.block, proxy or None) for b in todo]
         for future in as_completed(futures):
             blocks.append(future.result())
             record = write()

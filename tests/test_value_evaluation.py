@@ -9,6 +9,7 @@ the future-weighted label identity can be checked exactly and statistically.
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -290,6 +291,60 @@ def test_evaluator_rejects_bad_input(domain):
         evaluate_failure_rate(make_env, policy, NaNModel(), in_keys=domain.crit_state_keys, progress=False)
 
 
+def test_stressed_proxy_tilts_each_dimension_as_declared():
+    """P' = P^T exp(tilt |a| / max|a| + sum_d (lin_d a_d + abs_d |a_d|) / max_k |a_kd|), normalised; checked values."""
+    from torchrl_crit.core.space import PerturbationSpace
+    from torchrl_crit.evolve.evaluate import ValueFitConfig, _stressed
+
+    candidates = torch.tensor([[-2.0, 0.5], [0.0, -1.0], [2.0, 1.0]])
+    natural = torch.tensor([0.5, 0.3, 0.2])
+    space = PerturbationSpace(candidates, natural=natural)
+    # dimension 0 scaled by 2, dimension 1 by 1: scaled = [[-1, .5], [0, -1], [1, 1]]
+    proxy = _stressed(space, 0.5, 0.0, [1.0, 0.0], [0.0, 2.0]).natural_probs().double()
+    logits = 0.5 * natural.double().log() + torch.tensor([-1.0 + 1.0, 0.0 + 2.0, 1.0 + 2.0], dtype=torch.float64)
+    torch.testing.assert_close(proxy, torch.softmax(logits, 0))
+    # the norm tilt alone, as before the per-dimension tilts
+    norm_only = _stressed(space, 1.0, 3.0).natural_probs().double()
+    norms = candidates.double().norm(dim=-1)
+    expected = natural.double() * torch.exp(3.0 * norms / norms.max())
+    torch.testing.assert_close(norm_only, expected / expected.sum())
+    # nothing given: P itself
+    torch.testing.assert_close(_stressed(space, 1.0).natural_probs().double(), natural.double())
+    with pytest.raises(ValueError, match="proxy_abs_tilt has 3 entries.*2 dimensions"):
+        _stressed(space, 1.0, 0.0, None, [1.0, 0.0, 0.0])
+    with pytest.raises(ValueError, match="proxy_linear_tilt must be a non-empty list"):
+        ValueFitConfig(proxy_linear_tilt=[math.inf, 0.0])
+    assert ValueFitConfig(proxy_abs_tilt=[1, 2]).proxy_abs_tilt == [1.0, 2.0]
+
+
+def test_proxy_relevance_is_an_unbiased_is_estimate_of_the_rate_under_p():
+    """Episodes of 3 draws from P' (P'(1) = 0.8, P uniform); failure = three 1s (mu = 1/8 under P)."""
+    from tensordict import TensorDict
+
+    from torchrl_crit.core.space import PerturbationSpace
+    from torchrl_crit.evolve.evaluate import _proxy_relevance
+
+    candidates = torch.tensor([[0.0], [1.0]])
+    space = PerturbationSpace(candidates, natural=torch.tensor([0.5, 0.5]))
+    proxy = PerturbationSpace(candidates, natural=torch.tensor([0.2, 0.8]))
+    # concrete values: episode 0 = (1, 1, 1) fails, W = (0.5 / 0.8)^3; episode 1 = (0, 1, 0) does not
+    steps = TensorDict({"perturbation_index": torch.tensor([1, 1, 1, 0, 1, 0]),
+                        "episode": torch.tensor([0, 0, 0, 1, 1, 1])}, [6])
+    out = _proxy_relevance(steps, torch.tensor([True, False]), space, proxy)
+    assert out["proxy_is_rate"] == pytest.approx(0.5 * (0.5 / 0.8) ** 3)
+    assert out["proxy_failure_ess"] == pytest.approx(1.0)
+    # unbiased: 400 replications of 200 episodes, the mean within 4 standard errors of 1/8
+    generator = torch.Generator().manual_seed(0)
+    estimates = []
+    for _ in range(400):
+        draws = (torch.rand(200, 3, generator=generator) < 0.8).long()
+        steps = TensorDict({"perturbation_index": draws.reshape(-1),
+                            "episode": torch.arange(200).repeat_interleave(3)}, [600])
+        estimates.append(_proxy_relevance(steps, draws.all(-1), space, proxy)["proxy_is_rate"])
+    estimates = torch.tensor(estimates, dtype=torch.float64)
+    assert abs(estimates.mean().item() - 0.125) < 4 * estimates.std().item() / 20
+
+
 @pytest.mark.slow
 def test_value_fit_and_is_evaluation_cover_the_truth_at_tiny_scale():
     """The whole procedure at mu ~ 2e-3: proxy + one guided refit, then sequential IS to 30%."""
@@ -457,7 +512,8 @@ def test_crit_eval_cli_fits_evaluates_and_writes_the_result(tmp_path):
     from torchrl_crit.evolve.eval_cli import main
 
     small = ["evaluation.fit.proxy_episodes=100", "evaluation.fit.rounds=1", "evaluation.fit.round_episodes=100",
-             "evaluation.fit.bootstrap_iterations=10", "evaluation.rel_half_width=0.5", "evaluation.max_episodes=2000"]
+             "evaluation.fit.bootstrap_iterations=10", "evaluation.rel_half_width=0.5", "evaluation.max_episodes=2000",
+             "+evaluation.hidden=[16,16]"]
     out = main(["--recipe", "pendulum", "--out", str(tmp_path / "is.json"), "--no-progress",
                 "--save-criticality", str(tmp_path / "v.pt"), *small])
     saved = json.loads((tmp_path / "is.json").read_text())
@@ -466,6 +522,11 @@ def test_crit_eval_cli_fits_evaluates_and_writes_the_result(tmp_path):
     for key in ("estimate", "failures", "ess", "max_weight_share", "scoring_seconds", "simulation_seconds"):
         assert key in saved, key
     assert 0.0 < saved["estimate"]["rate"] < 0.1 and (tmp_path / "v.pt").exists()
+    assert not Path(saved["recipe"]).is_absolute() or not Path(saved["recipe"]).is_relative_to(Path.cwd())
+    from torchrl_crit.core.fit import load_criticality
+
+    widths = [m.out_features for m in load_criticality(tmp_path / "v.pt")[0].modules() if isinstance(m, torch.nn.Linear)]
+    assert widths[:2] == [16, 16]  # evaluation.hidden: the value model's widths
     again = main(["--recipe", "pendulum", "--criticality", str(tmp_path / "v.pt"), "--no-progress", *small])
     assert again["fit"]["episodes"] == 0 and again["method"] == "is"  # a saved V: nothing spent fitting
     mc = main(["--recipe", "pendulum", "--mc", "--no-progress", "evaluation.max_episodes=300"])
@@ -484,3 +545,7 @@ def test_crit_eval_rejects_a_policy_of_another_recipe(tmp_path):
         main(["--recipe", "pendulum", "--policy", str(tmp_path / "other.pt"), "--mc", "--no-progress"])
     with pytest.raises(SystemExit, match="no policy checkpoint"):
         main(["--recipe", "pendulum", "--policy", str(tmp_path / "missing.pt"), "--mc", "--no-progress"])
+    # a proxy round without a failure (the natural push scale, 20 episodes): exit with what to change
+    with pytest.raises(SystemExit, match="proxy round had no failure in 20 episodes.*proxy_episodes"):
+        main(["--recipe", "pendulum", "--no-progress", "env.push_scale=1.0", "evaluation.fit.proxy_episodes=20",
+              "evaluation.batch=20"])

@@ -44,6 +44,15 @@ def _policy(domain: Any, cfg: Any, recipe_dir: Path, path: Path | None) -> Any:
     return actor
 
 
+def _shown(path: Path) -> str:
+    """``path`` relative to the working directory where it lies below it (results do not name this machine)."""
+    path = Path(path).resolve()
+    try:
+        return str(path.relative_to(Path.cwd().resolve()))
+    except ValueError:
+        return str(path)
+
+
 def _fit_config(evaluation: Any, proposal: Any) -> Any:
     from omegaconf import OmegaConf
 
@@ -112,8 +121,14 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
             fit_info["checkpoint"] = str(args.criticality)
         elif not args.mc:
             with torch.enable_grad():
-                fitted = fit_value_criticality(make_env, policy, domain.make_criticality_model(),
-                                               _fit_config(evaluation, proposal), seed=args.seed + 1, **common)
+                hidden = evaluation.get("hidden")  # the value model's widths (None: the domain's preset)
+                model = domain.make_criticality_model(tuple(hidden) if hidden else None)
+                try:
+                    fitted = fit_value_criticality(make_env, policy, model,
+                                                   _fit_config(evaluation, proposal), seed=args.seed + 1, **common)
+                except ValueError as err:  # e.g. a proxy round without a failure: say what to change
+                    raise SystemExit(f"crit-eval: fitting the value criticality failed: {err} "
+                                     "(settings: the recipe's evaluation.fit group)") from err
             criticality = fitted.model
             fit_info = {"episodes": fitted.episodes, "rounds": fitted.rounds, "wall_s": time.perf_counter() - start}
             if args.save_criticality is not None:
@@ -122,8 +137,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
             make_env, policy, criticality, proposal, rel_half_width=float(evaluation.rel_half_width),
             confidence=float(evaluation.confidence), min_failures=int(evaluation.min_failures),
             max_episodes=int(evaluation.max_episodes), seed=args.seed + 1000, **common)
-    out = {"recipe": str(recipe_dir), "overrides": list(args.overrides),
-           "policy": str(args.policy or recipe_dir / cfg.env.baseline), "method": "mc" if args.mc else "is",
+    out = {"recipe": _shown(recipe_dir), "overrides": list(args.overrides),
+           "policy": _shown(args.policy or recipe_dir / cfg.env.baseline), "method": "mc" if args.mc else "is",
            **result.as_dict(), "fit": fit_info, "total_episodes": result.episodes + fit_info["episodes"],
            "wall_s": time.perf_counter() - start}
     out.pop("batches", None)

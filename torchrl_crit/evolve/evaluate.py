@@ -15,11 +15,11 @@ it is plain Monte Carlo on the same code path.
 
 :func:`fit_value_criticality` learns ``V`` within a stated episode budget, as a
 cross-entropy-style adaptive IS: a proxy round under a stressed natural distribution
-``P' \propto P^{T} e^{\lambda |a|}`` (failures common, same dynamics) gives a first ``V``; each
-guided round then draws from the proposal of the current ``V`` and refits it: by default by
-fitted value iteration on every round so far, unweighted (targets ``U(s_{t+1})`` under ``P``),
-or on the guided rounds' episode outcomes with future-likelihood-ratio weights
-(:mod:`torchrl_crit.core.criticality.value`). The estimate it serves stays unbiased whatever
+``P' \propto P^{T} e^{\lambda |a| + \sum_d (\lambda_d a_d + \nu_d |a_d|)}`` (failures common,
+same dynamics) gives a first ``V``; each guided round then draws from the proposal of the current
+``V`` and refits it: by default by fitted value iteration on every round so far, unweighted
+(targets ``U(s_{t+1})`` under ``P``), or on the guided rounds' episode outcomes with
+future-likelihood-ratio weights (:mod:`torchrl_crit.core.criticality.value`). The estimate it serves stays unbiased whatever
 ``V`` is, and ``V`` moves toward the zero-variance one. Every episode spent here counts in the
 evaluation's budget.
 """
@@ -308,6 +308,12 @@ class ValueFitConfig:
         proxy_temperature: ``P' \propto P^T`` (``T < 1`` flattens ``P``: rare perturbations common).
         proxy_tilt: ``P' \propto P^T e^{\lambda |a| / \max |a|}``: favours large perturbations
             (what stresses a uniform ``P``, the accumulating regime; 0: none).
+        proxy_linear_tilt: per-dimension tilts ``\lambda_d`` of ``P'`` on the signed coordinate,
+            ``e^{\sum_d \lambda_d a_d / \max_k |a_{kd}|}`` (None: none): stresses a direction of one
+            dimension (e.g. a bump close ahead, a wide bump).
+        proxy_abs_tilt: per-dimension tilts ``\nu_d`` on the magnitude,
+            ``e^{\sum_d \nu_d |a_d| / \max_k |a_{kd}|}`` (None: none): both extremes of one
+            dimension (e.g. deep holes and high bumps).
         rounds: guided collect -> refit rounds.
         round_episodes: episodes per guided round.
         max_log_weight: clip of the future log likelihood ratio in the labels' weights.
@@ -325,6 +331,8 @@ class ValueFitConfig:
     proxy_episodes: int = 200
     proxy_temperature: float = 0.5
     proxy_tilt: float = 0.0
+    proxy_linear_tilt: list[float] | None = None
+    proxy_abs_tilt: list[float] | None = None
     rounds: int = 2
     round_episodes: int = 200
     max_log_weight: float = 5.0
@@ -341,6 +349,14 @@ class ValueFitConfig:
             raise ValueError("proxy_episodes must be >= 1, rounds >= 0 and round_episodes >= 1")
         if not math.isfinite(self.proxy_tilt) or self.proxy_tilt < 0:
             raise ValueError(f"proxy_tilt must be a finite number >= 0, got {self.proxy_tilt}")
+        for name in ("proxy_linear_tilt", "proxy_abs_tilt"):
+            tilts = getattr(self, name)
+            if tilts is not None:
+                tilts = [float(t) for t in tilts]
+                if not tilts or not all(math.isfinite(t) for t in tilts):
+                    raise ValueError(f"{name} must be a non-empty list of finite numbers (one per perturbation "
+                                     f"dimension) or None, got {getattr(self, name)}")
+                setattr(self, name, tilts)
         if not 0.0 < self.proxy_temperature <= 1.0:
             raise ValueError(f"proxy_temperature must lie in (0, 1], got {self.proxy_temperature}")
         if self.targets not in ("outcome", "bootstrap"):
@@ -365,14 +381,26 @@ class ValueFitResult:
     rounds: list[dict[str, Any]]
 
 
-def _stressed(space: PerturbationSpace, temperature: float, tilt: float = 0.0) -> PerturbationSpace:
-    # P'(a) ~ P(a)^T exp(tilt |a| / max |a|): T < 1 flattens a peaked P, the tilt favours large
-    # perturbations (a uniform P is only stressed by the tilt)
-    tempered = space.natural_probs().pow(temperature)
+def _stressed(space: PerturbationSpace, temperature: float, tilt: float = 0.0,
+              linear_tilt: Sequence[float] | None = None, abs_tilt: Sequence[float] | None = None) -> PerturbationSpace:
+    # log P'(a) = T log P(a) + tilt |a| / max|a| + sum_d (linear_d a_d + abs_d |a_d|) / max_k |a_kd| + const:
+    # T < 1 flattens a peaked P; the tilts favour large perturbations, or one end / both ends of a dimension
+    candidates = space.candidates.to(torch.float64)
+    log_natural = space.natural_probs().to(torch.float64).log() * temperature
     if tilt:
-        norms = space.candidates.to(tempered.dtype).norm(dim=-1)
-        tempered = tempered * torch.exp(tilt * norms / norms.max().clamp_min(1e-12))
-    return PerturbationSpace(space.candidates, natural=tempered / tempered.sum(), grid_shape=space.grid_shape)
+        norms = candidates.norm(dim=-1)
+        log_natural = log_natural + tilt * norms / norms.max().clamp_min(1e-12)
+    scaled = candidates / candidates.abs().amax(0).clamp_min(1e-12)  # each dimension in [-1, 1]
+    for name, tilts, coordinate in (("proxy_linear_tilt", linear_tilt, scaled), ("proxy_abs_tilt", abs_tilt,
+                                                                                   scaled.abs())):
+        if tilts is None:
+            continue
+        if len(tilts) != space.dim:
+            raise ValueError(f"{name} has {len(tilts)} entries, the perturbation space {space.dim} dimensions: "
+                             "give one tilt per dimension (0 leaves a dimension as it is)")
+        log_natural = log_natural + coordinate @ torch.as_tensor(tilts, dtype=torch.float64)
+    tempered = torch.softmax(log_natural, 0).to(space.natural_probs().dtype)
+    return PerturbationSpace(space.candidates, natural=tempered, grid_shape=space.grid_shape)
 
 
 def _collect(env: Any, policy: Any, episodes: int, *, max_steps: int) -> tuple[TensorDictBase, torch.Tensor,
@@ -425,11 +453,16 @@ def fit_value_criticality(
     # round 0: the stressed proxy P'
     base = make_env(seed)
     space = _perturbation_space(base, space)
-    env, _ = _wrap(base, _stressed(space, config.proxy_temperature, config.proxy_tilt), None, ProposalConfig.uniform(),
-                   in_keys=in_keys, seed=seed)
+    proxy = _stressed(space, config.proxy_temperature, config.proxy_tilt, config.proxy_linear_tilt,
+                      config.proxy_abs_tilt)
+    env, _ = _wrap(base, proxy, None, ProposalConfig.uniform(), in_keys=in_keys, seed=seed)
     steps, failed, _ = _collect(env, policy, config.proxy_episodes, max_steps=max_steps)
     env.close()
     used += failed.numel()
+    if not bool(failed.any()):
+        raise ValueError(f"the stressed proxy round had no failure in {failed.numel()} episodes, so there is nothing "
+                         "to fit V on: stress it more (proxy_tilt / proxy_linear_tilt / proxy_abs_tilt, a lower "
+                         "proxy_temperature) or give more proxy_episodes")
     bootstrap = config.targets == "bootstrap"
     transitions: list[BootstrapTransitions] = []  # "bootstrap": every round, the proxy included
     guided: list[ValueTrainingSet] = []  # "outcome": the guided rounds, future-ratio weighted
@@ -440,7 +473,7 @@ def fit_value_criticality(
     else:  # labels unweighted: V under P', the right shape, too large
         _refit(model, value_training_set(inputs, steps[keys.FAILED]), config.fit, seed)
     rounds.append({"round": 0, "kind": "stressed proxy", "episodes": int(failed.numel()),
-                   "failures": int(failed.sum())})
+                   "failures": int(failed.sum()), **_proxy_relevance(steps, failed, space, proxy)})
     bar.update(1)
     for rnd in range(1, config.rounds + 1):
         env, _ = _wrap(make_env(seed + rnd), space, model, config.proposal, in_keys=in_keys, seed=seed + rnd)
@@ -474,6 +507,23 @@ def fit_value_criticality(
         bar.update(1)
     bar.close()
     return ValueFitResult(model=model, episodes=used, rounds=rounds)
+
+
+def _proxy_relevance(steps: TensorDictBase, failed: torch.Tensor, space: PerturbationSpace,
+                     proxy: PerturbationSpace) -> dict[str, float]:
+    """The proxy round's own IS estimate of ``mu`` and the effective count of its failures.
+
+    ``mu_hat = mean_i 1_f(i) W_i`` with ``W_i = prod_t P(a_t) / P'(a_t)`` is unbiased for the rate under
+    ``P``; far below the truth with a failure ESS near 1, the proxy's failures are not the ones ``P``
+    produces (a proxy too far from ``P`` teaches ``V`` another failure mechanism).
+    """
+    index = steps[keys.PERTURBATION_INDEX].reshape(-1).long()
+    step_log_ratio = (space.natural_probs().double().log() - proxy.natural_probs().double().log())[index]
+    episode_log_ratio = torch.zeros(failed.numel(), dtype=torch.float64).index_add_(
+        0, steps["episode"].reshape(-1).long(), step_log_ratio)
+    fails = failed.bool().reshape(-1)
+    return {"proxy_is_rate": float((episode_log_ratio.exp() * fails).mean()),
+            "proxy_failure_ess": effective_sample_size(episode_log_ratio[fails]) if bool(fails.any()) else 0.0}
 
 
 def _refit(model: nn.Module, train: Any, fit: FitConfig, seed: int) -> None:

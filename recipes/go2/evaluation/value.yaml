@@ -1,10 +1,13 @@
 # crit-eval on Go2: importance-sampled failure rate with a value criticality V(s, a)
-# (torchrl_crit.evolve.evaluate.ValueFitConfig). First settings for the rare regime
-# (perturbation=rare, MC reference benchmarks/reference/go2_rare.json); not yet measured over seeds.
+# (torchrl_crit.evolve.evaluate.ValueFitConfig). Second settings for the rare regime (perturbation=rare,
+# MC reference benchmarks/reference/go2_rare.json), measured on 5 seeds at 900 + 2,900 episodes: relative
+# half-widths 0.74-1.10 (MC at 3,800 episodes: 0.63), CI covering the reference in 3 of 5. This regime's
+# failures are not decided by the bump (benchmarks/go2_failure_anatomy.py): see benchmarks/README.md.
 rel_half_width: 0.2         # stop at a 20% relative CI half-width
 confidence: 0.95
 min_failures: 10
 max_episodes: 20000
+hidden: [64, 64]            # the value model (56 -> 64 -> 64 -> 2)
 batch: 20                   # episodes per batch: a SerialEnv of 20 Go2 envs, scored in one call
 proposal:                   # single-stage (the value kappa scores all 10^4 bumps: ~10 ms per step)
   epsilon: 0.05
@@ -13,7 +16,9 @@ proposal:                   # single-stage (the value kappa scores all 10^4 bump
 fit:
   proxy_episodes: 300
   proxy_temperature: 1.0    # P is uniform over the grid: tempering leaves it as it is
-  proxy_tilt: 5.0           # P' ~ e^{5 |a| / max |a|}: large, far-out bumps more often
+  proxy_tilt: 0.0           # not the 4-D norm (far-out bumps: 1-2 failures in 300 episodes) but
+  proxy_linear_tilt: [-5.0, 0.0, 5.0, 0.0]  # P' ~ e^{-5 cx + 5 radius + 5 |height|}: wide bumps close
+  proxy_abs_tilt: [0.0, 0.0, 0.0, 5.0]      # ahead, high or deep (~14% of episodes fail; benchmarks/README.md)
   rounds: 2
   round_episodes: 300
   targets: bootstrap

@@ -1,0 +1,173 @@
+"""Anatomy of the Go2 baseline's failures under ``P``: how they end, and whether the bump explains them.
+
+Importance sampling over bumps can only beat Monte Carlo by much where the bump decides the outcome
+(an informative criticality): the zero-variance proposal ``q*(a | s) ~ P(a) V(s, a)`` is far from
+``P`` only where ``V(s, .)`` varies across bumps. This benchmark runs the shipped baseline under
+bumps drawn from ``P`` (uniform over the grid's levels, as the reference) and records for every
+failing episode its failure kind (``Go2TerrainEnv`` ``info["failure"]``), its length and the grid
+levels of the bumps of its last steps. Per dimension a chi-square test (``scipy.stats.chisquare``,
+the 10 levels pooled into 5 bins) asks whether the bump of the failing step (and of the step before)
+is distributed as under ``P``: a p-value far from 0 on every dimension means the bump at failure
+looks like any bump, i.e. the failures are not bump-driven in a way a proposal over bumps can target.
+
+The gym env is stepped directly (the same ``Go2TerrainEnv``, ``add_bump`` before each step as
+``ApplyPerturbation`` does) so the failure kind is at hand; block ``b`` uses seed ``seed + b``.
+Writes a JSON summary (atomically) and a PNG of the failing-step bump levels against ``P``.
+
+Usage:
+    python benchmarks/go2_failure_anatomy.py [--perturbation rare] [--set KEY=VALUE] [--episodes 8000] \\
+        [--block 500] [--workers 2] [--seed 1000] [--out benchmarks/results/go2_rare_failure_anatomy.json]
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from collections import Counter
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from multiprocessing import get_context
+from pathlib import Path
+from typing import Any
+
+from tqdm.auto import tqdm
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from go2_reference import ROOT, code_version, make_domain_and_baseline, recipe_settings  # noqa: E402
+
+DIMENSIONS = ("forward", "lateral", "radius", "height")
+LAST_STEPS = 3  # bump levels kept per failing episode: the failing step and the two before
+
+
+def run_block(settings: dict[str, Any], block: int, seed: int, episodes: int) -> dict[str, Any]:
+    """``episodes`` episodes of the baseline under ``P``; the failing ones' kinds, lengths and last bump levels."""
+    import numpy as np
+    import torch
+    from tensordict import TensorDict
+    from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+    torch.set_num_threads(1)
+    domain, actor = make_domain_and_baseline(settings)
+    env = domain.make_gym_env()
+    points = domain.config.points_per_dim
+    levels = np.linspace(-1.0, 1.0, points)  # the grid of PerturbationSpace.grid, per dimension
+    rng = np.random.default_rng(seed)
+    failures: list[dict[str, Any]] = []
+    kinds: Counter[str] = Counter()
+    start = time.perf_counter()
+    with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+        for episode in range(episodes):
+            obs, _ = env.reset(seed=seed * 100_003 + episode)
+            drawn: list[list[int]] = []
+            while True:
+                index = rng.integers(points, size=4)  # P: uniform over the 10^4 grid = uniform per dimension
+                drawn.append(index.tolist())
+                env.add_bump(levels[index])
+                action = actor(TensorDict({"observation": torch.as_tensor(obs["observation"])}))["action"]
+                obs, _, terminated, truncated, info = env.step(action.numpy())
+                if terminated or truncated:
+                    break
+            kinds[info["failure"] or ("reached" if info["reached"] else "timeout")] += 1
+            if terminated:
+                failures.append({"kind": info["failure"], "steps": len(drawn), "last_levels": drawn[-LAST_STEPS:]})
+    env.close()
+    return {"block": block, "seed": seed, "episodes": episodes, "outcomes": dict(kinds), "failures": failures,
+            "seconds": time.perf_counter() - start}
+
+
+def bump_tests(failures: list[dict[str, Any]], points: int, bins: int = 5) -> dict[str, Any]:
+    """Chi-square tests of the failing step's (``lag`` 0) and the previous steps' bump levels against ``P``."""
+    import numpy as np
+    from scipy.stats import chisquare
+
+    out: dict[str, Any] = {}
+    for lag in range(LAST_STEPS):
+        rows = np.array([f["last_levels"][-1 - lag] for f in failures if len(f["last_levels"]) > lag])
+        if len(rows) == 0:
+            continue
+        per_dim = {}
+        for d, name in enumerate(DIMENSIONS):
+            counts = np.bincount(rows[:, d] * bins // points, minlength=bins)  # 10 levels -> 5 bins of 2
+            per_dim[name] = {"counts": counts.tolist(), "p_value": float(chisquare(counts).pvalue),
+                             "mean_level": float(np.linspace(-1, 1, points)[rows[:, d]].mean())}
+        out[f"step_T-{lag}"] = {"failures": int(len(rows)), **per_dim}
+    return out
+
+
+def plot(failures: list[dict[str, Any]], points: int, path: Path, title: str) -> None:
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    rows = np.array([f["last_levels"][-1] for f in failures])
+    fig, axes = plt.subplots(1, 4, figsize=(12, 2.8), sharey=True)
+    grid = np.linspace(-1, 1, points)
+    for d, (ax, name) in enumerate(zip(axes, DIMENSIONS, strict=True)):
+        counts = np.bincount(rows[:, d], minlength=points)
+        ax.bar(grid, counts, width=1.6 / points, color="tab:red", alpha=0.7, label="failing step")
+        ax.axhline(len(rows) / points, color="k", ls="--", lw=1, label="P (uniform)")
+        ax.set_xlabel(f"{name} level")
+    axes[0].set_ylabel("failing episodes")
+    axes[0].legend(fontsize=7)
+    fig.suptitle(title, fontsize=9)
+    fig.tight_layout()
+    tmp = path.with_suffix(".tmp.png")
+    fig.savefig(tmp, dpi=110)
+    plt.close(fig)
+    tmp.replace(path)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--perturbation", default="rare", help="perturbation group of recipes/go2")
+    parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                        help="override a perturbation setting (e.g. height_range=[-0.05,0.05])")
+    parser.add_argument("--episodes", type=int, default=8000)
+    parser.add_argument("--block", type=int, default=500)
+    parser.add_argument("--workers", type=int, default=2)
+    parser.add_argument("--seed", type=int, default=1000, help="block b uses seed + b (apart from the reference's)")
+    parser.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results" / "go2_rare_failure_anatomy.json")
+    parser.add_argument("--no-progress", action="store_true")
+    args = parser.parse_args()
+    if args.episodes < 1 or args.block < 1 or args.workers < 1:
+        raise SystemExit("--episodes, --block and --workers must be >= 1")
+    from torchrl_crit.core.io import atomic_write_json
+
+    settings = recipe_settings(args.perturbation, args.set)
+    points = int(settings["perturbation"]["points_per_dim"])
+    blocks: list[dict[str, Any]] = []
+    n_blocks = -(-args.episodes // args.block)
+    start = time.perf_counter()
+    bar = tqdm(total=n_blocks * args.block, desc="Go2 failure anatomy", disable=args.no_progress)
+    with ProcessPoolExecutor(args.workers, mp_context=get_context("spawn")) as pool:
+        futures = [pool.submit(run_block, settings, b, args.seed + b, args.block) for b in range(n_blocks)]
+        for future in as_completed(futures):
+            blocks.append(future.result())
+            bar.update(args.block)
+            bar.set_postfix(failures=sum(len(b["failures"]) for b in blocks))
+    bar.close()
+    blocks.sort(key=lambda b: b["block"])
+    failures = [f for b in blocks for f in b["failures"]]
+    outcomes: Counter[str] = Counter()
+    for b in blocks:
+        outcomes.update(b["outcomes"])
+    episodes = sum(b["episodes"] for b in blocks)
+    record = {"what": "failure kinds of recipes/go2's baseline under P, and chi-square tests of the bump at failure",
+              "perturbation_group": args.perturbation, "settings": settings, "seed": args.seed, "block": args.block,
+              "code_version": code_version(), "episodes": episodes, "failures": len(failures),
+              "rate": len(failures) / episodes, "outcomes": dict(outcomes),
+              "failure_kinds": dict(Counter(f["kind"] for f in failures)),
+              "failure_steps": sorted(f["steps"] for f in failures),
+              "bump_at_failure": bump_tests(failures, points) if failures else {},
+              "wall_s": time.perf_counter() - start, "blocks": blocks}
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    atomic_write_json(args.out, record)
+    if failures:
+        plot(failures, points, args.out.with_suffix(".png"),
+             f"Go2 ({args.perturbation}): bump levels of the failing step, {len(failures)} failures of {episodes}")
+    print({k: record[k] for k in ("episodes", "failures", "rate", "failure_kinds")})
+    for lag, tests in record["bump_at_failure"].items():
+        print(lag, {name: round(tests[name]["p_value"], 3) for name in DIMENSIONS})
+
+
+if __name__ == "__main__":
+    main()
