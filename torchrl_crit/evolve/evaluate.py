@@ -19,9 +19,11 @@ cross-entropy-style adaptive IS: a proxy round under a stressed natural distribu
 same dynamics) gives a first ``V``; each guided round then draws from the proposal of the current
 ``V`` and refits it: by default by fitted value iteration on every round so far, unweighted
 (targets ``U(s_{t+1})`` under ``P``), or on the guided rounds' episode outcomes with
-future-likelihood-ratio weights (:mod:`torchrl_crit.core.criticality.value`). The estimate it serves stays unbiased whatever
-``V`` is, and ``V`` moves toward the zero-variance one. Every episode spent here counts in the
-evaluation's budget.
+future-likelihood-ratio weights (:mod:`torchrl_crit.core.criticality.value`). The estimate it
+serves stays unbiased whatever ``V`` is, and ``V`` moves toward the zero-variance one. Every
+episode spent here counts in the evaluation's budget. The proxy round reports its own IS estimate
+of the rate (``proxy_is_rate``): far below the truth, the proxy fails the system another way than
+``P`` does and teaches ``V`` the wrong mechanism (benchmarks/README.md, the Go2 rare regime).
 """
 
 from __future__ import annotations
@@ -443,7 +445,12 @@ def fit_value_criticality(
 
     Returns:
         :class:`ValueFitResult` (``episodes`` = ``config.budget``, or a little more when the
-        env's batch size does not divide the round sizes).
+        env's batch size does not divide the round sizes); round 0's record holds
+        ``proxy_is_rate`` and ``proxy_failure_ess`` (see :func:`_proxy_relevance`).
+
+    Raises:
+        ValueError: if the proxy round has no failure (nothing to fit ``V`` on), or a per-dimension
+            tilt does not match the space's dimensions.
     """
     config = config or ValueFitConfig()
     in_keys = list(in_keys) if in_keys is not None else ["observation"]
