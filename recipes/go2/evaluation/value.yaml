@@ -18,7 +18,7 @@ fit:
   proxy_temperature: 1.0    # P is uniform over the grid: tempering leaves it as it is
   proxy_tilt: 0.0           # not the 4-D norm (far-out bumps: 1-2 failures in 300 episodes) but
   proxy_linear_tilt: [-5.0, 0.0, 5.0, 0.0]  # P' ~ e^{-5 cx + 5 radius + 5 |height|}: wide bumps close
-  proxy_abs_tilt: [0.0, 0.0, 0.0, 5.0]      # ahead, high or deep (~14% of episodes fail; benchmarks/README.md)
+  proxy_abs_tilt: [0.0, 0.0, 0.0, 5.0]      # ahead, high or deep (12.5% of episodes fail; benchmarks/README.md)
   rounds: 2
   round_episodes: 300
   targets: bootstrap
