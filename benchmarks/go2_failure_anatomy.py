@@ -39,6 +39,14 @@ DIMENSIONS = ("forward", "lateral", "radius", "height")
 LAST_STEPS = 3  # bump levels kept per failing episode: the failing step and the two before
 
 
+def grid_levels(points: int) -> Any:
+    """The levels of one dimension of the Go2 bump grid, in float64 (``Go2Domain``'s ``PerturbationSpace.grid``
+    holds the same points over ``[-1, 1]`` in float32)."""
+    import numpy as np
+
+    return np.linspace(-1.0, 1.0, points)
+
+
 def run_block(settings: dict[str, Any], block: int, seed: int, episodes: int) -> dict[str, Any]:
     """``episodes`` episodes of the baseline under ``P``; the failing ones' kinds, lengths and last bump levels."""
     import numpy as np
@@ -50,7 +58,7 @@ def run_block(settings: dict[str, Any], block: int, seed: int, episodes: int) ->
     domain, actor = make_domain_and_baseline(settings)
     env = domain.make_gym_env()
     points = domain.config.points_per_dim
-    levels = np.linspace(-1.0, 1.0, points)  # the grid of PerturbationSpace.grid, per dimension
+    levels = grid_levels(points)
     rng = np.random.default_rng(seed)
     failures: list[dict[str, Any]] = []
     kinds: Counter[str] = Counter()
@@ -89,7 +97,7 @@ def bump_tests(failures: list[dict[str, Any]], points: int, bins: int = 5) -> di
         for d, name in enumerate(DIMENSIONS):
             counts = np.bincount(rows[:, d] * bins // points, minlength=bins)  # 10 levels -> 5 bins of 2
             per_dim[name] = {"counts": counts.tolist(), "p_value": float(chisquare(counts).pvalue),
-                             "mean_level": float(np.linspace(-1, 1, points)[rows[:, d]].mean())}
+                             "mean_level": float(grid_levels(points)[rows[:, d]].mean())}
         out[f"step_T-{lag}"] = {"failures": int(len(rows)), **per_dim}
     return out
 
@@ -100,7 +108,7 @@ def plot(failures: list[dict[str, Any]], points: int, path: Path, title: str) ->
 
     rows = np.array([f["last_levels"][-1] for f in failures])
     fig, axes = plt.subplots(1, 4, figsize=(12, 2.8), sharey=True)
-    grid = np.linspace(-1, 1, points)
+    grid = grid_levels(points)
     for d, (ax, name) in enumerate(zip(axes, DIMENSIONS, strict=True)):
         counts = np.bincount(rows[:, d], minlength=points)
         ax.bar(grid, counts, width=1.6 / points, color="tab:red", alpha=0.7, label="failing step")

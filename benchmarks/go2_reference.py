@@ -162,7 +162,7 @@ def main() -> None:
                 "block": args.block, "baseline_sha256": hashlib.sha256(baseline.read_bytes()).hexdigest()}
     proxy = {k: v for k, v in (("linear_tilt", args.proxy_linear_tilt), ("abs_tilt", args.proxy_abs_tilt)) if v}
     if proxy:
-        if args.out == ROOT / "benchmarks" / "reference" / "go2_rare.json":
+        if args.out.resolve() == (ROOT / "benchmarks" / "reference" / "go2_rare.json").resolve():
             raise SystemExit("--proxy-*-tilt draws from a stressed P', not P: give another --out than the reference")
         identity["proxy"] = proxy
     blocks: list[dict[str, Any]] = []
@@ -189,7 +189,7 @@ def main() -> None:
     bar = tqdm(total=n_blocks * args.block, initial=len(blocks) * args.block, desc="Go2 MC reference",
                disable=args.no_progress)
     with ProcessPoolExecutor(args.workers, mp_context=get_context("spawn")) as pool:
-        futures = [pool.submit(run_block, settings, b, args.seed + b, args.block, proxy or None) for b in todo]
+        futures = [pool.submit(run_block, settings, b, args.seed + b, args.block, proxy) for b in todo]
         for future in as_completed(futures):
             blocks.append(future.result())
             record = write()
