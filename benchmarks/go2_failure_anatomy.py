@@ -47,6 +47,16 @@ def grid_levels(points: int) -> Any:
     return np.linspace(-1.0, 1.0, points)
 
 
+def level_marginals(space: Any) -> Any:
+    """``[4, points]``: ``P``'s marginal over each dimension's levels (``P`` is a product over the grid's axes:
+    uniform, or tilted along the height axis by ``height_tail``)."""
+    import numpy as np
+
+    shape = space.grid_shape
+    natural = space.natural_probs().numpy().reshape(shape)
+    return np.stack([natural.sum(axis=tuple(a for a in range(4) if a != d)) for d in range(4)])
+
+
 def run_block(settings: dict[str, Any], block: int, seed: int, episodes: int) -> dict[str, Any]:
     """``episodes`` episodes of the baseline under ``P``; the failing ones' kinds, lengths and last bump levels."""
     import numpy as np
@@ -59,6 +69,8 @@ def run_block(settings: dict[str, Any], block: int, seed: int, episodes: int) ->
     env = domain.make_gym_env()
     points = domain.config.points_per_dim
     levels = grid_levels(points)
+    marginals = level_marginals(domain.space)
+    uniform = domain.space.natural is None
     rng = np.random.default_rng(seed)
     failures: list[dict[str, Any]] = []
     kinds: Counter[str] = Counter()
@@ -68,7 +80,9 @@ def run_block(settings: dict[str, Any], block: int, seed: int, episodes: int) ->
             obs, _ = env.reset(seed=seed * 100_003 + episode)
             drawn: list[list[int]] = []
             while True:
-                index = rng.integers(points, size=4)  # P: uniform over the 10^4 grid = uniform per dimension
+                # P is a product over the axes: one level per dimension from its marginal (uniform: as before)
+                index = (rng.integers(points, size=4) if uniform
+                         else np.array([rng.choice(points, p=marginals[d]) for d in range(4)]))
                 drawn.append(index.tolist())
                 env.add_bump(levels[index])
                 action = actor(TensorDict({"observation": torch.as_tensor(obs["observation"])}))["action"]
@@ -83,10 +97,13 @@ def run_block(settings: dict[str, Any], block: int, seed: int, episodes: int) ->
             "seconds": time.perf_counter() - start}
 
 
-def bump_tests(failures: list[dict[str, Any]], points: int, bins: int = 5) -> dict[str, Any]:
-    """Chi-square tests of the failing step's (``lag`` 0) and the previous steps' bump levels against ``P``."""
+def bump_tests(failures: list[dict[str, Any]], points: int, marginals: Any, bins: int = 5) -> dict[str, Any]:
+    """Chi-square tests of the failing step's (``lag`` 0) and the previous steps' bump levels against ``P``
+    (``marginals``: :func:`level_marginals`)."""
     import numpy as np
     from scipy.stats import chisquare
+
+    binned = marginals.reshape(4, bins, points // bins).sum(-1)  # 10 levels -> 5 bins of 2
 
     out: dict[str, Any] = {}
     for lag in range(LAST_STEPS):
@@ -96,13 +113,15 @@ def bump_tests(failures: list[dict[str, Any]], points: int, bins: int = 5) -> di
         per_dim = {}
         for d, name in enumerate(DIMENSIONS):
             counts = np.bincount(rows[:, d] * bins // points, minlength=bins)  # 10 levels -> 5 bins of 2
-            per_dim[name] = {"counts": counts.tolist(), "p_value": float(chisquare(counts).pvalue),
+            expected = binned[d] * counts.sum()
+            per_dim[name] = {"counts": counts.tolist(), "expected": expected.tolist(),
+                             "p_value": float(chisquare(counts, expected).pvalue),
                              "mean_level": float(grid_levels(points)[rows[:, d]].mean())}
         out[f"step_T-{lag}"] = {"failures": int(len(rows)), **per_dim}
     return out
 
 
-def plot(failures: list[dict[str, Any]], points: int, path: Path, title: str) -> None:
+def plot(failures: list[dict[str, Any]], points: int, marginals: Any, path: Path, title: str) -> None:
     import matplotlib.pyplot as plt
     import numpy as np
 
@@ -112,7 +131,7 @@ def plot(failures: list[dict[str, Any]], points: int, path: Path, title: str) ->
     for d, (ax, name) in enumerate(zip(axes, DIMENSIONS, strict=True)):
         counts = np.bincount(rows[:, d], minlength=points)
         ax.bar(grid, counts, width=1.6 / points, color="tab:red", alpha=0.7, label="failing step")
-        ax.axhline(len(rows) / points, color="k", ls="--", lw=1, label="P (uniform)")
+        ax.step(grid, marginals[d] * len(rows), where="mid", color="k", ls="--", lw=1, label="P")
         ax.set_xlabel(f"{name} level")
     axes[0].set_ylabel("failing episodes")
     axes[0].legend(fontsize=7)
@@ -142,6 +161,7 @@ def main() -> None:
 
     settings = recipe_settings(args.perturbation, args.set)
     points = int(settings["perturbation"]["points_per_dim"])
+    marginals = level_marginals(make_domain_and_baseline(settings)[0].space)
     blocks: list[dict[str, Any]] = []
     n_blocks = -(-args.episodes // args.block)
     start = time.perf_counter()
@@ -165,12 +185,12 @@ def main() -> None:
               "rate": len(failures) / episodes, "outcomes": dict(outcomes),
               "failure_kinds": dict(Counter(f["kind"] for f in failures)),
               "failure_steps": sorted(f["steps"] for f in failures),
-              "bump_at_failure": bump_tests(failures, points) if failures else {},
+              "bump_at_failure": bump_tests(failures, points, marginals) if failures else {},
               "wall_s": time.perf_counter() - start, "blocks": blocks}
     args.out.parent.mkdir(parents=True, exist_ok=True)
     atomic_write_json(args.out, record)
     if failures:
-        plot(failures, points, args.out.with_suffix(".png"),
+        plot(failures, points, marginals, args.out.with_suffix(".png"),
              f"Go2 ({args.perturbation}): bump levels of the failing step, {len(failures)} failures of {episodes}")
     print({k: record[k] for k in ("episodes", "failures", "rate", "failure_kinds")})
     for lag, tests in record["bump_at_failure"].items():

@@ -248,3 +248,29 @@ def test_actuators_apply_the_pd_law_and_sensors_report_the_largest_terrain_conta
             sensed = np.linalg.norm(data.sensordata[env._force_address].reshape(-1, 3), axis=-1)
             np.testing.assert_allclose(sensed, peak, rtol=1e-6, atol=1e-6)
     assert touching > 0  # the comparison saw watched bodies on the terrain
+
+
+def test_height_tail_tilts_p_along_the_height_axis_only():
+    from omegaconf import OmegaConf
+
+    from torchrl_crit.domains.go2 import go2_natural
+    from torchrl_crit.evolve.builders import make_domain
+
+    assert go2_natural(10, 0.0).natural is None  # the paper's uniform P
+    space = go2_natural(10, height_tail=3.0)
+    natural = space.natural_probs().reshape(space.grid_shape)  # axes: forward, lateral, radius, height
+    levels = torch.linspace(-1.0, 1.0, 10, dtype=torch.float64)
+    expected_height = torch.softmax(-3.0 * levels.abs(), 0)
+    torch.testing.assert_close(natural.sum((0, 1, 2)), expected_height)
+    for axis in range(3):
+        torch.testing.assert_close(natural.sum(tuple(a for a in range(4) if a != axis)),
+                                   torch.full((10,), 0.1, dtype=torch.float64))
+    # a product: P(x) = P_height(x_h) / 10^3
+    torch.testing.assert_close(natural, expected_height.expand(10, 10, 10, 10) / 1000.0)
+    with pytest.raises(ValueError, match="height_tail must be >= 0"):
+        Go2Config(height_tail=-1.0)
+    group = OmegaConf.create({"points_per_dim": 10, "cells_per_dim": None, "height_tail": 3.0,
+                              "height_range": [-0.1, 0.1]})
+    domain = make_domain(OmegaConf.create({"domain": "go2"}), group,
+                         OmegaConf.create({"last_k": 4, "negative_keep": 0.01}))
+    torch.testing.assert_close(domain.space.natural_probs(), space.natural_probs())

@@ -8,7 +8,7 @@ from torchrl_crit.core.lazy import lazy_exports
 lazy_exports(globals(), {
     "torchrl_crit.domains.base": ["PerturbationDomain", "criticality_inputs"],
     "torchrl_crit.domains.gym_force": ["GymForceConfig", "GymForceDomain"],
-    "torchrl_crit.domains.go2": ["Go2Config", "Go2Domain"],
+    "torchrl_crit.domains.go2": ["Go2Config", "Go2Domain", "go2_natural"],
     "torchrl_crit.domains.maniskill": ["ManiSkillConfig", "ManiSkillDomain"],
     "torchrl_crit.domains.pendulum": ["PendulumConfig", "PendulumDomain"],
 })

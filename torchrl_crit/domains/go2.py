@@ -22,7 +22,34 @@ from torchrl_crit.core.space import PerturbationSpace
 from torchrl_crit.core.two_stage import CellPartition
 from torchrl_crit.domains.base import PerturbationDomain
 
-__all__ = ["Go2Config", "Go2Domain"]
+__all__ = ["Go2Config", "Go2Domain", "go2_natural"]
+
+
+def go2_natural(points_per_dim: int = 10, height_tail: float = 0.0) -> PerturbationSpace:
+    r"""The ``points_per_dim^4`` bumps on ``[-1, 1]^4`` with ``P`` tilted along the height axis.
+
+    .. math:: P(x) \propto \exp(-\lambda |x_{height}|)
+
+    uniform over forward, lateral and radius; ``lambda = 0`` is the paper's uniform ``P``.
+
+    Args:
+        points_per_dim: grid points per axis.
+        height_tail: ``lambda >= 0``.
+
+    Returns:
+        The :class:`~torchrl_crit.core.space.PerturbationSpace` (``natural`` is None when uniform).
+
+    Examples:
+        >>> space = go2_natural(10, height_tail=4.0)
+        >>> float(space.natural_probs().sum())
+        1.0
+    """
+    space = PerturbationSpace.grid(points_per_dim, dims=4)
+    if height_tail == 0.0:
+        return space
+    log_natural = -height_tail * space.candidates[:, 3].double().abs()  # P(x) ~ exp(-lambda |x_height|)
+    return PerturbationSpace(space.candidates, natural=torch.softmax(log_natural, 0),
+                             grid_shape=space.grid_shape)
 
 
 @dataclass
@@ -38,6 +65,10 @@ class Go2Config:
         cells_per_dim: two-stage partition of the grid, coarse bins per dimension (one int or 4;
             None: score all candidates each step).
         parallel: run sub-envs in worker processes (``ParallelEnv``) instead of ``SerialEnv``.
+        height_tail: tilt of the natural distribution over the bump's height axis,
+            ``P(x) ~ exp(-height_tail |x_height|)`` on the grid's ``[-1, 1]`` levels, uniform over the
+            other three axes (0: uniform over the 10^4 bumps, the paper's ``P``). A positive tail makes
+            large bumps rare, as on naturalistic terrain, so that failures come from rare bumps.
     """
 
     env: dict[str, Any] = field(default_factory=dict)
@@ -46,8 +77,11 @@ class Go2Config:
     negative_keep: float = 0.01
     cells_per_dim: int | list[int] | None = None
     parallel: bool = False
+    height_tail: float = 0.0
 
     def __post_init__(self) -> None:
+        if not self.height_tail >= 0.0:
+            raise ValueError(f"height_tail must be >= 0 (0: uniform P), got {self.height_tail}")
         if self.points_per_dim < 2:
             raise ValueError("points_per_dim must be >= 2")
         if self.cells_per_dim is not None:
@@ -80,7 +114,7 @@ class Go2Domain(PerturbationDomain):
         self.config = config or Go2Config()
         self.env_config = Go2TerrainConfig(**{k: tuple(v) if isinstance(v, list) else v
                                               for k, v in dict(self.config.env).items()})
-        self.space = PerturbationSpace.grid(self.config.points_per_dim, dims=4)
+        self.space = go2_natural(self.config.points_per_dim, self.config.height_tail)
         self.partition = (
             CellPartition.from_grid(self.space, self.config.cells_per_dim)
             if self.config.cells_per_dim is not None else None

@@ -85,14 +85,14 @@ def _go2(env: DictConfig, perturbation: DictConfig, criticality: DictConfig) -> 
     """Go2 on terrain bumps; ``env.terrain`` overrides its env settings."""
     from torchrl_crit.domains.go2 import Go2Config, Go2Domain
 
-    terrain = OmegaConf.to_container(env.get("terrain", {}), resolve=True)
+    terrain = OmegaConf.to_container(env.get("terrain", OmegaConf.create({})), resolve=True)
     for key in ("forward_range", "lateral_range", "radius_range", "height_range"):
         if key in perturbation:
             terrain[key] = list(perturbation[key])
     return Go2Domain(Go2Config(
         env=terrain, points_per_dim=perturbation.points_per_dim, last_k=criticality.last_k,
         negative_keep=criticality.negative_keep, parallel=bool(env.get("parallel", False)),
-        cells_per_dim=_plain(perturbation.cells_per_dim),
+        cells_per_dim=_plain(perturbation.cells_per_dim), height_tail=float(perturbation.get("height_tail", 0.0)),
     ))
 
 
