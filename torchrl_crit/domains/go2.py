@@ -41,8 +41,9 @@ def go2_natural(points_per_dim: int = 10, height_tail: float = 0.0) -> Perturbat
 
     Examples:
         >>> space = go2_natural(10, height_tail=4.0)
-        >>> float(space.natural_probs().sum())
-        1.0
+        >>> height = space.natural_probs().reshape(space.grid_shape).sum((0, 1, 2))  # P's height marginal
+        >>> round(float(height[4] / height[0]), 2)  # innermost vs outermost level: e^{4 (1 - 1/9)}
+        35.01
     """
     space = PerturbationSpace.grid(points_per_dim, dims=4)
     if height_tail == 0.0:
