@@ -33,7 +33,13 @@ from typing import Any
 from tqdm.auto import tqdm
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from go2_reference import ROOT, code_version, make_domain_and_baseline, recipe_settings  # noqa: E402
+from go2_reference import (  # noqa: E402
+    ROOT,
+    code_version,
+    make_domain_and_baseline,
+    make_go2_domain,
+    recipe_settings,
+)
 
 DIMENSIONS = ("forward", "lateral", "radius", "height")
 LAST_STEPS = 3  # bump levels kept per failing episode: the failing step and the two before
@@ -161,7 +167,7 @@ def main() -> None:
 
     settings = recipe_settings(args.perturbation, args.set)
     points = int(settings["perturbation"]["points_per_dim"])
-    marginals = level_marginals(make_domain_and_baseline(settings)[0].space)
+    marginals = level_marginals(make_go2_domain(settings).space)  # the domain only: no baseline to load
     blocks: list[dict[str, Any]] = []
     n_blocks = -(-args.episodes // args.block)
     start = time.perf_counter()

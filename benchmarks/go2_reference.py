@@ -59,14 +59,20 @@ def recipe_settings(perturbation: str, overrides: list[str]) -> dict[str, Any]:
     }
 
 
-def make_domain_and_baseline(settings: dict[str, Any]):
-    """The Go2 domain and the shipped baseline actor for ``settings``."""
-    import torch
+def make_go2_domain(settings: dict[str, Any]):
+    """The Go2 domain for ``settings`` (``env`` / ``perturbation`` / ``criticality`` groups)."""
     from omegaconf import OmegaConf
 
     from torchrl_crit.evolve.builders import make_domain
 
-    domain = make_domain(*(OmegaConf.create(settings[k]) for k in ("env", "perturbation", "criticality")))
+    return make_domain(*(OmegaConf.create(settings[k]) for k in ("env", "perturbation", "criticality")))
+
+
+def make_domain_and_baseline(settings: dict[str, Any]):
+    """The Go2 domain and the shipped baseline actor for ``settings``."""
+    import torch
+
+    domain = make_go2_domain(settings)
     actor = domain.make_actor(tuple(settings["env"]["actor_hidden"]))
     actor.load_state_dict(torch.load(RECIPE / settings["env"]["baseline"], weights_only=True)["actor"])
     return domain, actor.eval()
