@@ -6,11 +6,12 @@ so any block can be rerun alone. After every finished block the output JSON is r
 atomically (temp file, then rename) with all blocks so far, so an interrupted run resumes where it
 stopped (``--resume``, the default when the file exists with the same settings). The summary holds
 episodes, failures, the rate with its Clopper-Pearson CI and relative half-width, the seeds, the
-settings (the perturbation group, env overrides, the baseline's sha256) and the code version.
+settings (the perturbation group, env overrides, every resolved ``Go2TerrainConfig`` field, the
+baseline's sha256) and the code version; the default output is ``benchmarks/reference/go2_<group>.json``.
 
 Usage:
-    python benchmarks/go2_reference.py [--perturbation rare] [--episodes 32000] [--block 500]
-        [--workers 2] [--seed 0] [--out benchmarks/reference/go2_rare.json] [--fresh]
+    python benchmarks/go2_reference.py [--perturbation tail] [--episodes 32000] [--block 500]
+        [--workers 2] [--seed 0] [--out benchmarks/reference/go2_tail.json] [--fresh]
     python benchmarks/go2_reference.py --perturbation bump_grid --set height_range=[-0.04,0.04] \
         --episodes 2000 --out /tmp/scan.json        # a scan point while choosing the regime
     python benchmarks/go2_reference.py --proxy-linear-tilt -5 0 5 0 --proxy-abs-tilt 0 0 0 5 \
@@ -21,6 +22,7 @@ Usage:
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import hashlib
 import json
 import subprocess
@@ -37,11 +39,16 @@ ROOT = Path(__file__).resolve().parents[1]
 RECIPE = ROOT / "recipes" / "go2"
 
 
-def recipe_settings(perturbation: str, overrides: list[str]) -> dict[str, Any]:
+def recipe_settings(perturbation: str, overrides: list[str], env_overrides: list[str] = ()) -> dict[str, Any]:
     """The env, perturbation and criticality groups of the go2 recipe with ``key=value`` overrides
-    applied to the perturbation group (YAML values), as plain dicts."""
+    applied to the perturbation group and ``env_overrides`` to the env's terrain settings (fields of
+    ``Go2TerrainConfig``; YAML values), as plain dicts."""
+    import dataclasses
+
     import yaml
     from omegaconf import OmegaConf
+
+    from torchrl_crit.domains.go2_terrain import Go2TerrainConfig
 
     pert = OmegaConf.load(RECIPE / "perturbation" / f"{perturbation}.yaml")
     for item in overrides:
@@ -52,8 +59,16 @@ def recipe_settings(perturbation: str, overrides: list[str]) -> dict[str, Any]:
             raise SystemExit(f"--set {key}: the perturbation group {perturbation!r} has no such setting "
                              f"(it has {sorted(pert)})")
         OmegaConf.update(pert, key, yaml.safe_load(value))
+    env = OmegaConf.load(RECIPE / "env" / "go2_quick.yaml")
+    fields = {f.name for f in dataclasses.fields(Go2TerrainConfig)}
+    for item in env_overrides:
+        key, _, value = item.partition("=")
+        if not value or key not in fields:
+            raise SystemExit(f"--env-set takes key=value with a Go2TerrainConfig field as key, got {item!r} "
+                             f"(fields: {sorted(fields)})")
+        OmegaConf.update(env, f"terrain.{key}", yaml.safe_load(value))
     return {
-        "env": OmegaConf.to_container(OmegaConf.load(RECIPE / "env" / "go2_quick.yaml")),
+        "env": OmegaConf.to_container(env),
         "perturbation": OmegaConf.to_container(pert),
         "criticality": OmegaConf.to_container(OmegaConf.load(RECIPE / "criticality" / "go2.yaml")),
     }
@@ -143,14 +158,16 @@ def summary(blocks: list[dict[str, Any]]) -> dict[str, Any]:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--perturbation", default="rare", help="perturbation group of recipes/go2")
+    parser.add_argument("--perturbation", default="tail", help="perturbation group of recipes/go2")
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                         help="override a perturbation setting (e.g. height_range=[-0.04,0.04])")
+    parser.add_argument("--env-set", action="append", default=[], metavar="KEY=VALUE",
+                        help="override an env (Go2TerrainConfig) setting (e.g. stuck_window=1)")
     parser.add_argument("--episodes", type=int, default=32_000)
     parser.add_argument("--block", type=int, default=500, help="episodes per block (one seed each)")
     parser.add_argument("--workers", type=int, default=2, help="worker processes (one per core)")
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "reference" / "go2_rare.json")
+    parser.add_argument("--out", type=Path, default=None, help="default: benchmarks/reference/go2_<perturbation>.json")
     parser.add_argument("--fresh", action="store_true", help="discard the blocks already in --out")
     parser.add_argument("--proxy-linear-tilt", type=float, nargs=4, default=None, metavar="L",
                         help="draw from the stressed proxy P' ~ P e^{sum_d L_d a_d} (a scan, not the reference)")
@@ -162,14 +179,20 @@ def main() -> None:
         raise SystemExit("--episodes, --block and --workers must be >= 1")
     from torchrl_crit.core.io import atomic_write_json
 
-    settings = recipe_settings(args.perturbation, args.set)
+    settings = recipe_settings(args.perturbation, args.set, args.env_set)
+    reference = ROOT / "benchmarks" / "reference" / f"go2_{args.perturbation}.json"
+    args.out = args.out or reference
     baseline = RECIPE / settings["env"]["baseline"]
-    identity = {"perturbation_group": args.perturbation, "settings": settings, "seed": args.seed,
-                "block": args.block, "baseline_sha256": hashlib.sha256(baseline.read_bytes()).hexdigest()}
+    # every env field as resolved (a changed Go2TerrainConfig default must not resume an old reference);
+    # through JSON so that tuples compare equal to the lists read back
+    env_config = json.loads(json.dumps(dataclasses.asdict(make_go2_domain(settings).env_config)))
+    identity = {"perturbation_group": args.perturbation, "settings": settings, "env_config": env_config,
+                "seed": args.seed, "block": args.block,
+                "baseline_sha256": hashlib.sha256(baseline.read_bytes()).hexdigest()}
     proxy = {k: v for k, v in (("linear_tilt", args.proxy_linear_tilt), ("abs_tilt", args.proxy_abs_tilt)) if v}
     if proxy:
-        if args.out.resolve() == (ROOT / "benchmarks" / "reference" / "go2_rare.json").resolve():
-            raise SystemExit("--proxy-*-tilt draws from a stressed P', not P: give another --out than the reference")
+        if args.out.resolve().parent == reference.resolve().parent:
+            raise SystemExit("--proxy-*-tilt draws from a stressed P', not P: give an --out outside benchmarks/reference")
         identity["proxy"] = proxy
     blocks: list[dict[str, Any]] = []
     if args.out.exists() and not args.fresh:

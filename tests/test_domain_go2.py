@@ -135,6 +135,26 @@ def test_every_failure_type_can_be_triggered():
     assert seen == {name: name for name in FAILURES[1:]}
 
 
+def test_stuck_rule_measures_the_speed_over_its_window():
+    # window_speed = |xy_t - xy_{t-W}| / (W * 0.1 s), from the reset position while t < W; speed: one step
+    env = Go2TerrainEnv()
+    assert env.config.stuck_window == 4
+    env.reset(seed=0)
+    track = [env.data.qpos[:2].copy()]
+    for t in range(1, 13):
+        _, _, terminated, _, info = env.step(np.zeros(12))
+        track.append(env.data.qpos[:2].copy())
+        assert not terminated
+        w = min(t, 4)
+        assert info["window_speed"] == pytest.approx(np.hypot(*(track[t] - track[t - w])) / (w * 0.1), rel=1e-9)
+        assert info["speed"] == pytest.approx(np.hypot(*(track[t] - track[t - 1])) / 0.1, rel=1e-9)
+    # no gait: the legs' ramp moves the base until step 6 (0.10 m/s), then it stands (0.006 m/s at step 7);
+    # it fails once a whole window lies after the grace steps (6) and its mean speed is below 0.05 m/s
+    for window, failing_step in ((1, 7), (4, 9), (7, 12)):
+        steps, info, terminated = rollout(Go2TerrainEnv(trot_frequency=0.0, stuck_window=window))
+        assert terminated and info["failure"] == "stuck" and steps == failing_step, (window, steps, info)
+
+
 def test_config_rejects_bad_settings():
     with pytest.raises(ValueError, match="radius_range"):
         Go2TerrainConfig(radius_range=(0.0, 0.5))
@@ -142,6 +162,8 @@ def test_config_rejects_bad_settings():
         Go2TerrainConfig(goal_distance=5.0)
     with pytest.raises(ValueError, match="bump_mode"):
         Go2TerrainConfig(bump_mode="stack")
+    with pytest.raises(ValueError, match="stuck_window"):
+        Go2TerrainConfig(stuck_window=0)
     with pytest.raises(ValueError, match="divide"):
         Go2Config(cells_per_dim=3)
     with pytest.raises(ValueError, match="divide"):

@@ -1,8 +1,8 @@
 # crit-eval on Go2: importance-sampled failure rate with a value criticality V(s, a)
 # (torchrl_crit.evolve.evaluate.ValueFitConfig). Second settings for the rare regime (perturbation=rare,
-# MC reference benchmarks/reference/go2_rare.json), measured on 5 seeds at 900 + 2,900 episodes: relative
-# half-widths 0.74-1.10 (MC at 3,800 episodes: 0.63), CI covering the reference in 3 of 5. This regime's
-# failures are not decided by the bump (benchmarks/go2_failure_anatomy.py): see benchmarks/README.md.
+# one-step stuck rule, MC benchmarks/results/go2_rare_mc_window1.json), measured on 5 seeds at 900 + 2,900
+# episodes: relative half-widths 0.74-1.10 (MC at 3,800 episodes: 0.63), CI covering MC in 3 of 5
+# (benchmarks/README.md, Go2).
 rel_half_width: 0.2         # stop at a 20% relative CI half-width
 confidence: 0.95
 min_failures: 10

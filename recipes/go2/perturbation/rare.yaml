@@ -1,5 +1,7 @@
-# The rare-failure regime of the Go2 recipe: the baseline fails ~0.4% of episodes under P
-# (crit-evolve --recipe go2 perturbation=rare; Monte Carlo reference: benchmarks/reference/go2_rare.json)
+# The rare-failure regime of the Go2 recipe: the baseline failed ~0.25% of episodes under P with the
+# one-step stuck rule (crit-evolve --recipe go2 perturbation=rare; 42,000 MC episodes under that rule:
+# benchmarks/results/go2_rare_mc_window1.json; not re-measured with stuck_window 4). The Go2 reference
+# regime is now perturbation=tail (benchmarks/reference/go2_tail.json)
 points_per_dim: 10          # 10^4 = 10,000 bumps (cx, cy, radius, height) over [-1, 1]^4, as the paper
 forward_range: [0.1, 0.8]   # metres ahead of the base (the paper's ranges)
 lateral_range: [-0.30, 0.30]
