@@ -1,4 +1,5 @@
-"""LeRobot side of torchrl-crit: demonstration selection, samplers, routed policy, hub export, LIBERO.
+"""LeRobot side of torchrl-crit: demonstration selection, samplers, routed policy, hub export, LIBERO,
+real-robot trials.
 
 Builds on :mod:`torchrl_crit.core` only (never on the TorchRL adapters). Modules that import
 LeRobot load on first use, so ``import lerobot_ext`` stays light.
@@ -21,4 +22,8 @@ lazy_exports(globals(), {
     "lerobot_ext.libero.demos": ["ScriptedPickPlace", "record_demonstrations"],
     "lerobot_ext.libero.rollout": ["LiberoRolloutRunner", "RolloutJob"],
     "lerobot_ext.libero.recipe": ["LiberoRecipeConfig"],
+    "lerobot_ext.trials.features": ["FEATURE_NAMES", "FeatureConfig", "FrameFeatures", "HSVRange",
+                                    "dataset_first_frames", "extract_features", "features_table", "folder_frames",
+                                    "write_overlay"],
+    "lerobot_ext.trials.synthetic": ["SceneSpec", "random_scene", "render_scene", "write_synthetic_dataset"],
 })

@@ -1,0 +1,15 @@
+"""Real-robot trials (banana on a plate): scene features from camera frames, and synthetic frames to test them.
+
+- :mod:`~lerobot_ext.trials.features`: the 8-D scene features of a frame, a table of many, overlays;
+- :mod:`~lerobot_ext.trials.synthetic`: frames with known poses, written into a LeRobotDataset;
+- :mod:`~lerobot_ext.trials.cli`: ``crit-trials``.
+"""
+
+from torchrl_crit.core.lazy import lazy_exports
+
+lazy_exports(globals(), {
+    "lerobot_ext.trials.features": ["FEATURE_NAMES", "FeatureConfig", "FrameFeatures", "HSVRange",
+                                    "dataset_first_frames", "extract_features", "features_table", "folder_frames",
+                                    "write_overlay"],
+    "lerobot_ext.trials.synthetic": ["SceneSpec", "random_scene", "render_scene", "write_synthetic_dataset"],
+})
