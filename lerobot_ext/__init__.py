@@ -26,4 +26,8 @@ lazy_exports(globals(), {
                                     "dataset_first_frames", "extract_features", "features_table", "folder_frames",
                                     "write_overlay"],
     "lerobot_ext.trials.synthetic": ["SceneSpec", "random_scene", "render_scene", "write_synthetic_dataset"],
+    "lerobot_ext.trials.plan": ["CONFIG_NAMES", "TrialPlan", "Workspace", "configuration_features", "draw_plan",
+                                "load_plan", "sample_candidates", "write_plan", "write_plan_sheet"],
+    "lerobot_ext.trials.outcomes": ["OUTCOMES", "estimate_trials", "outcomes_from_flags", "read_outcomes",
+                                    "record_interactive", "write_outcomes"],
 })

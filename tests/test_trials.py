@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 
 cv2 = pytest.importorskip("cv2")
+torch = pytest.importorskip("torch")
 
 from lerobot_ext.trials.cli import main as crit_trials  # noqa: E402
 from lerobot_ext.trials.features import (  # noqa: E402
@@ -132,3 +133,140 @@ def test_cli_features_of_an_image_folder_reports_each_bad_file(tmp_path):
     assert point_errors(table.loc[0, list(FEATURE_NAMES)].to_numpy(float), truth).max() < 3.0
     assert "no plate" in table.loc[1, "error"] and "not a readable image" in table.loc[2, "error"]
     assert table.loc[2, "plate_x"] == "" or np.isnan(float(table.loc[2, "plate_x"]))  # NaN, never 0
+
+
+# -- plan, outcomes, estimate ------------------------------------------------------------------
+from lerobot_ext.trials.outcomes import (  # noqa: E402
+    estimate_trials,
+    outcomes_from_flags,
+    read_outcomes,
+    record_interactive,
+)
+from lerobot_ext.trials.plan import (  # noqa: E402
+    Workspace,
+    configuration_features,
+    draw_plan,
+    load_plan,
+    sample_candidates,
+    write_plan,
+    write_plan_sheet,
+)
+
+WORKSPACE = Workspace(plate_x=(40, 280), plate_y=(40, 200), banana_x=(40, 280), banana_y=(40, 200),
+                      banana_length=60, min_separation=70)
+
+
+def operator_failure_probability(features):
+    """The simulated operator's known failure probability: the banana far from the plate fails."""
+    distance = np.hypot(features[:, 2] - features[:, 0], features[:, 3] - features[:, 1])
+    return 1.0 / (1.0 + np.exp(-(distance - 230.0) / 12.0))
+
+
+class DistanceModel(torch.nn.Module):
+    """A fixed criticality model (logit of a shifted distance rule), as a fitted one would roughly be."""
+
+    def forward(self, x):
+        distance = torch.hypot(x[..., 2] - x[..., 0], x[..., 3] - x[..., 1])
+        return ((distance - 200.0) / 15.0).unsqueeze(-1)
+
+
+
+def test_configuration_features_through_a_homography():
+    # table metres -> image pixels: x 100 px/m from 20 px, y 100 px/m from 30 px (an affine homography)
+    pairs = [[0, 0, 20, 30], [1, 0, 120, 30], [0, 1, 20, 130], [1, 1, 120, 130]]
+    workspace = Workspace(plate_x=(0, 1), plate_y=(0, 1), banana_x=(0, 1), banana_y=(0, 1), banana_length=0.4,
+                          homography=pairs)
+    config = np.array([[0.2, 0.3, 0.7, 0.5, 0.0]])  # stem toward +x
+    assert configuration_features(workspace, config)[0] == pytest.approx([40, 60, 90, 80, 110, 80, 70, 80])
+    with pytest.raises(ValueError, match="degenerate"):
+        Workspace(plate_x=(0, 1), plate_y=(0, 1), banana_x=(0, 1), banana_y=(0, 1),
+                  homography=[[0, 0, 0, 0], [1, 1, 1, 1], [2, 2, 2, 2], [3, 3, 3, 3]])
+    with pytest.raises(ValueError, match="plate_x"):
+        Workspace(plate_x=(5, 1), plate_y=(0, 1), banana_x=(0, 1), banana_y=(0, 1))
+
+
+def test_plan_weights_are_p_over_q_and_the_estimate_is_unbiased():
+    # 400 plans of 100 guided trials with the simulated operator: the mean IS estimate matches the truth
+    # (a z-test on the replications), weights are exactly 1 / (K q)
+    truth = operator_failure_probability(configuration_features(WORKSPACE, sample_candidates(WORKSPACE, 200_000,
+                                                                                             seed=99))).mean()
+    model = DistanceModel()
+    rates = []
+    for rep in range(400):
+        plan = draw_plan(model, WORKSPACE, num_trials=100, num_candidates=10_000, seed=rep)
+        table = plan.table
+        assert np.allclose(table["w"], 1.0 / (10_000 * table["q"])) and (table["q"] >= 0.1 / 10_000 - 1e-15).all()
+        features = table[[c for c in table if c.startswith("f_")]].to_numpy()
+        failed = np.random.default_rng(rep).random(100) < operator_failure_probability(features)
+        rates.append(float(np.mean(table["w"] * failed)))
+    rates = np.array(rates)
+    z = (rates.mean() - truth) / (rates.std(ddof=1) / np.sqrt(len(rates)))
+    assert abs(z) < 3.0, (rates.mean(), truth, z)
+    assert 0.015 < truth < 0.035  # rare: ~2.4% of configurations fail
+
+
+def test_plan_files_round_trip_and_an_edited_plan_is_refused(tmp_path):
+    plan = draw_plan(DistanceModel(), WORKSPACE, num_trials=20, num_candidates=2_000, seed=3)
+    write_plan(plan, tmp_path / "plan")
+    loaded = load_plan(tmp_path / "plan")
+    assert loaded.settings["replacement"] is True and loaded.table["trial_id"].tolist() == list(range(1, 21))
+    assert np.allclose(loaded.table["w"], plan.table["w"], rtol=1e-12)
+    with pytest.raises(FileExistsError, match="already holds a plan"):
+        write_plan(plan, tmp_path / "plan")
+    sheet = write_plan_sheet(loaded, tmp_path / "plan" / "sheet.png")
+    assert sheet.stat().st_size > 10_000
+    csv = tmp_path / "plan" / "plan.csv"
+    csv.write_text(csv.read_text().replace("\n3,", "\n4,", 1))  # a hand edit
+    with pytest.raises(ValueError, match="edited by hand"):
+        load_plan(tmp_path / "plan")
+
+
+def test_outcomes_are_validated_row_by_row(tmp_path):
+    plan = draw_plan(DistanceModel(), WORKSPACE, num_trials=5, num_candidates=1_000, seed=4)
+    cases = {
+        "trial_id,outcome\n1,success\n9,failure\n": "row 3: trial 9 is not in the plan",
+        "trial_id,outcome\n1,success\n1,failure\n": "row 3: trial 1 of policy 'policy' is already recorded in row 2",
+        "trial_id,outcome\n1,success\n2,\n": "row 3: outcome '' of trial 2 must be one of",
+        "trial_id,outcome\n1,maybe\n": "row 2: outcome 'maybe'",
+        "trial,outcome\n1,success\n": "no 'trial_id' column",
+    }
+    for text, message in cases.items():
+        path = tmp_path / "outcomes.csv"
+        path.write_text(text)
+        with pytest.raises(ValueError, match=message.replace("(", "\\(").replace(")", "\\)")):
+            read_outcomes(path, plan)
+    path.write_text("trial_id,outcome\n1,success\n2,failure\n")
+    with pytest.raises(ValueError, match=r"no outcome for trial\(s\) \[3, 4, 5\]"):
+        estimate_trials(plan, read_outcomes(path, plan))
+
+
+def test_interactive_recording_saves_every_answer_and_resumes(tmp_path):
+    plan = draw_plan(DistanceModel(), WORKSPACE, num_trials=4, num_candidates=1_000, seed=5)
+    path = tmp_path / "outcomes.csv"
+    answers = iter(["s", "x", "f", "q"])
+    said = []
+    record_interactive(plan, path, ask=lambda prompt: next(answers), say=said.append)
+    assert read_outcomes(path, plan)["outcome"].tolist() == ["success", "failure"]
+    assert any("'x'" in line for line in said)  # a bad answer is asked again
+    answers = iter(["f", "s"])
+    table = record_interactive(plan, path, ask=lambda prompt: next(answers), say=said.append)
+    assert table["failed"].tolist() == [False, True, True, False] and "2 of 4" in said[-1]
+
+
+def test_two_policies_on_one_plan_give_paired_counts_and_a_routing_sweep():
+    plan = draw_plan(DistanceModel(), WORKSPACE, num_trials=100, num_candidates=5_000, seed=6)
+    features = plan.table[[c for c in plan.table if c.startswith("f_")]].to_numpy()
+    rng = np.random.default_rng(0)
+    p = operator_failure_probability(features)
+    base = rng.random(100) < p
+    finetuned = base & (rng.random(100) < 0.5)  # the finetuned policy fixes about half of the failures
+    import pandas as pd
+
+    outcomes = pd.concat([outcomes_from_flags(plan, base, policy="base"),
+                          outcomes_from_flags(plan, finetuned, policy="ft")], ignore_index=True)
+    report = estimate_trials(plan, outcomes)
+    assert report["paired"]["fail_to_success"] == int((base & ~finetuned).sum())
+    assert report["paired"]["success_to_fail"] == 0
+    assert report["policies"]["ft"]["rate"] <= report["policies"]["base"]["rate"]
+    assert report["routing"]["failure_rate"] <= min(report["policies"]["base"]["rate"],
+                                                    report["policies"]["ft"]["rate"]) + 1e-12

@@ -1,0 +1,101 @@
+"""Coverage and width of the real-robot trial estimate against a simulated operator with a known failure rate.
+
+The operator fails a configuration with a known probability (a logistic rule: the banana far from
+the plate fails; ~2.4% of the workspace). One uniform round of ``--fit-trials`` trials trains the
+``real_robot`` criticality preset; then, ``--reps`` times, a fresh plan of ``--trials`` guided trials
+(10,000 candidates, eps 0.1, with replacement) is drawn, the operator's outcomes simulated and the
+IS estimate with its 95% percentile-bootstrap CI computed (``lerobot_ext.trials``: the same
+``draw_plan`` -> outcomes -> ``estimate_trials`` path as ``crit-trials``); beside it uniform trials
+on the same budget with the exact Clopper-Pearson interval. Reports coverage of the truth (a
+200,000-configuration Monte Carlo of the rule) and the mean CI width per arm. Writes a JSON.
+
+Usage:
+    python benchmarks/trials_coverage.py [--reps 300] [--trials 100] [--fit-trials 2000] [--seed 0] \\
+        [--out benchmarks/results/trials_coverage.json]
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def failure_probability(features):
+    """The simulated operator: P(failure | configuration) from the banana's distance to the plate (pixels)."""
+    import numpy as np
+
+    distance = np.hypot(features[:, 2] - features[:, 0], features[:, 3] - features[:, 1])
+    return 1.0 / (1.0 + np.exp(-(distance - 230.0) / 12.0))
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--reps", type=int, default=300)
+    parser.add_argument("--trials", type=int, default=100)
+    parser.add_argument("--fit-trials", type=int, default=2000)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results" / "trials_coverage.json")
+    args = parser.parse_args()
+    import numpy as np
+    import torch
+    from tqdm.auto import tqdm
+
+    from lerobot_ext.trials.outcomes import estimate_trials, outcomes_from_flags
+    from lerobot_ext.trials.plan import (
+        Workspace,
+        configuration_features,
+        draw_plan,
+        sample_candidates,
+    )
+    from torchrl_crit.core.criticality.presets import get_preset, make_criticality_model
+    from torchrl_crit.core.fit import fit_criticality
+    from torchrl_crit.core.io import atomic_write_json
+
+    torch.manual_seed(args.seed)
+    workspace = Workspace(plate_x=(40, 280), plate_y=(40, 200), banana_x=(40, 280), banana_y=(40, 200),
+                          banana_length=60, min_separation=70)
+    truth = float(failure_probability(configuration_features(
+        workspace, sample_candidates(workspace, 200_000, seed=args.seed + 99))).mean())
+    rng = np.random.default_rng(args.seed)
+    fit_configs = sample_candidates(workspace, args.fit_trials, seed=args.seed + 7)
+    fit_features = configuration_features(workspace, fit_configs)
+    fit_failed = rng.random(args.fit_trials) < failure_probability(fit_features)
+    model = make_criticality_model("real_robot")
+    config = get_preset("real_robot").fit
+    config.progress = False
+    start = time.perf_counter()
+    fitted = fit_criticality(model, torch.as_tensor(fit_features, dtype=torch.float32),
+                             torch.as_tensor(fit_failed, dtype=torch.float32), config=config)
+    model.eval()
+    fit_seconds = time.perf_counter() - start
+    arms: dict[str, dict[str, list[float]]] = {"guided": {"rate": [], "low": [], "high": []},
+                                               "uniform": {"rate": [], "low": [], "high": []}}
+    for rep in tqdm(range(args.reps), desc="plan -> record -> estimate"):
+        for arm, arm_model in (("guided", model), ("uniform", None)):
+            plan = draw_plan(arm_model, workspace, num_trials=args.trials, seed=args.seed * 100_000 + rep)
+            features = plan.table[[c for c in plan.table if c.startswith("f_")]].to_numpy()
+            failed = np.random.default_rng([args.seed, rep, arm == "guided"]).random(len(features)) \
+                < failure_probability(features)
+            outcomes = outcomes_from_flags(plan, failed)
+            est = estimate_trials(plan, outcomes, n_boot=1000, seed=rep)["policies"]["policy"]
+            for key in ("rate", "low", "high"):
+                arms[arm][key].append(est[key])
+    summary = {}
+    for arm, values in arms.items():
+        low, high, rate = (np.array(values[k]) for k in ("low", "high", "rate"))
+        summary[arm] = {"coverage": float(np.mean((low <= truth) & (truth <= high))),
+                        "mean_width": float(np.mean(high - low)), "mean_rate": float(rate.mean()),
+                        "rate_std": float(rate.std(ddof=1))}
+    record = {"what": "coverage of the truth and CI width of crit-trials' estimate vs uniform trials, simulated operator",
+              "truth": truth, "reps": args.reps, "trials": args.trials, "fit_trials": args.fit_trials,
+              "fit_failures": int(fit_failed.sum()), "fit_val_metrics": fitted.val_metrics,
+              "fit_seconds": fit_seconds, "seed": args.seed, "arms": summary}
+    atomic_write_json(args.out, record)
+    print({arm: {k: round(v, 4) for k, v in s.items()} for arm, s in summary.items()}, "truth", round(truth, 4))
+
+
+if __name__ == "__main__":
+    main()

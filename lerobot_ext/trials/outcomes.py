@@ -1,0 +1,193 @@
+r"""Recorded trial outcomes, checked against their plan, and the importance-sampled failure rate.
+
+An outcomes table has one row per (trial, policy): ``trial_id``, ``outcome`` (``success`` or
+``failure``) and, where several policies were tested on the same plan, ``policy``. It comes from a
+CSV the operator fills in, or from :func:`record_interactive` (a terminal prompt that saves after
+every answer and resumes where it stopped).
+
+:func:`estimate_trials` turns plan + outcomes into, per policy,
+
+.. math:: \hat\mu_{IS} = \frac{1}{n} \sum_i w_i 1_f(i), \qquad w_i = P_i / q_i
+
+with a percentile-bootstrap CI (:func:`torchrl_crit.core.estimate.failure_rate`; a uniform plan, every
+``w = 1``: the failure share with its Clopper-Pearson interval), and for two
+policies on the same plan the paired failure->success / success->failure counts with McNemar's
+p-value and the routed failure rate per ``tau`` (route to the second policy where ``C >= tau``).
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Callable
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from lerobot_ext.trials.plan import TrialPlan
+
+if TYPE_CHECKING:
+    import pandas as pd
+
+__all__ = ["OUTCOMES", "estimate_trials", "outcomes_from_flags", "read_outcomes", "record_interactive",
+           "write_outcomes"]
+
+#: Accepted outcome values (case-insensitive) and whether each is a failure.
+OUTCOMES = {"success": False, "failure": True, "s": False, "f": True}
+
+
+def _check(table: pd.DataFrame, plan: TrialPlan, source: str) -> pd.DataFrame:
+    """Validate an outcomes table against ``plan``; rows are named as in the file (header = row 1)."""
+    for column in ("trial_id", "outcome"):
+        if column not in table:
+            raise ValueError(f"{source}: no {column!r} column (columns: {list(table.columns)})")
+    table = table.copy()
+    if "policy" not in table:
+        table["policy"] = "policy"
+    known = set(plan.table["trial_id"].tolist())
+    seen: dict[tuple[str, int], int] = {}
+    failed = []
+    for position, row in enumerate(table.itertuples(index=False)):
+        line = position + 2  # the header is line 1
+        if row.trial_id is None or (isinstance(row.trial_id, float) and np.isnan(row.trial_id)):
+            raise ValueError(f"{source}, row {line}: no trial_id")
+        try:
+            trial = int(row.trial_id)
+        except (TypeError, ValueError):
+            raise ValueError(f"{source}, row {line}: trial_id {row.trial_id!r} is not an integer") from None
+        if trial not in known:
+            raise ValueError(f"{source}, row {line}: trial {trial} is not in the plan (trials 1..{len(known)})")
+        key = (str(row.policy), trial)
+        if key in seen:
+            raise ValueError(f"{source}, row {line}: trial {trial} of policy {row.policy!r} is already recorded "
+                             f"in row {seen[key]}")
+        seen[key] = line
+        value = "" if row.outcome is None or (isinstance(row.outcome, float) and np.isnan(row.outcome)) \
+            else str(row.outcome).strip().lower()
+        if value not in OUTCOMES:
+            raise ValueError(f"{source}, row {line}: outcome {row.outcome!r} of trial {trial} must be one of "
+                             f"{sorted(set(OUTCOMES))} (empty: not recorded)")
+        failed.append(OUTCOMES[value])
+    table["trial_id"] = table["trial_id"].astype(int)
+    table["failed"] = failed
+    return table
+
+
+def read_outcomes(path: str | Path, plan: TrialPlan) -> pd.DataFrame:
+    """Read and validate an outcomes CSV (see the module docstring); adds a boolean ``failed`` column.
+
+    Raises:
+        ValueError: naming the row: an unknown trial, a trial recorded twice, a missing or unknown outcome.
+    """
+    import pandas as pd
+
+    path = Path(path)
+    if not path.exists():
+        raise FileNotFoundError(f"no outcomes file {path}")
+    return _check(pd.read_csv(path, dtype={"outcome": str, "policy": str}, keep_default_na=False,
+                              na_values={"trial_id": [""]}), plan, str(path))
+
+
+def outcomes_from_flags(plan: TrialPlan, failed: Any, *, policy: str = "policy") -> pd.DataFrame:
+    """An outcomes table of ``policy`` from one failure flag per trial of ``plan`` (in trial order)."""
+    import pandas as pd
+
+    failed = np.asarray(failed, dtype=bool).reshape(-1)
+    if len(failed) != len(plan.table):
+        raise ValueError(f"{len(failed)} outcomes for a plan of {len(plan.table)} trials")
+    table = pd.DataFrame({"trial_id": plan.table["trial_id"].to_numpy(int), "policy": policy,
+                          "outcome": np.where(failed, "failure", "success")})
+    return _check(table, plan, f"outcomes of {policy!r}")
+
+
+def write_outcomes(table: pd.DataFrame, path: str | Path) -> None:
+    """The outcomes as CSV (``trial_id``, ``policy``, ``outcome``), written to a temp file and renamed."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    table[["trial_id", "policy", "outcome"]].to_csv(tmp, index=False)
+    os.replace(tmp, path)
+
+
+def record_interactive(plan: TrialPlan, path: str | Path, *, policy: str = "policy",
+                       ask: Callable[[str], str] = input, say: Callable[[str], None] = print) -> pd.DataFrame:
+    """Ask the operator for each trial's outcome in order, saving after every answer; resumes where it stopped.
+
+    Answers: ``s``/``success``, ``f``/``failure``, ``q`` to stop (what was answered is kept). Trials
+    already in ``path`` for this policy are skipped.
+    """
+    import pandas as pd
+
+    path = Path(path)
+    table = (read_outcomes(path, plan)[["trial_id", "policy", "outcome"]] if path.exists()
+             else pd.DataFrame({"trial_id": pd.Series(dtype=int), "policy": pd.Series(dtype=str),
+                                "outcome": pd.Series(dtype=str)}))
+    done = set(table.loc[table["policy"] == policy, "trial_id"].tolist())
+    todo = [r for _, r in plan.table.iterrows() if int(r["trial_id"]) not in done]
+    say(f"{len(done)} of {len(plan.table)} trials of {policy!r} recorded; {len(todo)} to go ('q' stops)")
+    for row in todo:
+        trial = int(row["trial_id"])
+        where = (f"plate ({row['plate_x']:.3g}, {row['plate_y']:.3g}), banana ({row['banana_x']:.3g}, "
+                 f"{row['banana_y']:.3g}) yaw {np.degrees(row['banana_yaw']):.0f} deg")
+        while True:
+            answer = ask(f"trial {trial}: {where} -> outcome [s/f/q]: ").strip().lower()
+            if answer == "q":
+                return _check(table, plan, str(path))
+            if answer in OUTCOMES:
+                break
+            say(f"  {answer!r}: answer s (success), f (failure) or q (stop)")
+        outcome = "failure" if OUTCOMES[answer] else "success"
+        table = pd.concat([table, pd.DataFrame([{"trial_id": trial, "policy": policy, "outcome": outcome}])],
+                          ignore_index=True)
+        write_outcomes(table, path)
+    return _check(table, plan, str(path))
+
+
+def estimate_trials(plan: TrialPlan, outcomes: pd.DataFrame, *, confidence: float = 0.95, n_boot: int = 2000,
+                    seed: int = 0, thresholds: Any = None) -> dict[str, Any]:
+    """The IS failure rate per policy; for two policies also the paired counts and the routing sweep.
+
+    Every policy must have an outcome for every trial of the plan (the estimate needs all ``n``).
+
+    Returns:
+        ``{"policies": {name: {"rate", "low", "high", "trials", "failures", "ess"}}, "paired": {...},
+        "routing": RoutingSweep.as_dict()}`` (the last two with two policies; routing where the plan has ``C``).
+    """
+    import torch
+
+    from torchrl_crit.core.estimate import failure_rate, paired_outcomes
+    from torchrl_crit.core.routing import sweep_routing_threshold
+    from torchrl_crit.core.weights import effective_sample_size
+
+    trials = plan.table["trial_id"].to_numpy(int)
+    log_weight = torch.as_tensor(plan.log_weight)
+    per_policy: dict[str, np.ndarray] = {}
+    for name, rows in outcomes.groupby("policy", sort=False):
+        by_trial = dict(zip(rows["trial_id"].astype(int), rows["failed"].astype(bool), strict=True))
+        missing = [int(t) for t in trials if t not in by_trial]
+        if missing:
+            raise ValueError(f"policy {name!r} has no outcome for trial(s) {missing[:10]}"
+                             f"{' ...' if len(missing) > 10 else ''}: record every trial of the plan first")
+        per_policy[str(name)] = np.array([by_trial[int(t)] for t in trials])
+    if not per_policy:
+        raise ValueError("no outcomes recorded")
+    report: dict[str, Any] = {"plan": {k: plan.settings[k] for k in ("num_trials", "num_candidates", "epsilon",
+                                                                      "guided", "seed")}, "policies": {}}
+    guided = bool(plan.settings.get("guided", True))
+    for name, failed in per_policy.items():
+        # uniform trials (every w = 1): the failure share with its exact Clopper-Pearson interval
+        est = failure_rate(torch.as_tensor(failed), log_weight if guided else None, confidence=confidence,
+                           n_boot=n_boot, seed=seed)
+        fail_lw = log_weight[torch.as_tensor(failed)]
+        report["policies"][name] = {"rate": est.rate, "low": est.low, "high": est.high, "trials": int(len(failed)),
+                                    "failures": int(failed.sum()),
+                                    "failure_ess": effective_sample_size(fail_lw) if len(fail_lw) else 0.0}
+    if len(per_policy) == 2:
+        (base_name, base), (new_name, new) = per_policy.items()
+        paired = paired_outcomes(torch.as_tensor(base), torch.as_tensor(new))
+        report["paired"] = {"base": base_name, "finetuned": new_name, **paired.as_dict()}
+        scores = plan.table["C"].to_numpy(float)
+        if np.isfinite(scores).all():
+            sweep = sweep_routing_threshold(scores, base, new, plan.log_weight, thresholds=thresholds)
+            report["routing"] = sweep.as_dict()
+    return report
