@@ -17,6 +17,7 @@ Usage:
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import time
 from pathlib import Path
 
@@ -64,8 +65,7 @@ def main() -> None:
     fit_features = configuration_features(workspace, fit_configs)
     fit_failed = rng.random(args.fit_trials) < failure_probability(fit_features)
     model = make_criticality_model("real_robot")
-    config = get_preset("real_robot").fit
-    config.progress = False
+    config = dataclasses.replace(get_preset("real_robot").fit, progress=False)
     start = time.perf_counter()
     fitted = fit_criticality(model, torch.as_tensor(fit_features, dtype=torch.float32),
                              torch.as_tensor(fit_failed, dtype=torch.float32), config=config)

@@ -30,4 +30,5 @@ lazy_exports(globals(), {
                                 "load_plan", "sample_candidates", "write_plan", "write_plan_sheet"],
     "lerobot_ext.trials.outcomes": ["OUTCOMES", "estimate_trials", "outcomes_from_flags", "read_outcomes",
                                     "record_interactive", "write_outcomes"],
+    "lerobot_ext.trials.criticality": ["fit_trial_criticality"],
 })

@@ -270,3 +270,53 @@ def test_two_policies_on_one_plan_give_paired_counts_and_a_routing_sweep():
     assert report["policies"]["ft"]["rate"] <= report["policies"]["base"]["rate"]
     assert report["routing"]["failure_rate"] <= min(report["policies"]["base"]["rate"],
                                                     report["policies"]["ft"]["rate"]) + 1e-12
+
+
+@pytest.mark.slow
+def test_crit_trials_cycle_features_fit_plan_record_estimate(tmp_path, monkeypatch):
+    # the whole operator cycle through the CLI: a synthetic recording -> features -> labels from the simulated
+    # operator -> fit -> plan -> outcomes of two policies -> estimate (report.md, report.json, routing.png)
+    import pandas as pd
+    import yaml
+
+    rng = np.random.default_rng(2)
+    scenes = [random_scene(rng, occlusion_prob=0.0) for _ in range(40)]
+    _, truths = write_synthetic_dataset(tmp_path / "rec", scenes, seed=2)
+    assert crit_trials(["features", "--dataset", str(tmp_path / "rec"), "--out", str(tmp_path / "f.csv"),
+                        "--no-overlays", "--no-progress"]) == 0
+    failed = operator_failure_probability(truths) > 0.5
+    failed[:3] = True  # both outcomes among the labels
+    pd.DataFrame({"episode_index": range(40), "outcome": np.where(failed, "failure", "success")}).to_csv(
+        tmp_path / "labels.csv", index=False)
+    assert crit_trials(["fit", "--features", str(tmp_path / "f.csv"), "--labels", str(tmp_path / "labels.csv"),
+                        "--out", str(tmp_path / "crit.pt"), "--no-progress"]) == 0
+    (tmp_path / "ws.yaml").write_text(yaml.safe_dump({"plate_x": [40, 280], "plate_y": [40, 200],
+                                                      "banana_x": [40, 280], "banana_y": [40, 200],
+                                                      "banana_length": 60, "min_separation": 70}))
+    plan_dir = tmp_path / "plan"
+    assert crit_trials(["plan", "--model", str(tmp_path / "crit.pt"), "--workspace", str(tmp_path / "ws.yaml"),
+                        "--out", str(plan_dir), "--trials", "30", "--candidates", "2000",
+                        "--sheet-format", "png"]) == 0
+    plan = load_plan(plan_dir)
+    assert (plan_dir / "sheet.png").exists() and len(plan.table) == 30 and plan.settings["guided"]
+    features = plan.table[[c for c in plan.table if c.startswith("f_")]].to_numpy()
+    base = np.random.default_rng(0).random(30) < operator_failure_probability(features)
+    rows = [{"trial_id": t, "policy": p, "outcome": "failure" if f else "success"}
+            for p, flags in (("base", base), ("ft", base & (np.arange(30) % 2 == 0)))
+            for t, f in zip(range(1, 31), flags, strict=True)]
+    pd.DataFrame(rows).to_csv(tmp_path / "outcomes.csv", index=False)
+    assert crit_trials(["estimate", "--plan", str(plan_dir), "--outcomes", str(tmp_path / "outcomes.csv"),
+                        "--out", str(tmp_path / "report")]) == 0
+    report = (tmp_path / "report" / "report.md").read_text()
+    assert "| base |" in report and "| ft |" in report and "McNemar" in report
+    assert (tmp_path / "report" / "routing.png").exists()
+    # bad input: a workspace with low > high, outcomes for an unknown trial -> clear errors, nothing written
+    (tmp_path / "bad.yaml").write_text("plate_x: [280, 40]\nplate_y: [40, 200]\nbanana_x: [40, 280]\n"
+                                       "banana_y: [40, 200]\n")
+    with pytest.raises(SystemExit, match="plate_x must be a finite"):
+        crit_trials(["plan", "--uniform", "--workspace", str(tmp_path / "bad.yaml"), "--out", str(tmp_path / "p2")])
+    (tmp_path / "bad.csv").write_text("trial_id,policy,outcome\n31,base,success\n")
+    with pytest.raises(SystemExit, match="row 2: trial 31 is not in the plan"):
+        crit_trials(["estimate", "--plan", str(plan_dir), "--outcomes", str(tmp_path / "bad.csv"),
+                     "--out", str(tmp_path / "r2")])
+    assert not (tmp_path / "p2").exists() and not (tmp_path / "r2").exists()

@@ -4,6 +4,7 @@
 - :mod:`~lerobot_ext.trials.synthetic`: frames with known poses, written into a LeRobotDataset;
 - :mod:`~lerobot_ext.trials.plan`: candidate configurations, the eps-mixture draw of trials, plan files;
 - :mod:`~lerobot_ext.trials.outcomes`: recorded outcomes (validated, interactive), the IS estimate;
+- :mod:`~lerobot_ext.trials.criticality`: the ``real_robot`` preset fitted on features and outcomes;
 - :mod:`~lerobot_ext.trials.cli`: ``crit-trials``.
 """
 
@@ -18,4 +19,5 @@ lazy_exports(globals(), {
                                 "load_plan", "sample_candidates", "write_plan", "write_plan_sheet"],
     "lerobot_ext.trials.outcomes": ["OUTCOMES", "estimate_trials", "outcomes_from_flags", "read_outcomes",
                                     "record_interactive", "write_outcomes"],
+    "lerobot_ext.trials.criticality": ["fit_trial_criticality"],
 })

@@ -1,12 +1,22 @@
-"""``crit-trials``: the real-robot trial tools, one subcommand per step.
+"""``crit-trials``: the real-robot trial tools, one subcommand per step, in order.
 
-``crit-trials features``: the 8-D scene features of the first RGB frame of every episode of a
-LeRobotDataset (``--dataset ROOT --image-key KEY``), or of every PNG/JPEG file of a folder
-(``--images DIR``), into a CSV table (``--out``) with one overlay PNG per frame.
+- ``features``: the 8-D scene features of the first RGB frame of every episode of a LeRobotDataset
+  (``--dataset ROOT --image-key KEY``), or of every PNG/JPEG file of a folder (``--images DIR``), into
+  a CSV table (``--out``) with one overlay PNG per frame;
+- ``fit``: the ``real_robot`` criticality preset on a features table and a labels CSV (key, outcome);
+- ``plan``: 10,000 candidate configurations from a workspace (YAML: the fields of ``Workspace``),
+  scored, 100 trials drawn by the eps-mixture (with replacement), ``plan.csv`` + ``plan.json`` + a sheet;
+- ``record``: the operator's outcomes, asked trial by trial (saved after every answer, resumable);
+- ``estimate``: the IS failure rate per policy, paired counts and the tau sweep for two, as
+  ``report.md`` + ``report.json`` (+ ``routing.png``).
 
 Examples:
     crit-trials features --dataset data/banana --image-key observation.images.front --out features.csv
     crit-trials features --images frames/ --out features.csv --overlays overlays/
+    crit-trials fit --features features.csv --labels labels.csv --out crit.pt
+    crit-trials plan --model crit.pt --workspace workspace.yaml --out plan/
+    crit-trials record --plan plan/ --outcomes outcomes.csv --policy base
+    crit-trials estimate --plan plan/ --outcomes outcomes.csv --out report/
 """
 
 from __future__ import annotations
@@ -72,6 +82,129 @@ def _features(args: argparse.Namespace) -> int:
     return 0 if len(missing) < len(table) else 1
 
 
+def _read_csv(path: Path, what: str):
+    import pandas as pd
+
+    if not path.exists():
+        raise SystemExit(f"crit-trials: no {what} file {path}")
+    return pd.read_csv(path, keep_default_na=False, na_values={c: [""] for c in ("plate_x",)})
+
+
+def _fit(args: argparse.Namespace) -> int:
+    from lerobot_ext.trials.criticality import fit_trial_criticality
+    from torchrl_crit.core.fit import save_criticality
+
+    if args.out.exists() and not args.force:
+        raise SystemExit(f"crit-trials fit: {args.out} exists; pass --force to replace it")
+    features, labels = _read_csv(args.features, "features"), _read_csv(args.labels, "labels")
+    features["found"] = features["found"].astype(str).str.lower().isin(["true", "1"])
+    try:
+        model, metadata = fit_trial_criticality(features, labels, key=args.key, seed=args.seed,
+                                                progress=not args.no_progress)
+    except ValueError as err:
+        raise SystemExit(f"crit-trials fit: {err}") from err
+    save_criticality(model, args.out, metadata=metadata)
+    print(f"fitted on {metadata['rows']} rows ({metadata['failures']} failures), val AP "
+          f"{metadata['val_metrics'].get('average_precision', float('nan')):.3f} -> {args.out}")
+    if metadata["left_out_not_found"]:
+        print(f"  left out (features not found): {metadata['left_out_not_found']}")
+    return 0
+
+
+def _plan(args: argparse.Namespace) -> int:
+    import yaml
+
+    from lerobot_ext.trials.plan import Workspace, draw_plan, write_plan, write_plan_sheet
+    from torchrl_crit.core.fit import load_criticality
+
+    if not args.workspace.exists():
+        raise SystemExit(f"crit-trials plan: no workspace file {args.workspace}")
+    try:
+        workspace = Workspace(**(yaml.safe_load(args.workspace.read_text()) or {}))
+    except (TypeError, ValueError) as err:
+        raise SystemExit(f"crit-trials plan: {args.workspace}: {err}") from err
+    model = None
+    if not args.uniform:
+        if args.model is None:
+            raise SystemExit("crit-trials plan: give --model (a crit-trials fit checkpoint) or --uniform")
+        model, _ = load_criticality(args.model)
+    plan = draw_plan(model, workspace, num_trials=args.trials, num_candidates=args.candidates,
+                     epsilon=args.epsilon, seed=args.seed)
+    try:
+        write_plan(plan, args.out, force=args.force)
+    except FileExistsError as err:
+        raise SystemExit(f"crit-trials plan: {err}") from err
+    sheet = write_plan_sheet(plan, args.out / f"sheet.{args.sheet_format}")
+    print(f"{args.trials} trials of {args.candidates} candidates -> {args.out / 'plan.csv'}, sheet {sheet}")
+    return 0
+
+
+def _record(args: argparse.Namespace) -> int:
+    from lerobot_ext.trials.outcomes import record_interactive
+    from lerobot_ext.trials.plan import load_plan
+
+    try:
+        plan = load_plan(args.plan)
+        record_interactive(plan, args.outcomes, policy=args.policy)
+    except (FileNotFoundError, ValueError) as err:
+        raise SystemExit(f"crit-trials record: {err}") from err
+    return 0
+
+
+def _estimate(args: argparse.Namespace) -> int:
+    import json
+
+    from lerobot_ext.trials.outcomes import estimate_trials, read_outcomes
+    from lerobot_ext.trials.plan import load_plan
+    from torchrl_crit.core.io import atomic_write_json
+
+    try:
+        plan = load_plan(args.plan)
+        report = estimate_trials(plan, read_outcomes(args.outcomes, plan), seed=args.seed)
+    except (FileNotFoundError, ValueError) as err:
+        raise SystemExit(f"crit-trials estimate: {err}") from err
+    args.out.mkdir(parents=True, exist_ok=True)
+    atomic_write_json(args.out / "report.json", report)
+    lines = [f"# Trial report: {args.plan}", "",
+             f"{plan.settings['num_trials']} trials from {plan.settings['num_candidates']} candidates, "
+             f"{'guided (eps ' + str(plan.settings['epsilon']) + ')' if plan.settings['guided'] else 'uniform'}.", "",
+             "| policy | failures / trials | failure rate [95% CI] | failure ESS |", "|---|---|---|---|"]
+    for name, est in report["policies"].items():
+        lines.append(f"| {name} | {est['failures']} / {est['trials']} | {est['rate']:.4g} "
+                     f"[{est['low']:.4g}, {est['high']:.4g}] | {est['failure_ess']:.1f} |")
+    if "paired" in report:
+        p = report["paired"]
+        lines += ["", f"Paired ({p['base']} -> {p['finetuned']}): F->S {p['fail_to_success']}, "
+                  f"S->F {p['success_to_fail']}, McNemar p = {p['p_value']:.3g}."]
+    if "routing" in report:
+        r = report["routing"]
+        lines += ["", f"Routing (to {report['paired']['finetuned']} where C >= tau): best tau {r['tau']:.3g}, "
+                  f"routed failure rate {r['failure_rate']:.4g} (![sweep](routing.png))."]
+        import matplotlib
+
+        matplotlib.use("Agg", force=False)
+        import matplotlib.pyplot as plt
+
+        fig, ax = plt.subplots(figsize=(4.5, 3))
+        ax.plot(r["thresholds"], r["failure_rates"], marker="o", ms=3)
+        ax.axhline(r["base_failure_rate"], ls="--", c="gray", label="base")
+        ax.axhline(r["finetuned_failure_rate"], ls=":", c="k", label="finetuned")
+        ax.set_xlabel("tau")
+        ax.set_ylabel("routed failure rate (IS)")
+        ax.legend(fontsize=7)
+        fig.tight_layout()
+        tmp = args.out / "routing.tmp.png"
+        fig.savefig(tmp, dpi=110)
+        plt.close(fig)
+        os.replace(tmp, args.out / "routing.png")
+    tmp = args.out / "report.md.tmp"
+    tmp.write_text("\n".join(lines) + "\n")
+    os.replace(tmp, args.out / "report.md")
+    print("\n".join(lines[4:]))
+    print(json.dumps({k: v["rate"] for k, v in report["policies"].items()}), f"-> {args.out}")
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     """Entry point of ``crit-trials``; returns the exit status."""
     parser = argparse.ArgumentParser(prog="crit-trials", description=__doc__,
@@ -93,9 +226,38 @@ def main(argv: list[str] | None = None) -> int:
     feats.add_argument("--stem-max-value", type=int, default=None, help="V at most this: the stem's dark patch")
     feats.add_argument("--force", action="store_true", help="replace an existing --out")
     feats.add_argument("--no-progress", action="store_true")
+    fit = sub.add_parser("fit", help="fit the real_robot criticality preset on features + labels")
+    fit.add_argument("--features", type=Path, required=True, help="a crit-trials features table")
+    fit.add_argument("--labels", type=Path, required=True, help="CSV: the features' key column and outcome")
+    fit.add_argument("--key", default=None, help="join column (default: the features table's first)")
+    fit.add_argument("--out", type=Path, required=True, help="checkpoint (.pt)")
+    fit.add_argument("--seed", type=int, default=0)
+    fit.add_argument("--force", action="store_true")
+    fit.add_argument("--no-progress", action="store_true")
+    plan = sub.add_parser("plan", help="draw a criticality-guided trial plan")
+    plan.add_argument("--model", type=Path, default=None, help="a crit-trials fit checkpoint")
+    plan.add_argument("--uniform", action="store_true", help="uniform trials (q = P), the Monte Carlo control")
+    plan.add_argument("--workspace", type=Path, required=True, help="YAML with the fields of Workspace")
+    plan.add_argument("--out", type=Path, required=True, help="folder for plan.csv, plan.json, the sheet")
+    plan.add_argument("--trials", type=int, default=100)
+    plan.add_argument("--candidates", type=int, default=10_000)
+    plan.add_argument("--epsilon", type=float, default=0.1)
+    plan.add_argument("--seed", type=int, default=0)
+    plan.add_argument("--sheet-format", choices=("png", "pdf"), default="pdf")
+    plan.add_argument("--force", action="store_true", help="replace a plan in --out")
+    record = sub.add_parser("record", help="enter outcomes trial by trial (saved after each, resumable)")
+    record.add_argument("--plan", type=Path, required=True)
+    record.add_argument("--outcomes", type=Path, required=True)
+    record.add_argument("--policy", default="policy")
+    estimate = sub.add_parser("estimate", help="IS failure rate, paired counts and tau sweep")
+    estimate.add_argument("--plan", type=Path, required=True)
+    estimate.add_argument("--outcomes", type=Path, required=True)
+    estimate.add_argument("--out", type=Path, required=True, help="report folder")
+    estimate.add_argument("--seed", type=int, default=0, help="bootstrap seed")
     args = parser.parse_args(argv)
-    if args.command == "features":
-        return _features(args)
+    commands = {"features": _features, "fit": _fit, "plan": _plan, "record": _record, "estimate": _estimate}
+    if args.command in commands:
+        return commands[args.command](args)
     raise AssertionError(args.command)  # argparse rejects other commands
 
 
