@@ -31,4 +31,5 @@ lazy_exports(globals(), {
     "lerobot_ext.trials.outcomes": ["OUTCOMES", "estimate_trials", "outcomes_from_flags", "read_outcomes",
                                     "record_interactive", "write_outcomes"],
     "lerobot_ext.trials.criticality": ["fit_trial_criticality"],
+    "lerobot_ext.trials.curate": ["curate_trial_episodes"],
 })

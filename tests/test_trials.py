@@ -310,6 +310,14 @@ def test_crit_trials_cycle_features_fit_plan_record_estimate(tmp_path, monkeypat
     report = (tmp_path / "report" / "report.md").read_text()
     assert "| base |" in report and "| ft |" in report and "McNemar" in report
     assert (tmp_path / "report" / "routing.png").exists()
+    # the base policy's successful trials (recorded as episodes 0..29 here) -> a curated dataset, failures kept out
+    pd.DataFrame({"trial_id": range(1, 31), "episode_index": range(30)}).to_csv(tmp_path / "eps.csv", index=False)
+    assert crit_trials(["curate", "--dataset", str(tmp_path / "rec"), "--plan", str(plan_dir), "--outcomes",
+                        str(tmp_path / "outcomes.csv"), "--episodes", str(tmp_path / "eps.csv"),
+                        "--out", str(tmp_path / "cur"), "--repo-id", "local/rec_crit", "--policy", "base"]) == 0
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    assert LeRobotDataset("local/rec_crit", root=tmp_path / "cur").meta.total_episodes == int((~base).sum())
     # bad input: a workspace with low > high, outcomes for an unknown trial -> clear errors, nothing written
     (tmp_path / "bad.yaml").write_text("plate_x: [280, 40]\nplate_y: [40, 200]\nbanana_x: [40, 280]\n"
                                        "banana_y: [40, 200]\n")
@@ -320,3 +328,37 @@ def test_crit_trials_cycle_features_fit_plan_record_estimate(tmp_path, monkeypat
         crit_trials(["estimate", "--plan", str(plan_dir), "--outcomes", str(tmp_path / "bad.csv"),
                      "--out", str(tmp_path / "r2")])
     assert not (tmp_path / "p2").exists() and not (tmp_path / "r2").exists()
+
+
+@pytest.mark.slow
+def test_curated_trial_episodes_hold_successes_only(tmp_path):
+    # one recorded episode per trial; the curated dataset (for lerobot-crit-train) keeps the successes, with the
+    # plan's weights in its manifest, and hands the failures back for the criticality refit
+    import json
+
+    import pandas as pd
+
+    from lerobot_ext.selection import MANIFEST_NAME
+    from lerobot_ext.trials.curate import curate_trial_episodes
+
+    plan = draw_plan(DistanceModel(), WORKSPACE, num_trials=6, num_candidates=1_000, seed=8)
+    rng = np.random.default_rng(3)
+    dataset, _ = write_synthetic_dataset(tmp_path / "rec", [random_scene(rng) for _ in range(6)], seed=3)
+    failed = np.array([False, True, False, False, True, False])
+    outcomes = outcomes_from_flags(plan, failed)
+    episodes = pd.DataFrame({"trial_id": range(1, 7), "episode_index": [5, 4, 3, 2, 1, 0]})
+    curated, failures = curate_trial_episodes(dataset, plan, outcomes, episodes, tmp_path / "cur",
+                                              repo_id="local/banana_crit")
+    assert failures == [1, 4] and curated.meta.total_episodes == 4
+    manifest = json.loads((tmp_path / "cur" / "meta" / MANIFEST_NAME).read_text())
+    kept = sorted(e["episode_index"] for e in manifest["episodes"])
+    assert kept == [0, 2, 3, 5] and not set(kept) & set(failures)
+    weight = {e["episode_index"]: e["weight"] for e in manifest["episodes"]}
+    assert weight[5] == pytest.approx(float(plan.table.loc[0, "w"]))
+    with pytest.raises(ValueError, match="no trial of 'policy' succeeded"):
+        curate_trial_episodes(dataset, plan, outcomes_from_flags(plan, np.ones(6, bool)), episodes,
+                              tmp_path / "cur2", repo_id="local/banana_crit2")
+    with pytest.raises(ValueError, match="more than one trial"):
+        curate_trial_episodes(dataset, plan, outcomes, episodes.assign(episode_index=[0, 0, 1, 2, 3, 4]),
+                              tmp_path / "cur3", repo_id="local/banana_crit3")
+    assert not (tmp_path / "cur2").exists() and not (tmp_path / "cur3").exists()

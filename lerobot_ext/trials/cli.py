@@ -1,4 +1,4 @@
-"""``crit-trials``: the real-robot trial tools, one subcommand per step, in order.
+r"""``crit-trials``: the real-robot trial tools, one subcommand per step, in order.
 
 - ``features``: the 8-D scene features of the first RGB frame of every episode of a LeRobotDataset
   (``--dataset ROOT --image-key KEY``), or of every PNG/JPEG file of a folder (``--images DIR``), into
@@ -8,7 +8,9 @@
   scored, 100 trials drawn by the eps-mixture (with replacement), ``plan.csv`` + ``plan.json`` + a sheet;
 - ``record``: the operator's outcomes, asked trial by trial (saved after every answer, resumable);
 - ``estimate``: the IS failure rate per policy, paired counts and the tau sweep for two, as
-  ``report.md`` + ``report.json`` (+ ``routing.png``).
+  ``report.md`` + ``report.json`` (+ ``routing.png``);
+- ``curate``: the successful trials' recorded episodes as a curated LeRobotDataset for
+  ``lerobot-crit-train`` (failed ones never go to behaviour cloning: they are for ``fit``).
 
 Examples:
     crit-trials features --dataset data/banana --image-key observation.images.front --out features.csv
@@ -17,6 +19,8 @@ Examples:
     crit-trials plan --model crit.pt --workspace workspace.yaml --out plan/
     crit-trials record --plan plan/ --outcomes outcomes.csv --policy base
     crit-trials estimate --plan plan/ --outcomes outcomes.csv --out report/
+    crit-trials curate --dataset data/trials --plan plan/ --outcomes outcomes.csv --episodes episodes.csv \
+        --out data/trials_curated --repo-id me/trials_curated
 """
 
 from __future__ import annotations
@@ -205,6 +209,28 @@ def _estimate(args: argparse.Namespace) -> int:
     return 0
 
 
+def _curate(args: argparse.Namespace) -> int:
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    from lerobot_ext.trials.curate import curate_trial_episodes
+    from lerobot_ext.trials.outcomes import read_outcomes
+    from lerobot_ext.trials.plan import load_plan
+
+    if not (args.dataset / "meta" / "info.json").exists():
+        raise SystemExit(f"crit-trials curate: {args.dataset} is not a LeRobotDataset root (no meta/info.json)")
+    try:
+        plan = load_plan(args.plan)
+        outcomes = read_outcomes(args.outcomes, plan)
+        dataset = LeRobotDataset(f"local/{args.dataset.name}", root=args.dataset)
+        curated, failed = curate_trial_episodes(dataset, plan, outcomes, _read_csv(args.episodes, "episodes"),
+                                                args.out, repo_id=args.repo_id, policy=args.policy)
+    except (FileNotFoundError, ValueError) as err:
+        raise SystemExit(f"crit-trials curate: {err}") from err
+    print(f"{curated.meta.total_episodes} successful trial episodes -> {args.out} (lerobot-crit-train); "
+          f"{len(failed)} failed episodes kept out of BC, for the criticality refit: {failed}")
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     """Entry point of ``crit-trials``; returns the exit status."""
     parser = argparse.ArgumentParser(prog="crit-trials", description=__doc__,
@@ -254,8 +280,17 @@ def main(argv: list[str] | None = None) -> int:
     estimate.add_argument("--outcomes", type=Path, required=True)
     estimate.add_argument("--out", type=Path, required=True, help="report folder")
     estimate.add_argument("--seed", type=int, default=0, help="bootstrap seed")
+    curate = sub.add_parser("curate", help="the successful trials' episodes as a curated dataset (failures: refit only)")
+    curate.add_argument("--dataset", type=Path, required=True, help="the recording (LeRobotDataset root)")
+    curate.add_argument("--plan", type=Path, required=True)
+    curate.add_argument("--outcomes", type=Path, required=True)
+    curate.add_argument("--episodes", type=Path, required=True, help="CSV: trial_id, episode_index [, policy]")
+    curate.add_argument("--out", type=Path, required=True, help="root of the curated dataset (new)")
+    curate.add_argument("--repo-id", required=True, help="the curated dataset's repo id")
+    curate.add_argument("--policy", default=None)
     args = parser.parse_args(argv)
-    commands = {"features": _features, "fit": _fit, "plan": _plan, "record": _record, "estimate": _estimate}
+    commands = {"features": _features, "fit": _fit, "plan": _plan, "record": _record, "estimate": _estimate,
+                "curate": _curate}
     if args.command in commands:
         return commands[args.command](args)
     raise AssertionError(args.command)  # argparse rejects other commands
