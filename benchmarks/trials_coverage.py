@@ -10,7 +10,7 @@ on the same budget with the exact Clopper-Pearson interval. Reports coverage of 
 200,000-configuration Monte Carlo of the rule) and the mean CI width per arm. Writes a JSON.
 
 Usage:
-    python benchmarks/trials_coverage.py [--reps 300] [--trials 100] [--fit-trials 2000] [--seed 0] \\
+    python benchmarks/trials_coverage.py [--reps 300] [--trials 100] [--fit-trials 2000] [--epsilon 0.1] [--seed 0] \\
         [--out benchmarks/results/trials_coverage.json]
 """
 
@@ -37,6 +37,7 @@ def main() -> None:
     parser.add_argument("--reps", type=int, default=300)
     parser.add_argument("--trials", type=int, default=100)
     parser.add_argument("--fit-trials", type=int, default=2000)
+    parser.add_argument("--epsilon", type=float, default=0.1, help="mixture weight of P (the paper: 0.1)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results" / "trials_coverage.json")
     args = parser.parse_args()
@@ -75,7 +76,8 @@ def main() -> None:
                                                "uniform": {"rate": [], "low": [], "high": []}}
     for rep in tqdm(range(args.reps), desc="plan -> record -> estimate"):
         for arm, arm_model in (("guided", model), ("uniform", None)):
-            plan = draw_plan(arm_model, workspace, num_trials=args.trials, seed=args.seed * 100_000 + rep)
+            plan = draw_plan(arm_model, workspace, num_trials=args.trials, epsilon=args.epsilon,
+                             seed=args.seed * 100_000 + rep)
             features = plan.table[[c for c in plan.table if c.startswith("f_")]].to_numpy()
             failed = np.random.default_rng([args.seed, rep, arm == "guided"]).random(len(features)) \
                 < failure_probability(features)
@@ -92,7 +94,7 @@ def main() -> None:
     record = {"what": "coverage of the truth and CI width of crit-trials' estimate vs uniform trials, simulated operator",
               "truth": truth, "reps": args.reps, "trials": args.trials, "fit_trials": args.fit_trials,
               "fit_failures": int(fit_failed.sum()), "fit_val_metrics": fitted.val_metrics,
-              "fit_seconds": fit_seconds, "seed": args.seed, "arms": summary}
+              "fit_seconds": fit_seconds, "epsilon": args.epsilon, "seed": args.seed, "arms": summary}
     atomic_write_json(args.out, record)
     print({arm: {k: round(v, 4) for k, v in s.items()} for arm, s in summary.items()}, "truth", round(truth, 4))
 

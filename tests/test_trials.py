@@ -35,22 +35,27 @@ def without_plate(frame):
     return out
 
 
-def test_features_recover_known_poses_within_3_px_on_95_percent_of_frames():
-    # 200 scenes: random poses, yaw, bend, lighting (0.8-1.15 x, gradient <= 12%), noise 2-6, a finger over
-    # the plate in ~25%; found + all 4 points within 3 px on >= 95% of frames, the rest reported
+@pytest.mark.slow
+def test_features_recover_known_poses_within_3_px_on_95_percent_of_frames(tmp_path):
+    # 200 scenes written into a LeRobotDataset (one episode each): random poses, yaw, bend, lighting (0.8-1.15 x,
+    # gradient <= 12%), noise 2-6, a finger over the plate in ~25%; read back through the dataset path of
+    # crit-trials features: all 4 points within 3 px on >= 95% of frames, the rest reported
+    from lerobot_ext.trials.features import dataset_first_frames, features_table
+
     rng = np.random.default_rng(0)
-    within, not_found, occluded = 0, [], 0
-    for _ in range(200):
-        spec = random_scene(rng)
-        occluded += spec.occlusion
-        frame, truth = render_scene(spec, rng)
-        found = extract_features(frame)
-        if not found.found:
-            assert found.error and np.isnan(found.values[4:]).all()  # a reason, never a silent zero
-            not_found.append(found.error)
+    scenes = [random_scene(rng) for _ in range(200)]
+    dataset, truths = write_synthetic_dataset(tmp_path / "synthetic", scenes, frames_per_episode=1, seed=0)
+    table = features_table(dataset_first_frames(dataset, "observation.images.front"), progress=False)
+    assert table["episode_index"].tolist() == list(range(200))
+    within, not_found = 0, []
+    for (_, row), truth in zip(table.iterrows(), truths, strict=True):
+        values = row[list(FEATURE_NAMES)].to_numpy(float)
+        if not row["found"]:
+            assert row["error"] and np.isnan(values[4:]).all()  # a reason, never a silent zero
+            not_found.append(row["error"])
             continue
-        within += bool(point_errors(found.values, truth).max() < 3.0)
-    assert 30 <= occluded <= 70
+        within += bool(point_errors(values, truth).max() < 3.0)
+    assert 30 <= sum(s.occlusion for s in scenes) <= 70
     assert within >= 190, (within, not_found)
     assert len(not_found) <= 5, not_found
 
