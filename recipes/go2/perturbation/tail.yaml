@@ -1,8 +1,8 @@
 # The naturalistic-tail regime of the Go2 recipe: the paper's bumps, but large ones are rare under P
-# (crit-eval --recipe go2 perturbation=tail). Monte Carlo: 15 failures in 9,500 episodes, mu ~ 1.6e-3
-# (benchmarks/results/go2_tail_mc.json; not a reference; with the anatomy run 36 in 17,500, 2.1e-3).
-# IS does not beat Monte Carlo here either: 20 of 21 failures happen among the +-1 cm bumps that P
-# mostly draws, a background the bump size does not explain (benchmarks/README.md, Go2)
+# (crit-eval --recipe go2 perturbation=tail). With the stuck speed over one trot cycle (stuck_window 4):
+# Monte Carlo reference benchmarks/reference/go2_tail.json (~2.7e-3); 18 of 21 failures follow a bump
+# >= 0.056 m within 8 steps (9% under P; benchmarks/go2_failure_anatomy.py). IS at 900 + 2,900 episodes,
+# seed 0: relative half-width 0.76, no better than Monte Carlo (benchmarks/README.md, Go2)
 points_per_dim: 10          # 10^4 = 10,000 bumps (cx, cy, radius, height) over [-1, 1]^4, as the paper
 forward_range: [0.1, 0.8]   # metres ahead of the base (the paper's ranges)
 lateral_range: [-0.30, 0.30]
