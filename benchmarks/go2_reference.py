@@ -43,8 +43,6 @@ def recipe_settings(perturbation: str, overrides: list[str], env_overrides: list
     """The env, perturbation and criticality groups of the go2 recipe with ``key=value`` overrides
     applied to the perturbation group and ``env_overrides`` to the env's terrain settings (fields of
     ``Go2TerrainConfig``; YAML values), as plain dicts."""
-    import dataclasses
-
     import yaml
     from omegaconf import OmegaConf
 

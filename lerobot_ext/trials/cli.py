@@ -26,19 +26,10 @@ Examples:
 from __future__ import annotations
 
 import argparse
-import os
 import sys
 from pathlib import Path
 
 __all__ = ["main"]
-
-
-def _write_csv(table, path: Path) -> None:
-    """The table as CSV, written to a temp file and renamed (never half-written)."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    table.to_csv(tmp, index=False)
-    os.replace(tmp, path)
 
 
 def _features(args: argparse.Namespace) -> int:
@@ -78,7 +69,9 @@ def _features(args: argparse.Namespace) -> int:
     overlays = args.overlays if args.overlays is not None else args.out.with_name(args.out.stem + "_overlays")
     table = features_table(frames, config, overlay_dir=None if args.no_overlays else overlays,
                            progress=not args.no_progress)
-    _write_csv(table, args.out)
+    from torchrl_crit.core.io import atomic_write_text
+
+    atomic_write_text(args.out, table.to_csv(index=False))
     missing = table[~table["found"]]
     print(f"{len(table)} frames, {len(missing)} with an object not found -> {args.out}")
     for _, row in missing.iterrows():
@@ -91,7 +84,7 @@ def _read_csv(path: Path, what: str):
 
     if not path.exists():
         raise SystemExit(f"crit-trials: no {what} file {path}")
-    return pd.read_csv(path, keep_default_na=False, na_values={c: [""] for c in ("plate_x",)})
+    return pd.read_csv(path)  # a features table's missing values (objects not found) read back as NaN
 
 
 def _fit(args: argparse.Namespace) -> int:
@@ -160,7 +153,7 @@ def _estimate(args: argparse.Namespace) -> int:
 
     from lerobot_ext.trials.outcomes import estimate_trials, read_outcomes
     from lerobot_ext.trials.plan import load_plan
-    from torchrl_crit.core.io import atomic_write_json
+    from torchrl_crit.core.io import atomic_path, atomic_write_json, atomic_write_text
 
     try:
         plan = load_plan(args.plan)
@@ -197,13 +190,10 @@ def _estimate(args: argparse.Namespace) -> int:
         ax.set_ylabel("routed failure rate (IS)")
         ax.legend(fontsize=7)
         fig.tight_layout()
-        tmp = args.out / "routing.tmp.png"
-        fig.savefig(tmp, dpi=110)
+        with atomic_path(args.out / "routing.png") as tmp:
+            fig.savefig(tmp, dpi=110, format="png")
         plt.close(fig)
-        os.replace(tmp, args.out / "routing.png")
-    tmp = args.out / "report.md.tmp"
-    tmp.write_text("\n".join(lines) + "\n")
-    os.replace(tmp, args.out / "report.md")
+    atomic_write_text(args.out / "report.md", "\n".join(lines) + "\n")
     print("\n".join(lines[4:]))
     print(json.dumps({k: v["rate"] for k, v in report["policies"].items()}), f"-> {args.out}")
     return 0

@@ -22,13 +22,14 @@ features are NaN), never a zero.
 from __future__ import annotations
 
 import math
-import os
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
+
+from torchrl_crit.core.io import atomic_path
 
 if TYPE_CHECKING:
     import pandas as pd
@@ -242,7 +243,6 @@ def write_overlay(path: str | Path, image: Any, features: FrameFeatures) -> None
     """
     import cv2
 
-    path = Path(path)
     bgr = cv2.cvtColor(_as_rgb_uint8(image), cv2.COLOR_RGB2BGR)
     for name, colour in (("plate", (0, 200, 0)), ("banana", (0, 220, 255)), ("stem", (40, 40, 200))):
         if name in features.masks:
@@ -254,11 +254,11 @@ def write_overlay(path: str | Path, image: Any, features: FrameFeatures) -> None
             cv2.circle(bgr, (round(float(x)), round(float(y))), 3, colour, -1)
     if features.error:
         cv2.putText(bgr, features.error[:80], (3, 12), cv2.FONT_HERSHEY_SIMPLEX, 0.33, (0, 0, 255), 1)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.stem + ".tmp.png")
-    if not cv2.imwrite(str(tmp), bgr):
-        raise OSError(f"could not write {tmp}")
-    os.replace(tmp, path)
+    ok, png = cv2.imencode(".png", bgr)
+    if not ok:
+        raise OSError(f"could not encode the overlay of {path} as PNG")
+    with atomic_path(path) as tmp:
+        tmp.write_bytes(png.tobytes())
 
 
 def features_table(frames: Iterable[tuple[dict[str, Any], Any]], config: FeatureConfig | None = None, *,

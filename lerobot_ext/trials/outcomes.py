@@ -17,7 +17,6 @@ p-value and the routed failure rate per ``tau`` (route to the second policy wher
 
 from __future__ import annotations
 
-import os
 from collections.abc import Callable
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -25,6 +24,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from lerobot_ext.trials.plan import TrialPlan
+from torchrl_crit.core.io import atomic_write_text
 
 if TYPE_CHECKING:
     import pandas as pd
@@ -102,11 +102,7 @@ def outcomes_from_flags(plan: TrialPlan, failed: Any, *, policy: str = "policy")
 
 def write_outcomes(table: pd.DataFrame, path: str | Path) -> None:
     """The outcomes as CSV (``trial_id``, ``policy``, ``outcome``), written to a temp file and renamed."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    table[["trial_id", "policy", "outcome"]].to_csv(tmp, index=False)
-    os.replace(tmp, path)
+    atomic_write_text(path, table[["trial_id", "policy", "outcome"]].to_csv(index=False))
 
 
 def record_interactive(plan: TrialPlan, path: str | Path, *, policy: str = "policy",

@@ -25,7 +25,6 @@ from __future__ import annotations
 import hashlib
 import json
 import math
-import os
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -33,6 +32,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from lerobot_ext.trials.features import FEATURE_NAMES
+from torchrl_crit.core.io import atomic_path, atomic_write_json, atomic_write_text
 
 if TYPE_CHECKING:
     import pandas as pd
@@ -206,25 +206,15 @@ def draw_plan(model: Any, workspace: Workspace, *, num_trials: int = 100, num_ca
     return TrialPlan(table=table, settings=settings)
 
 
-def _table_hash(table: pd.DataFrame) -> str:
-    return hashlib.sha256(table.to_csv(index=False, float_format="%.17g").encode()).hexdigest()
-
-
 def write_plan(plan: TrialPlan, folder: str | Path, *, force: bool = False) -> Path:
     """``plan.csv`` and ``plan.json`` (settings + the table's hash) in ``folder``, each written atomically."""
     folder = Path(folder)
     csv, meta = folder / "plan.csv", folder / "plan.json"
     if (csv.exists() or meta.exists()) and not force:
         raise FileExistsError(f"{folder} already holds a plan; choose another folder or pass force=True")
-    folder.mkdir(parents=True, exist_ok=True)
     text = plan.table.to_csv(index=False, float_format="%.17g")
-    tmp = csv.with_name(csv.name + ".tmp")
-    tmp.write_text(text)
-    os.replace(tmp, csv)
-    record = {**plan.settings, "table_sha256": hashlib.sha256(text.encode()).hexdigest()}
-    tmp = meta.with_name(meta.name + ".tmp")
-    tmp.write_text(json.dumps(record, indent=2))
-    os.replace(tmp, meta)
+    atomic_write_text(csv, text)
+    atomic_write_json(meta, {**plan.settings, "table_sha256": hashlib.sha256(text.encode()).hexdigest()})
     return csv
 
 
@@ -270,7 +260,6 @@ def write_plan_sheet(plan: TrialPlan, path: str | Path, *, image_size: tuple[int
     matplotlib.use("Agg", force=False)
     import matplotlib.pyplot as plt
 
-    path = Path(path)
     table = plan.table
     feats = table[[f"f_{n}" for n in FEATURE_NAMES]].to_numpy(float)
     if image_size is None:
@@ -292,9 +281,7 @@ def write_plan_sheet(plan: TrialPlan, path: str | Path, *, image_size: tuple[int
         ax.set_title(f"#{int(row['trial_id'])}", fontsize=7, pad=2)
     fig.suptitle("trial plan: plate (green), banana from its tip to the stem (arrow); image coordinates", fontsize=8)
     fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.stem + ".tmp" + path.suffix)
-    fig.savefig(tmp, dpi=120)
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, dpi=120, format=Path(path).suffix.lstrip(".") or "png")
     plt.close(fig)
-    os.replace(tmp, path)
-    return path
+    return Path(path)
