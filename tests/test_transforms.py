@@ -275,6 +275,36 @@ def test_rollout_log_weights_are_exact_and_accumulate():
     torch.testing.assert_close(td["next", keys.EPISODE_LOG_WEIGHT][done], td[keys.EPISODE_LOG_WEIGHT][done])
 
 
+def test_one_deviation_rollout_keeps_a_schedule_per_episode_and_the_mixture_weight():
+    steps = 4
+    env = TransformedEnv(SerialEnv(2, _inner), _crit(proposal=ProposalConfig.one_deviation(steps, epsilon=0.2)))
+    check_env_specs(env)
+    td = env.rollout(80, break_when_any_done=False)  # Hopper falls within ~20 random steps: partial resets
+    done = td["next", "done"].squeeze(-1)
+    assert int(done.sum()) >= 4
+    for row in range(2):
+        episode = td[row]
+        starts = torch.ones(len(episode), dtype=torch.bool)
+        starts[1:] = done[row, :-1]
+        inverse, previous = None, (None, None)
+        for t in range(len(episode)):
+            step, slot = int(episode[keys.DRAW_STEP][t]), int(episode[keys.DEVIATION_STEP][t])
+            if starts[t]:
+                assert step == 0 and 0 <= slot < steps
+                inverse = 1.0
+            else:  # the schedule goes on across the other env's resets
+                assert (step, slot) == (previous[0] + 1, previous[1])
+            ratio = math.exp(-float(episode[keys.LOG_STEP_WEIGHT][t]))  # W^{-1} += (r - 1) / H for t < H
+            inverse += (ratio - 1.0) / steps if step < steps else 0.0
+            assert float(episode[keys.EPISODE_LOG_WEIGHT][t]) == pytest.approx(-math.log(inverse), abs=1e-9)
+            previous = (step, slot)
+    # the weight is bounded: W <= H / (eps min(T, H))
+    assert float(td["next", keys.EPISODE_LOG_WEIGHT][done].exp().max()) <= steps / 0.2 + 1e-9
+    # and without a one-deviation proposal the schedule is there, without a slot
+    td = _full().rollout(5)
+    assert td[keys.DRAW_STEP].tolist() == [0, 1, 2, 3, 4] and bool((td[keys.DEVIATION_STEP] == -1).all())
+
+
 def test_uniform_mode_weights_are_one_and_mode_switches_in_place():
     env = _full()
     td = env.rollout(30, break_when_any_done=False)

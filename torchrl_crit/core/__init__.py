@@ -1,6 +1,6 @@
 """The environment-free core of torchrl-crit: pure torch + tensordict, no simulator, no LeRobot.
 
-proposal (q and draws), weights (log W), criticality (models, presets, scoring), labels,
+proposal (q and draws), deviation (one deviation per episode), weights (log W), criticality (models, presets, scoring), labels,
 fit (training), estimate (failure rates), routing (threshold sweep), io (atomic writes).
 """
 
@@ -22,6 +22,11 @@ from torchrl_crit.core.criticality.value import (
     calibration_table,
     future_log_ratio,
     value_training_set,
+)
+from torchrl_crit.core.deviation import (
+    draw_deviation_slots,
+    one_deviation_log_weight,
+    sample_one_deviation,
 )
 from torchrl_crit.core.draw import PerturbationDraw, PerturbationSampler
 from torchrl_crit.core.estimate import (
@@ -108,6 +113,7 @@ __all__ = [
     "calibration_table",
     "cartesian_grid",
     "criticality_metrics",
+    "draw_deviation_slots",
     "draw_from_proposal",
     "effective_sample_size",
     "episode_log_weights",
@@ -127,11 +133,13 @@ __all__ = [
     "make_criticality_model",
     "mixture_proposal",
     "normalized_weights",
+    "one_deviation_log_weight",
     "paired_outcomes",
     "predict_proba",
     "right_pad",
     "best_threshold",
     "route",
+    "sample_one_deviation",
     "sample_proposal",
     "save_criticality",
     "score_candidates_naive",

@@ -21,6 +21,7 @@ import torch
 from torch import nn
 
 from torchrl_crit.core.criticality.scoring import CandidateScorer
+from torchrl_crit.core.deviation import one_deviation_log_weight, sample_one_deviation
 from torchrl_crit.core.proposal import (
     ProposalConfig,
     draw_uniform_natural,
@@ -145,6 +146,48 @@ class PerturbationSampler:
         return PerturbationDraw(self.space.candidates[sample.index], sample.index,
                                 scores.gather(-1, sample.index[:, None]).squeeze(-1), scores.amax(-1),
                                 sample.log_step_weight, prior + sample.log_step_weight)
+
+    def draw_one_deviation(self, state: torch.Tensor, proposal: ProposalConfig, *, draw_step: torch.Tensor,
+                           deviation_step: torch.Tensor, episode_log_weight: torch.Tensor | None = None,
+                           generator: torch.Generator | None = None) -> PerturbationDraw:
+        r"""One draw per row of the one-deviation proposal (:mod:`torchrl_crit.core.deviation`).
+
+        Row ``n`` draws from ``q`` if ``draw_step[n] == deviation_step[n]``, else from ``P``; every
+        row is scored (``r_t = q_t(i) / P(i)`` enters the weight at every step) and ``log W``
+        follows :math:`W_t^{-1} = W_{t-1}^{-1} + \mathbb 1[t < H] (r_t - 1) / H`.
+
+        Args:
+            state: criticality states ``[N, S]``.
+            proposal: a proposal with ``deviation_steps = H``.
+
+        Keyword Args:
+            draw_step: ``[N]`` index ``t`` of this draw in its episode (0 at reset).
+            deviation_step: ``[N]`` the episode's slot (:func:`~torchrl_crit.core.deviation.draw_deviation_slots`).
+            episode_log_weight: ``log W_{t-1}`` ``[N]`` (default zeros).
+            generator: seeded generator.
+
+        Returns:
+            A :class:`PerturbationDraw`; ``log_step_weight`` is ``log P(i) - log q(i)`` of the draw.
+        """
+        if proposal.deviation_steps is None:
+            raise ValueError("draw_one_deviation needs a proposal with deviation_steps set (e.g. "
+                             "ProposalConfig.one_deviation(horizon))")
+        if self.scorer is None or self.partition is not None:
+            raise ValueError("the one-deviation proposal scores every candidate at every step: give a criticality "
+                             "model and no cell partition (partition=None)")
+        rows = state.shape[0]
+        prior = (torch.zeros(rows, dtype=torch.float64, device=state.device) if episode_log_weight is None
+                 else episode_log_weight.reshape(-1).to(torch.float64))
+        draw_step, deviation_step = draw_step.reshape(-1), deviation_step.reshape(-1)
+        scores = self.scorer(state)  # [N, K] float32
+        q = proposal.proposal(scores.to(torch.float64), natural=self._natural)
+        sample = sample_one_deviation(q, natural=self._natural, deviate=draw_step == deviation_step,
+                                      generator=generator)
+        log_weight = one_deviation_log_weight(prior, sample.log_step_weight, draw_step < proposal.deviation_steps,
+                                              proposal.deviation_steps)
+        return PerturbationDraw(self.space.candidates[sample.index], sample.index,
+                                scores.gather(-1, sample.index[:, None]).squeeze(-1), scores.amax(-1),
+                                sample.log_step_weight, log_weight)
 
     def draw_natural(self, state: torch.Tensor | None, *, rows: int | None = None,
                      episode_log_weight: torch.Tensor | None = None,

@@ -22,6 +22,10 @@ PERTURBATION_INDEX = "perturbation_index"
 LOG_STEP_WEIGHT = "log_step_weight"
 #: Running ``log W = sum_t log w_t`` of the episode, reset at episode start.
 EPISODE_LOG_WEIGHT = "episode_log_weight"
+#: Index ``t`` of the state's draw in its episode (0 at reset), written by ``CriticalPerturbation``.
+DRAW_STEP = "draw_step"
+#: The episode's deviation slot under the one-deviation proposal (``-1``: none).
+DEVIATION_STEP = "deviation_step"
 #: Per-transition copy of its episode's final ``log W`` (what the replay sampler reads).
 EPISODE_FINAL_LOG_WEIGHT = "episode_final_log_weight"
 #: Binary outcome of an episode: 1 failure, 0 success.
@@ -35,6 +39,8 @@ __all__ = [
     "CRITICALITY",
     "CRITICALITY_INPUT",
     "CRITICALITY_LOGIT",
+    "DEVIATION_STEP",
+    "DRAW_STEP",
     "EPISODE_FINAL_LOG_WEIGHT",
     "EPISODE_LOG_WEIGHT",
     "FAILED",

@@ -37,9 +37,12 @@ __all__ = [
 ]
 
 #: Names of the criticality shaping functions ``kappa``: ``identity`` (``C / sum C``), ``exp``
-#: (``softmax(beta C)``) and ``value`` (``P V / sum P V``: the zero-variance shape when the
-#: scores are failure values ``V(s, a)``; equal to ``identity`` under a uniform ``P``).
-KAPPAS = ("identity", "exp", "value")
+#: (``softmax(beta C)``), ``value`` (``P V / sum P V``: the zero-variance shape when the
+#: scores are failure values ``V(s, a)``; equal to ``identity`` under a uniform ``P``) and
+#: ``value_excess`` (``P (V - U)_+ / sum``, ``U = E_P[V]``: the candidates that raise the failure
+#: value above the state's mean; the shape for one deviation per episode, where ``P V`` would
+#: spend most of ``q`` on harmless candidates whose ``V`` is the failures still to come).
+KAPPAS = ("identity", "exp", "value", "value_excess")
 
 
 def _real_scalar(name: str, value: Any) -> float:
@@ -183,7 +186,10 @@ def mixture_proposal(
     if kappa == "exp":
         shaped = torch.softmax(beta * scores64, dim=-1)  # exp(beta C) / sum exp(beta C), stable
     else:
-        mass = scores64 * natural_q if kappa == "value" else scores64  # P V (value) or C (identity)
+        if kappa == "value_excess":  # P (V - U)_+, U = sum_a P(a) V(s, a)
+            mass = natural_q * (scores64 - (scores64 * natural_q).sum(-1, keepdim=True)).clamp_min(0.0)
+        else:
+            mass = scores64 * natural_q if kappa == "value" else scores64  # P V (value) or C (identity)
         total = mass.sum(-1, keepdim=True)
         if bool((total > 0).all()):
             shaped = mass / total
@@ -307,18 +313,24 @@ class ProposalConfig:
             the paper, which has no value proposal).
         guard_threshold: cumulative-weight guard on ``W`` (ManiSkill: 1e-2; Go2: none). Leave it
             off for evaluation: under a good proposal ``W`` falls to about ``mu`` on failures.
+        deviation_steps: ``None`` (the paper): every step draws from ``q``. An int ``H``: the
+            one-deviation proposal (:mod:`torchrl_crit.core.deviation`): each episode draws from
+            ``q`` at one step chosen uniformly among its first ``H`` draws and from ``P`` at the
+            others, weighted by the mixture over that step (evaluation where a failure follows
+            one rare perturbation; not in the paper).
 
     Examples:
         >>> ProposalConfig.maniskill()
-        ProposalConfig(epsilon=0.01, kappa='exp', beta=3.0, gate_threshold=0.5, guard_threshold=0.01, gate_ratio=None)
+        ProposalConfig(epsilon=0.01, kappa='exp', beta=3.0, gate_threshold=0.5, guard_threshold=0.01, gate_ratio=None, deviation_steps=None)
     """
 
     epsilon: float = 0.01
-    kappa: Literal["identity", "exp"] = "identity"
+    kappa: Literal["identity", "exp", "value", "value_excess"] = "identity"
     beta: float = 1.0
     gate_threshold: float | None = None
     guard_threshold: float | None = None
     gate_ratio: float | None = None
+    deviation_steps: int | None = None
 
     def __post_init__(self) -> None:
         self.epsilon = _check_epsilon(self.epsilon)
@@ -333,6 +345,14 @@ class ProposalConfig:
             )
         if self.guard_threshold is not None and not 0.0 < self.guard_threshold <= 1.0:
             raise ValueError(f"guard_threshold must lie in (0, 1], got {self.guard_threshold}")
+        if self.deviation_steps is not None:
+            if isinstance(self.deviation_steps, bool) or not isinstance(self.deviation_steps, int) \
+                    or self.deviation_steps < 1:
+                raise ValueError(f"deviation_steps must be an int >= 1 (the draws the one deviation is chosen "
+                                 f"among, e.g. the horizon) or None, got {self.deviation_steps!r}")
+            if self.guard_threshold is not None:
+                raise ValueError("guard_threshold reads the product weight of per-step draws; the one-deviation "
+                                 "proposal (deviation_steps) has no such product: set guard_threshold=None")
 
     @classmethod
     def go2(cls) -> ProposalConfig:
@@ -352,6 +372,11 @@ class ProposalConfig:
         (``benchmarks/is_efficiency.py``); no guard (see ``guard_threshold``).
         """
         return cls(epsilon=epsilon, kappa="value", gate_ratio=gate_ratio)
+
+    @classmethod
+    def one_deviation(cls, steps: int, *, epsilon: float = 0.05, gate_ratio: float | None = None) -> ProposalConfig:
+        """One deviation per episode among its first ``steps`` draws, shaped ``P (V - U)_+`` (eps 0.05, no gate)."""
+        return cls(epsilon=epsilon, kappa="value_excess", gate_ratio=gate_ratio, deviation_steps=steps)
 
     @classmethod
     def uniform(cls) -> ProposalConfig:
@@ -465,10 +490,12 @@ def draw_uniform_natural(
     if config.kappa == "exp":
         shaped = torch.softmax(config.beta * scores64, dim=-1)
         to_natural = torch.zeros(rows, dtype=torch.bool)
-    else:  # identity and value coincide under a uniform P
-        total = scores64.sum(-1, keepdim=True)
+    else:  # identity and value coincide under a uniform P; value_excess: (C - mean C)_+
+        mass = ((scores64 - scores64.mean(-1, keepdim=True)).clamp_min(0.0) if config.kappa == "value_excess"
+                else scores64)
+        total = mass.sum(-1, keepdim=True)
         to_natural = total.squeeze(-1) <= 0
-        shaped = scores64 / total.clamp_min(torch.finfo(torch.float64).tiny)
+        shaped = mass / total.clamp_min(torch.finfo(torch.float64).tiny)
     if config.gate_threshold is not None:
         to_natural = to_natural | (scores64.amax(-1) <= config.gate_threshold)
     if config.gate_ratio is not None:

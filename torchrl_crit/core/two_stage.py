@@ -154,10 +154,11 @@ class TwoStageProposal:
         self.space = space
         self.partition = partition
         self.config = config if config is not None else ProposalConfig()
-        if self.config.kappa == "value" or self.config.gate_ratio is not None:
+        if self.config.kappa in ("value", "value_excess") or self.config.gate_ratio is not None \
+                or self.config.deviation_steps is not None:
             raise ValueError(
-                "the two-stage proposal takes kappa 'identity' or 'exp' without gate_ratio; draw value "
-                "proposals (kappa='value', gate_ratio) single-stage (partition=None)"
+                "the two-stage proposal takes kappa 'identity' or 'exp' without gate_ratio or deviation_steps; "
+                "draw value and one-deviation proposals single-stage (partition=None)"
             )
         self.cell_config = (
             self.config if cell_epsilon is None else ProposalConfig(

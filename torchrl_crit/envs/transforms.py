@@ -35,6 +35,7 @@ from torchrl.envs.transforms import Transform
 
 from torchrl_crit.core import keys
 from torchrl_crit.core.criticality.scoring import CandidateScorer
+from torchrl_crit.core.deviation import draw_deviation_slots
 from torchrl_crit.core.draw import PerturbationDraw, PerturbationSampler
 from torchrl_crit.core.proposal import ProposalConfig
 from torchrl_crit.core.space import PerturbationSpace
@@ -133,7 +134,12 @@ class CriticalPerturbation(Transform):
         \qquad \log W_t = \log W_{t-1} + \log P(i_t) - \log q_t(i_t)
 
     The draw itself is :class:`~torchrl_crit.core.draw.PerturbationSampler`'s; this transform
-    reads the state, writes the six entries of :class:`_AcceptedKeys` and declares their specs.
+    reads the state, writes the eight entries of :class:`_AcceptedKeys` and declares their specs.
+
+    With ``proposal.deviation_steps = H`` (the one-deviation proposal, :mod:`torchrl_crit.core.deviation`)
+    each episode draws a slot ``s`` uniformly in ``0 .. H - 1`` at reset, draws from ``q`` at its
+    ``s``-th draw and from ``P`` at the others (all scored), and ``log W`` is the mixture's:
+    :math:`W^{-1} = 1 + \frac1H \sum_{t < \min(T, H)} (q_t(i_t) / P(i_t) - 1)`.
 
     Args:
         space: the candidate set and its natural distribution ``P``.
@@ -185,6 +191,9 @@ class CriticalPerturbation(Transform):
             max_criticality: the max over candidates (read by routing). Defaults to ``"max_criticality"``.
             log_step_weight: ``log w_t``. Defaults to ``"log_step_weight"``.
             episode_log_weight: the running ``log W_t``. Defaults to ``"episode_log_weight"``.
+            draw_step: the draw's index ``t`` in its episode. Defaults to ``"draw_step"``.
+            deviation_step: the episode's deviation slot under a one-deviation proposal (``-1``:
+                none). Defaults to ``"deviation_step"``.
         """
 
         perturbation: NestedKey = keys.PERTURBATION
@@ -193,6 +202,8 @@ class CriticalPerturbation(Transform):
         max_criticality: NestedKey = keys.MAX_CRITICALITY
         log_step_weight: NestedKey = keys.LOG_STEP_WEIGHT
         episode_log_weight: NestedKey = keys.EPISODE_LOG_WEIGHT
+        draw_step: NestedKey = keys.DRAW_STEP
+        deviation_step: NestedKey = keys.DEVIATION_STEP
 
     def __init__(
         self,
@@ -275,16 +286,34 @@ class CriticalPerturbation(Transform):
     def draw(self, tensordict: TensorDictBase, episode_log_weight: torch.Tensor | None = None) -> dict[NestedKey, torch.Tensor]:
         """Score all candidates for ``tensordict``'s state and draw one per env.
 
+        A one-deviation proposal reads the schedule (``draw_step``, ``deviation_step``) from
+        ``tensordict``; without it every row is taken as the first draw of an episode whose slot
+        is drawn now.
+
         Args:
             tensordict: holds the ``in_keys`` observations, batch shape ``[*B]``.
             episode_log_weight: ``log W`` before this draw, ``[*B]`` (default zeros).
 
         Returns:
-            The six outputs keyed by the transform's out keys, each of batch shape ``[*B]``.
+            The eight outputs keyed by the transform's out keys, each of batch shape ``[*B]``.
         """
-        return self._entries(tensordict.batch_size, self._sample(tensordict, episode_log_weight))
+        batch = tensordict.batch_size
+        step = tensordict.get(self._out.draw_step, None)
+        slot = tensordict.get(self._out.deviation_step, None)
+        if step is None or slot is None:
+            step, slot = self._new_schedule(batch.numel())
+        schedule = (step.reshape(-1).long(), slot.reshape(-1).long())
+        return self._entries(batch, self._sample(tensordict, episode_log_weight, schedule), schedule)
 
-    def _sample(self, tensordict: TensorDictBase, episode_log_weight: torch.Tensor | None) -> PerturbationDraw:
+    def _new_schedule(self, rows: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(draw_step, deviation_step)`` of ``rows`` new episodes: step 0 and a slot (``-1`` without one)."""
+        steps = self.proposal.deviation_steps
+        slot = (draw_deviation_slots(rows, steps, generator=self.generator) if steps is not None
+                else torch.full((rows,), -1, dtype=torch.long))
+        return torch.zeros(rows, dtype=torch.long), slot
+
+    def _sample(self, tensordict: TensorDictBase, episode_log_weight: torch.Tensor | None,
+                schedule: tuple[torch.Tensor, torch.Tensor]) -> PerturbationDraw:
         start = time.perf_counter()
         rows = tensordict.batch_size.numel()
         scored = self.sampler.scorer is not None and (self._mode == "guided" or self.score_uniform)
@@ -292,15 +321,23 @@ class CriticalPerturbation(Transform):
         if self._mode == "uniform":  # i ~ P: the same random numbers with or without scoring
             drawn = self.sampler.draw_natural(state, rows=rows, episode_log_weight=episode_log_weight,
                                               generator=self.generator)
+        elif self.active_proposal.deviation_steps is not None:
+            drawn = self.sampler.draw_one_deviation(state, self.active_proposal, draw_step=schedule[0],
+                                                    deviation_step=schedule[1], episode_log_weight=episode_log_weight,
+                                                    generator=self.generator)
         else:
             drawn = self.sampler.draw(state, self.active_proposal, rows=rows, episode_log_weight=episode_log_weight,
                                       generator=self.generator, guided=True)
         self.draw_seconds += time.perf_counter() - start
         return drawn
 
-    def _entries(self, batch: torch.Size, drawn: PerturbationDraw) -> dict[NestedKey, torch.Tensor]:
-        return {getattr(self._out, name): value.reshape(batch + value.shape[1:])
-                for name, value in drawn._asdict().items()}
+    def _entries(self, batch: torch.Size, drawn: PerturbationDraw,
+                 schedule: tuple[torch.Tensor, torch.Tensor]) -> dict[NestedKey, torch.Tensor]:
+        entries = {getattr(self._out, name): value.reshape(batch + value.shape[1:])
+                   for name, value in drawn._asdict().items()}
+        entries[self._out.draw_step] = schedule[0].reshape(batch)
+        entries[self._out.deviation_step] = schedule[1].reshape(batch)
+        return entries
 
     # -- TorchRL hooks --------------------------------------------------------------------
     def _done_key(self) -> NestedKey:
@@ -327,27 +364,36 @@ class CriticalPerturbation(Transform):
         prior = tensordict.get(self._out.episode_log_weight, None)
         if prior is None:
             prior = torch.zeros(batch, dtype=torch.float64, device=next_tensordict.device)
-        drawn = self._sample(next_tensordict, prior)
+        previous_step = tensordict.get(self._out.draw_step, None)
+        slot = tensordict.get(self._out.deviation_step, None)
+        if previous_step is None or slot is None:
+            previous_step, slot = self._new_schedule(batch.numel())
+        schedule = (previous_step.reshape(-1).long() + 1, slot.reshape(-1).long())  # the new state's draw is t + 1
+        drawn = self._sample(next_tensordict, prior, schedule)
         done = next_tensordict.get(self._done_key(), None)
         if done is not None and done.any():  # no draw for a terminal state: log W stays the episode's
             drawn = drawn.where(~done.reshape(-1), self.sampler.null(prior))
-        next_tensordict.update(self._entries(batch, drawn))
+        next_tensordict.update(self._entries(batch, drawn, schedule))
         return next_tensordict
 
     def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
         batch = tensordict_reset.batch_size
-        drawn = self._sample(tensordict_reset, None)
+        schedule = self._new_schedule(batch.numel())
+        drawn = self._sample(tensordict_reset, None, schedule)
         reset = tensordict.get(self._reset_key(), None) if tensordict is not None else None
         if reset is not None and all(key in tensordict.keys(True) for key in self.out_keys):
-            # a partial reset: the envs that go on keep the draw they had
-            drawn = drawn.where(reset.reshape(-1), PerturbationDraw(
+            # a partial reset: the envs that go on keep the draw (and the schedule) they had
+            reset = reset.reshape(-1)
+            drawn = drawn.where(reset, PerturbationDraw(
                 *(tensordict.get(getattr(self._out, name)).reshape(batch.numel(), *value.shape[1:])
                   for name, value in drawn._asdict().items())))
-        tensordict_reset.update(self._entries(batch, drawn))
+            schedule = tuple(torch.where(reset, new, tensordict.get(key).reshape(-1).long()) for new, key in
+                             zip(schedule, (self._out.draw_step, self._out.deviation_step), strict=True))
+        tensordict_reset.update(self._entries(batch, drawn, schedule))
         return tensordict_reset
 
     def transform_observation_spec(self, observation_spec: Composite) -> Composite:
-        """Add the six entries (perturbation, index, criticality, max, log w, log W)."""
+        """Add the eight entries (perturbation, index, criticality, max, log w, log W, draw step, slot)."""
         batch = observation_spec.shape
         device = observation_spec.device
         shape = (*batch, self.space.dim)
@@ -360,6 +406,8 @@ class CriticalPerturbation(Transform):
             "max_criticality": Bounded(**unit),
             "log_step_weight": Unbounded(shape=batch, dtype=torch.float64, device=device),
             "episode_log_weight": Unbounded(shape=batch, dtype=torch.float64, device=device),
+            "draw_step": Unbounded(shape=batch, dtype=torch.long, device=device),
+            "deviation_step": Unbounded(shape=batch, dtype=torch.long, device=device),
         }
         for name, spec in specs.items():
             observation_spec[getattr(self._out, name)] = spec

@@ -63,7 +63,22 @@ def _fit_config(evaluation: Any, proposal: Any) -> Any:
     unknown = sorted(set(given) - known)
     if unknown:
         raise SystemExit(f"crit-eval: evaluation.fit has unknown keys {unknown}; known: {sorted(known)}")
+    if "proposal" in given:  # the guided fitting rounds' own proposal (e.g. per-step, beside a one-deviation evaluation)
+        proposal = _proposal(given.pop("proposal"), "evaluation.fit.proposal")
     return ValueFitConfig(**given, proposal=proposal)
+
+
+def _proposal(settings: Any, where: str) -> Any:
+    from torchrl_crit.core.proposal import ProposalConfig
+
+    known = {f.name for f in fields(ProposalConfig)}
+    unknown = sorted(set(settings or {}) - known)
+    if unknown:
+        raise SystemExit(f"crit-eval: {where} has unknown keys {unknown}; known: {sorted(known)}")
+    try:
+        return ProposalConfig(**(settings or {}))
+    except ValueError as err:
+        raise SystemExit(f"crit-eval: {where}: {err}") from err
 
 
 def main(argv: list[str] | None = None) -> dict[str, Any]:
@@ -91,7 +106,6 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
 
     from torchrl_crit.core.fit import load_criticality, save_criticality
     from torchrl_crit.core.io import atomic_write_json
-    from torchrl_crit.core.proposal import ProposalConfig
     from torchrl_crit.evolve.builders import make_domain
     from torchrl_crit.evolve.cli import recipe_path
     from torchrl_crit.evolve.evaluate import evaluate_failure_rate, fit_value_criticality
@@ -102,7 +116,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     if "evaluation" not in cfg:
         raise SystemExit(f"crit-eval: recipe {recipe_dir.name} has no evaluation group (see recipes/pendulum)")
     evaluation = cfg.evaluation
-    proposal = ProposalConfig(**OmegaConf.to_container(evaluation.proposal, resolve=True))
+    proposal = _proposal(OmegaConf.to_container(evaluation.proposal, resolve=True), "evaluation.proposal")
     torch.manual_seed(args.seed)
     domain = make_domain(cfg.env, cfg.perturbation, cfg.criticality)
     policy = _policy(domain, cfg, recipe_dir, args.policy)

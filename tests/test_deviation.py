@@ -1,0 +1,165 @@
+"""The one-deviation proposal: q at one step per episode, P elsewhere, weighed by the mixture over the step.
+
+The shock chain: x in 0..L drifts down by one each step and jumps by a in {0, 1, 2, 6} under a natural
+P that makes the 6-jump rare (5e-4); the episode fails on reaching L, which (from x >= 1) one 6-jump
+does. Its exact failure value V(t, x, a) comes from dynamic programming, so unbiasedness and the
+variance against Monte Carlo are checked against the exact rate.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+from scipy import stats
+
+from torchrl_crit import (
+    CriticalityMLP,
+    PerturbationSampler,
+    PerturbationSpace,
+    ProposalConfig,
+    draw_deviation_slots,
+    mixture_proposal,
+    one_deviation_log_weight,
+    sample_one_deviation,
+)
+from torchrl_crit.core.proposal import draw_uniform_natural
+from torchrl_crit.core.two_stage import CellPartition, TwoStageProposal
+
+JUMPS = torch.tensor([0, 1, 2, 6])
+NATURAL = torch.tensor([0.3, 0.6, 0.0995, 0.0005], dtype=torch.float64)
+LEVEL, HORIZON, START = 6, 20, 0
+
+
+def shock_chain_value() -> tuple[torch.Tensor, torch.Tensor]:
+    """``V[t, x, a]`` and ``U[t, x]`` of the shock chain (t = draws already made)."""
+    fail_at = torch.zeros(HORIZON + 1, LEVEL + 1, dtype=torch.float64)
+    fail_at[:, LEVEL] = 1.0
+    value = torch.zeros(HORIZON, LEVEL + 1, len(JUMPS), dtype=torch.float64)
+    for t in range(HORIZON - 1, -1, -1):
+        for x in range(LEVEL):
+            value[t, x] = fail_at[t + 1, (x + JUMPS - 1).clamp(0, LEVEL)]
+            fail_at[t, x] = (NATURAL * value[t, x]).sum()
+        value[t, LEVEL] = 1.0
+    return value, fail_at
+
+
+def run_shock_chain(episodes: int, proposal: ProposalConfig, value: torch.Tensor, *, seed: int):
+    """Episodes of the shock chain under the one-deviation proposal of ``value``: (failed, log W)."""
+    gen = torch.Generator().manual_seed(seed)
+    steps = proposal.deviation_steps
+    x = torch.full((episodes,), START)
+    failed = torch.zeros(episodes, dtype=torch.bool)
+    log_w = torch.zeros(episodes, dtype=torch.float64)
+    slot = draw_deviation_slots(episodes, steps, generator=gen)
+    for t in range(HORIZON):
+        q = proposal.proposal(value[t, x], natural=NATURAL)
+        draw = sample_one_deviation(q, natural=NATURAL, deviate=slot == t, generator=gen)
+        alive = ~failed  # a failed episode makes no more draws
+        counted = torch.full((episodes,), t < steps)
+        log_w = torch.where(alive, one_deviation_log_weight(log_w, draw.log_step_weight, counted, steps), log_w)
+        x = torch.where(alive, (x + JUMPS[draw.index] - 1).clamp(0, LEVEL), x)
+        failed |= x >= LEVEL
+    return failed, log_w
+
+
+def test_one_deviation_of_the_exact_value_is_unbiased_and_beats_monte_carlo():
+    value, fail_at = shock_chain_value()
+    mu = float(fail_at[0, START])
+    assert 1e-3 < mu < 1e-2
+    estimates = {}
+    for kappa in ("value", "value_excess"):
+        proposal = ProposalConfig(epsilon=0.05, kappa=kappa, deviation_steps=HORIZON)
+        replications = np.array([float((lambda f, w: (w.exp() * f).mean())(*run_shock_chain(400, proposal, value,
+                                                                                             seed=seed)))
+                                 for seed in range(60)])
+        z = (replications.mean() - mu) / (replications.std(ddof=1) / math.sqrt(len(replications)))
+        assert abs(z) < 4, (kappa, replications.mean(), mu)
+        failed, log_w = run_shock_chain(20000, proposal, value, seed=1000)
+        per_episode = (log_w.exp() * failed).numpy()
+        estimates[kappa] = per_episode.var() / mu**2
+        assert float(log_w.exp().max()) <= 1.0 / 0.05 + 1e-9  # W <= H / (eps min(T, H)) = 1 / eps here
+    monte_carlo = (1 - mu) / mu  # ~186 per episode
+    # measured: 34 (value) and 13 (value_excess) per episode at seed 1000
+    assert estimates["value_excess"] < monte_carlo / 8
+    assert estimates["value_excess"] < estimates["value"]
+
+
+def test_log_weight_is_the_mixture_over_the_deviation_step():
+    gen = torch.Generator().manual_seed(0)
+    steps, epsilon = 6, 0.1
+    for draws in (1, 4, 6, 9):  # episodes shorter than, as long as and longer than H
+        ratio = epsilon + torch.rand(50, draws, generator=gen, dtype=torch.float64) * 30  # r_t >= eps
+        log_w = torch.zeros(50, dtype=torch.float64)
+        for t in range(draws):
+            log_w = one_deviation_log_weight(log_w, -ratio[:, t].log(), torch.full((50,), t < steps), steps)
+        # Q / P = (1 / H) sum_s Q_s / P, with Q_s / P = r_s for a slot the episode reached, 1 otherwise
+        slot_ratio = torch.ones(50, steps, dtype=torch.float64)
+        slot_ratio[:, :min(draws, steps)] = ratio[:, :min(draws, steps)]
+        torch.testing.assert_close(log_w, -slot_ratio.mean(-1).log())
+        assert bool((log_w.exp() <= steps / (epsilon * min(draws, steps)) + 1e-9).all())
+
+
+def test_sample_one_deviation_draws_q_where_deviating_and_p_elsewhere_chi_square():
+    natural = torch.tensor([0.5, 0.3, 0.15, 0.05], dtype=torch.float64)
+    q = torch.tensor([0.05, 0.05, 0.3, 0.6], dtype=torch.float64)
+    rows = 20000
+    deviate = torch.arange(rows) % 2 == 0
+    draw = sample_one_deviation(q.expand(rows, -1), natural=natural, deviate=deviate,
+                                generator=torch.Generator().manual_seed(0))
+    for mask, expected in ((deviate, q), (~deviate, natural)):
+        counts = torch.bincount(draw.index[mask], minlength=4).double()
+        assert stats.chisquare(counts.numpy(), (expected * counts.sum()).numpy()).pvalue > 1e-3
+    torch.testing.assert_close(draw.log_step_weight, natural.log()[draw.index] - q.log()[draw.index])
+    with pytest.raises(ValueError, match="deviate has"):
+        sample_one_deviation(q.expand(3, -1), natural=natural, deviate=torch.ones(2, dtype=torch.bool))
+    with pytest.raises(ValueError, match="steps must be an int"):
+        draw_deviation_slots(3, 0)
+
+
+def test_value_excess_kappa_shapes_by_the_excess_over_the_mean():
+    scores = torch.tensor([[0.1, 0.2, 0.6], [0.3, 0.3, 0.3]])
+    q = mixture_proposal(scores, epsilon=0.1, kappa="value_excess")
+    # U = 0.3: excess (0, 0, 0.3) -> (0, 0, 1); a row without excess falls back to P
+    torch.testing.assert_close(q, torch.tensor([[0.1 / 3, 0.1 / 3, 0.9 + 0.1 / 3], [1 / 3, 1 / 3, 1 / 3]],
+                                               dtype=torch.float64))
+    natural = torch.tensor([0.5, 0.25, 0.25], dtype=torch.float64)
+    q = mixture_proposal(scores[:1], epsilon=0.2, kappa="value_excess", natural=natural)
+    # U = 0.05 + 0.05 + 0.15 = 0.25: P (V - U)_+ = (0, 0, 0.0875) -> (0, 0, 1)
+    torch.testing.assert_close(q, 0.8 * torch.tensor([[0.0, 0.0, 1.0]], dtype=torch.float64) + 0.2 * natural)
+    config = ProposalConfig(epsilon=0.1, kappa="value_excess")
+    fused = draw_uniform_natural(scores, config, episode_log_weight=torch.zeros(2),
+                                 generator=torch.Generator().manual_seed(3))  # the uniform-P hot path: same q
+    q_rows = config.proposal(scores)
+    torch.testing.assert_close(fused.log_step_weight,
+                               -math.log(3) - q_rows.gather(-1, fused.index[:, None]).squeeze(-1).log())
+
+
+def test_one_deviation_config_and_sampler_checks():
+    for bad in (0, 2.5, True, -3):
+        with pytest.raises(ValueError, match="deviation_steps"):
+            ProposalConfig(epsilon=0.1, kappa="value_excess", deviation_steps=bad)
+    with pytest.raises(ValueError, match="guard_threshold"):
+        ProposalConfig(epsilon=0.1, deviation_steps=5, guard_threshold=0.01)
+    config = ProposalConfig.one_deviation(7)
+    assert (config.kappa, config.epsilon, config.gate_ratio, config.deviation_steps) == ("value_excess", 0.05, None, 7)
+    space = PerturbationSpace.grid(3, dims=1)
+    with pytest.raises(ValueError, match="single-stage"):
+        TwoStageProposal(space, CellPartition.from_grid(space, (1,)), config)
+    sampler = PerturbationSampler(space, CriticalityMLP(2 + 1, (8,)))
+    state = torch.zeros(4, 2)
+    with pytest.raises(ValueError, match="deviation_steps set"):
+        sampler.draw_one_deviation(state, ProposalConfig(epsilon=0.1), draw_step=torch.zeros(4, dtype=torch.long),
+                                   deviation_step=torch.zeros(4, dtype=torch.long))
+    with pytest.raises(ValueError, match="criticality model"):
+        PerturbationSampler(space, None).draw_one_deviation(state, config, draw_step=torch.zeros(4, dtype=torch.long),
+                                                            deviation_step=torch.zeros(4, dtype=torch.long))
+    draw = sampler.draw_one_deviation(state, config, draw_step=torch.tensor([0, 1, 7, 8]),
+                                      deviation_step=torch.tensor([0, 0, 7, 3]),
+                                      generator=torch.Generator().manual_seed(0))
+    ratio = torch.exp(-draw.log_step_weight)  # a first draw: W^{-1} = 1 + (r - 1) / H where t < H
+    expected = torch.where(torch.tensor([0, 1, 7, 8]) < 7, -torch.log(1 + (ratio - 1) / 7), torch.zeros(4,
+                                                                                                   dtype=torch.float64))
+    torch.testing.assert_close(draw.episode_log_weight, expected)
