@@ -535,6 +535,25 @@ def test_crit_eval_cli_fits_evaluates_and_writes_the_result(tmp_path):
         main(["--recipe", "pendulum", "--mc", "--criticality", str(tmp_path / "v.pt")])
 
 
+def test_crit_eval_one_deviation_with_its_own_fitting_proposal(tmp_path):
+    """``crit-eval`` with a one-deviation evaluation proposal and per-step fitting rounds (as go2's one_deviation.yaml)."""
+    from torchrl_crit.evolve.eval_cli import main
+
+    small = ["evaluation.fit.proxy_episodes=100", "evaluation.fit.rounds=1", "evaluation.fit.round_episodes=100",
+             "evaluation.fit.bootstrap_iterations=10", "evaluation.rel_half_width=0.5", "evaluation.max_episodes=1000",
+             "+evaluation.hidden=[16,16]"]
+    one_deviation = ["evaluation.proposal.kappa=value_excess", "evaluation.proposal.gate_ratio=null",
+                     "+evaluation.proposal.deviation_steps=40", "+evaluation.fit.proposal.kappa=value",
+                     "+evaluation.fit.proposal.epsilon=0.05", "+evaluation.fit.proposal.gate_ratio=2.0"]
+    out = main(["--recipe", "pendulum", "--no-progress", *small, *one_deviation])
+    assert out["fit"]["episodes"] == 200 and out["episodes"] > 0
+    assert 0.0 < out["estimate"]["rate"] < 0.1 and out["max_weight_share"] < 1.0
+    with pytest.raises(SystemExit, match="evaluation.fit.proposal has unknown keys"):
+        main(["--recipe", "pendulum", "--no-progress", *small, "+evaluation.fit.proposal.kapa=value"])
+    with pytest.raises(SystemExit, match="deviation_steps must be an int"):
+        main(["--recipe", "pendulum", "--no-progress", *small, "+evaluation.proposal.deviation_steps=0"])
+
+
 def test_crit_eval_rejects_a_policy_of_another_recipe(tmp_path):
     import torch
 
