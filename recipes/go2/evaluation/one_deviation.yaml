@@ -4,7 +4,8 @@
 # where a failure follows one rare bump (the tail regime: 18 of 21 failures had a bump >= 0.056 m within
 # 8 steps; benchmarks/go2_failure_anatomy.py), where the per-step product of value.yaml varies too much
 # (ESS 1.4 in 2,900 episodes). Not in the paper. Experimental: on the ground-truth pendulum its estimates ran
-# ~6% low in two 150-replication runs (benchmarks/one_deviation_pendulum.py), not yet explained. crit-eval --recipe go2 perturbation=tail evaluation=one_deviation
+# ~6% low in two 150-replication runs (benchmarks/one_deviation_pendulum.py), not yet explained.
+# crit-eval --recipe go2 perturbation=tail evaluation=one_deviation
 rel_half_width: 0.2         # stop at a 20% relative CI half-width
 confidence: 0.95
 min_failures: 10
