@@ -40,6 +40,8 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--episodes", type=int, default=1000, help="episodes per replication")
     parser.add_argument("--truth-episodes", type=int, default=2_000_000)
     parser.add_argument("--epsilon", type=float, default=0.05)
+    parser.add_argument("--kappa", choices=["value_excess", "value"], default="value_excess",
+                        help="the one-deviation proposal's shape")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--proposals", nargs="+", choices=["one_deviation", "per_step"],
                         default=["one_deviation", "per_step"])
@@ -59,7 +61,7 @@ def main(argv: list[str] | None = None) -> dict:
                                    ValueFitConfig(proxy_episodes=200, rounds=1, round_episodes=200),
                                    in_keys=domain.crit_state_keys, seed=args.seed + 1, progress=False)
     horizon = int(domain.config.horizon)
-    proposals = {"one_deviation": ProposalConfig.one_deviation(horizon, epsilon=args.epsilon),
+    proposals = {"one_deviation": ProposalConfig(epsilon=args.epsilon, kappa=args.kappa, deviation_steps=horizon),
                  "per_step": ProposalConfig.value(epsilon=args.epsilon)}
     out = {"command": "benchmarks/one_deviation_pendulum.py " + " ".join(sys.argv[1:] if argv is None else argv),
            "truth": truth,
