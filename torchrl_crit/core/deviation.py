@@ -23,6 +23,13 @@ carried it (this is the Rao-Blackwellised form of picking the slot: every step's
 :math:`W^{-1}` is a running sum, so ``log W`` is updated online:
 :math:`W_t^{-1} = W_{t-1}^{-1} + (r_t - 1) / H`.
 
+.. warning::
+    Experimental. The function-level pieces here are exact (tests/test_deviation.py), but estimates
+    drawn through :class:`~torchrl_crit.envs.transforms.CriticalPerturbation` with
+    ``deviation_steps`` ran 6-11% below the ground-truth pendulum's rate in four 150-replication
+    runs (benchmarks/one_deviation_pendulum.py); the fault is not yet found. Do not report
+    estimates made with it.
+
 References:
     Owen & Zhou, "Safe and effective importance sampling", JASA 2000 (mixture / defensive IS).
     Veach & Guibas, "Optimally combining sampling techniques for Monte Carlo rendering",

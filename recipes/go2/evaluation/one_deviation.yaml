@@ -3,8 +3,8 @@
 # weight is the mixture's, W = 1 / (1 + sum_t (q_t(i_t) / P(i_t) - 1) / 40), bounded by 1 / eps. For regimes
 # where a failure follows one rare bump (the tail regime: 18 of 21 failures had a bump >= 0.056 m within
 # 8 steps; benchmarks/go2_failure_anatomy.py), where the per-step product of value.yaml varies too much
-# (ESS 1.4 in 2,900 episodes). Not in the paper. Experimental: on the ground-truth pendulum its estimates ran
-# ~6% low in two 150-replication runs (benchmarks/one_deviation_pendulum.py), not yet explained.
+# (ESS 1.4 in 2,900 episodes). Not in the paper. Experimental and biased as it stands: on the ground-truth
+# pendulum its estimates ran 6-11% low (benchmarks/one_deviation_pendulum.py), a fault not yet found.
 # crit-eval --recipe go2 perturbation=tail evaluation=one_deviation
 rel_half_width: 0.2         # stop at a 20% relative CI half-width
 confidence: 0.95
