@@ -14,9 +14,15 @@ import numpy as np
 import pytest
 import torch
 from scipy import stats
+from tensordict import TensorDict
+from torchrl.data import Composite, Unbounded
+from torchrl.envs import EnvBase
 
 from torchrl_crit import (
+    ApplyPerturbation,
+    CandidateScorer,
     CriticalityMLP,
+    CriticalPerturbation,
     PerturbationSampler,
     PerturbationSpace,
     ProposalConfig,
@@ -27,6 +33,7 @@ from torchrl_crit import (
 )
 from torchrl_crit.core.proposal import draw_uniform_natural
 from torchrl_crit.core.two_stage import CellPartition, TwoStageProposal
+from torchrl_crit.envs.appliers import PerturbationApplier
 
 JUMPS = torch.tensor([0, 1, 2, 6])
 NATURAL = torch.tensor([0.3, 0.6, 0.0995, 0.0005], dtype=torch.float64)
@@ -163,3 +170,91 @@ def test_one_deviation_config_and_sampler_checks():
     expected = torch.where(torch.tensor([0, 1, 7, 8]) < 7, -torch.log(1 + (ratio - 1) / 7), torch.zeros(4,
                                                                                                    dtype=torch.float64))
     torch.testing.assert_close(draw.episode_log_weight, expected)
+
+
+class _ExactShockValue(CandidateScorer):
+    """The shock chain's exact ``V(t, x, a)`` as a candidate scorer (state ``[x, t]``)."""
+
+    def __init__(self) -> None:
+        torch.nn.Module.__init__(self)
+        self.value = shock_chain_value()[0].float()
+
+    @property
+    def num_candidates(self) -> int:
+        return len(JUMPS)
+
+    @property
+    def state_dim(self) -> int:
+        return 2
+
+    def forward(self, states: torch.Tensor) -> torch.Tensor:
+        x, t = states[:, 0].long().clamp(0, LEVEL), states[:, 1].long().clamp(0, HORIZON - 1)
+        return self.value[t, x]
+
+
+class _JumpApplier(PerturbationApplier):
+    def apply(self, env, tensordict, perturbation):
+        env.jump = perturbation.reshape(-1).round().long()
+        return tensordict
+
+    def clear(self, env) -> None:
+        env.jump = torch.zeros(env.batch_size[0], dtype=torch.long)
+
+
+class _ShockChainEnv(EnvBase):
+    """The shock chain as a batched TorchRL env with partial resets (the jump comes from ``ApplyPerturbation``)."""
+
+    def __init__(self, num_envs: int) -> None:
+        super().__init__(batch_size=torch.Size([num_envs]))
+        self.observation_spec = Composite(observation=Unbounded(shape=(num_envs, 2)), shape=(num_envs,))
+        self.action_spec = Unbounded(shape=(num_envs, 1))
+        self.reward_spec = Unbounded(shape=(num_envs, 1))
+        self.x = torch.full((num_envs,), START)
+        self.t = torch.zeros(num_envs, dtype=torch.long)
+        self.jump = torch.zeros(num_envs, dtype=torch.long)
+
+    def _observation(self) -> torch.Tensor:
+        return torch.stack([self.x.float(), self.t.float()], -1)
+
+    def _reset(self, tensordict):
+        mask = tensordict.get("_reset", None) if tensordict is not None else None
+        mask = torch.ones(self.batch_size, dtype=torch.bool) if mask is None else mask.reshape(-1)
+        self.x = torch.where(mask, torch.full_like(self.x, START), self.x)
+        self.t = torch.where(mask, torch.zeros_like(self.t), self.t)
+        flags = torch.zeros(*self.batch_size, 1, dtype=torch.bool)
+        return TensorDict({"observation": self._observation(), "done": flags, "terminated": flags.clone(),
+                           "truncated": flags.clone()}, self.batch_size)
+
+    def _step(self, tensordict):
+        self.x = (self.x + self.jump - 1).clamp(0, LEVEL)
+        self.t = self.t + 1
+        terminated = (self.x >= LEVEL)[:, None]
+        truncated = (self.t >= HORIZON)[:, None] & ~terminated
+        return TensorDict({"observation": self._observation(), "reward": torch.zeros(*self.batch_size, 1),
+                           "done": terminated | truncated, "terminated": terminated, "truncated": truncated},
+                          self.batch_size)
+
+    def _set_seed(self, seed) -> None:
+        pass
+
+
+def test_one_deviation_through_the_transform_is_unbiased_on_the_exact_shock_chain():
+    """CriticalPerturbation + ApplyPerturbation + partial resets + run_episodes, against the exact rate."""
+    from torchrl.envs import TransformedEnv
+
+    from torchrl_crit.evolve.evaluate import run_episodes
+
+    _, fail_at = shock_chain_value()
+    mu = float(fail_at[0, START])
+    space = PerturbationSpace(JUMPS.float()[:, None], natural=NATURAL)
+    estimates = []
+    for rep in range(120):  # 60,000 episodes: measured -0.45% (z = -0.75) at 350,000, +0.4% at 150,000
+        env = TransformedEnv(TransformedEnv(_ShockChainEnv(500), ApplyPerturbation(_JumpApplier(), space)),
+                             CriticalPerturbation(space, _ExactShockValue(), proposal=ProposalConfig.one_deviation(
+                                 HORIZON), seed=rep))
+        episodes = run_episodes(env, lambda td: td.set("action", torch.zeros(*td.batch_size, 1)),
+                                max_steps=HORIZON + 5)
+        estimates.append(float((episodes.log_weight.exp() * episodes.failed).mean()))
+    estimates = np.asarray(estimates)
+    z = (estimates.mean() - mu) / (estimates.std(ddof=1) / math.sqrt(len(estimates)))
+    assert abs(z) < 4, (estimates.mean(), mu)
