@@ -40,7 +40,7 @@ from __future__ import annotations
 
 import torch
 
-from torchrl_crit.core.proposal import ProposalDraw
+from torchrl_crit.core.proposal import ProposalDraw, inverse_cdf_sample
 
 __all__ = ["draw_deviation_slots", "one_deviation_log_weight", "sample_one_deviation"]
 
@@ -76,7 +76,7 @@ def sample_one_deviation(q: torch.Tensor, *, natural: torch.Tensor | None, devia
         q: proposal probabilities ``[N, K]`` (every entry ``> 0`` where ``P > 0``).
         natural: ``P`` over the last dim (``None``: uniform).
         deviate: ``[N]`` bool, the rows at their deviation slot.
-        generator: seeded generator (one uniform per row, shared by both inverse cdfs).
+        generator: seeded generator (one uniform per row).
 
     Returns:
         :class:`~torchrl_crit.core.proposal.ProposalDraw` of shape ``[N]``.
@@ -92,12 +92,8 @@ def sample_one_deviation(q: torch.Tensor, *, natural: torch.Tensor | None, devia
                  else torch.as_tensor(natural, dtype=torch.float64).reshape(-1))
     if natural64.numel() != num_candidates:
         raise ValueError(f"natural has {natural64.numel()} entries, q has K = {num_candidates} candidates")
-    uniform = torch.rand(rows, 1, dtype=torch.float64, generator=generator)
-    natural_cdf = natural64.cumsum(0)
-    from_natural = torch.searchsorted(natural_cdf, uniform.squeeze(-1) * natural_cdf[-1], right=True)
-    q_cdf = q64.cumsum(-1)
-    from_q = torch.searchsorted(q_cdf, uniform * q_cdf[:, -1:], right=True).squeeze(-1)
-    index = torch.where(deviate, from_q, from_natural).clamp_max_(num_candidates - 1)
+    row_probs = torch.where(deviate[:, None], q64, natural64.expand_as(q64))  # each row: q or P
+    index = inverse_cdf_sample(row_probs.cumsum(-1), generator=generator).squeeze(-1)
     log_q = q64.gather(-1, index[:, None]).squeeze(-1).log()
     return ProposalDraw(index, natural64[index].log() - log_q)  # log w = log P(i) - log q(i)
 

@@ -298,12 +298,16 @@ class CriticalPerturbation(Transform):
             The eight outputs keyed by the transform's out keys, each of batch shape ``[*B]``.
         """
         batch = tensordict.batch_size
+        schedule = self._schedule(tensordict)
+        return self._entries(batch, self._sample(tensordict, episode_log_weight, schedule), schedule)
+
+    def _schedule(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(draw_step, deviation_step)`` held by ``tensordict`` (flat), or a new episode's where it holds none."""
         step = tensordict.get(self._out.draw_step, None)
         slot = tensordict.get(self._out.deviation_step, None)
         if step is None or slot is None:
-            step, slot = self._new_schedule(batch.numel())
-        schedule = (step.reshape(-1).long(), slot.reshape(-1).long())
-        return self._entries(batch, self._sample(tensordict, episode_log_weight, schedule), schedule)
+            return self._new_schedule(tensordict.batch_size.numel())
+        return step.reshape(-1).long(), slot.reshape(-1).long()
 
     def _new_schedule(self, rows: int) -> tuple[torch.Tensor, torch.Tensor]:
         """``(draw_step, deviation_step)`` of ``rows`` new episodes: step 0 and a slot (``-1`` without one)."""
@@ -364,11 +368,8 @@ class CriticalPerturbation(Transform):
         prior = tensordict.get(self._out.episode_log_weight, None)
         if prior is None:
             prior = torch.zeros(batch, dtype=torch.float64, device=next_tensordict.device)
-        previous_step = tensordict.get(self._out.draw_step, None)
-        slot = tensordict.get(self._out.deviation_step, None)
-        if previous_step is None or slot is None:
-            previous_step, slot = self._new_schedule(batch.numel())
-        schedule = (previous_step.reshape(-1).long() + 1, slot.reshape(-1).long())  # the new state's draw is t + 1
+        previous_step, slot = self._schedule(tensordict)
+        schedule = (previous_step + 1, slot)  # the new state's draw is t + 1
         drawn = self._sample(next_tensordict, prior, schedule)
         done = next_tensordict.get(self._done_key(), None)
         if done is not None and done.any():  # no draw for a terminal state: log W stays the episode's
