@@ -33,6 +33,15 @@ from torchrl_crit.evolve.evaluate import (
 )
 
 
+def replication_seed(seed: int, rep: int) -> int:
+    """The env / draw seed of replication ``rep`` of run ``seed``: disjoint across runs.
+
+    (Until 2026-12-18 it was ``seed + 100 + rep``, so ``--seed 1``'s replications were ``--seed 0``'s
+    shifted by one: the runs recorded in benchmarks/results/one_deviation_pendulum*.json are correlated.)
+    """
+    return seed * 1_000_003 + 100 + rep
+
+
 def main(argv: list[str] | None = None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--push-scale", type=float, default=20.0, help="mu ~ 1.7e-3 (the evaluator test's setting)")
@@ -73,7 +82,7 @@ def main(argv: list[str] | None = None) -> dict:
         for rep in tqdm(range(args.replications), desc=name):
             result = evaluate_failure_rate(make_env, policy, fitted.model, proposal, in_keys=domain.crit_state_keys,
                                            rel_half_width=1e-9, min_failures=1, max_episodes=args.episodes,
-                                           seed=args.seed + 100 + rep, progress=False)
+                                           seed=replication_seed(args.seed, rep), progress=False)
             est = result.estimate
             estimates.append(est.rate)
             covered += est.low <= truth <= est.high

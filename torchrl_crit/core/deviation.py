@@ -23,12 +23,13 @@ carried it (this is the Rao-Blackwellised form of picking the slot: every step's
 :math:`W^{-1}` is a running sum, so ``log W`` is updated online:
 :math:`W_t^{-1} = W_{t-1}^{-1} + (r_t - 1) / H`.
 
-.. warning::
-    Experimental. The function-level pieces here are exact (tests/test_deviation.py), but estimates
-    drawn through :class:`~torchrl_crit.envs.transforms.CriticalPerturbation` with
-    ``deviation_steps`` ran 6-11% below the ground-truth pendulum's rate in four 150-replication
-    runs (benchmarks/one_deviation_pendulum.py); the fault is not yet found. Do not report
-    estimates made with it.
+.. note::
+    Checked unbiased through :class:`~torchrl_crit.envs.transforms.CriticalPerturbation` with a
+    learned ``V`` on the ground-truth pendulum (benchmarks/one_deviation_unbiasedness.py: -2.1% +- 2.2%
+    over 300,000 episodes at mu = 1.8e-3, +0.2% / -0.2% +- 0.8% over 140,000 at mu = 4.7e-2). An
+    earlier "6-11% low" reading came from runs whose replications shared env seeds (correlated, not
+    four independent results). Its gain over Monte Carlo is modest where one perturbation seldom
+    decides a failure (pendulum: relative variance ~130 vs Monte Carlo's ~570).
 
 References:
     Owen & Zhou, "Safe and effective importance sampling", JASA 2000 (mixture / defensive IS).

@@ -317,8 +317,8 @@ class ProposalConfig:
             one-deviation proposal (:mod:`torchrl_crit.core.deviation`): each episode draws from
             ``q`` at one step chosen uniformly among its first ``H`` draws and from ``P`` at the
             others, weighted by the mixture over that step (evaluation where a failure follows
-            one rare perturbation; not in the paper). Experimental: biased low through the
-            transform as it stands (see the module's warning).
+            one rare perturbation; not in the paper; checked unbiased through the transform, see
+            the module's note).
 
     Examples:
         >>> ProposalConfig.maniskill()

@@ -11,6 +11,7 @@ early-failure truncation.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -25,16 +26,21 @@ from torchrl_crit.domains.base import PerturbationDomain
 __all__ = ["Go2Config", "Go2Domain", "go2_natural"]
 
 
-def go2_natural(points_per_dim: int = 10, height_tail: float = 0.0) -> PerturbationSpace:
-    r"""The ``points_per_dim^4`` bumps on ``[-1, 1]^4`` with ``P`` tilted along the height axis.
+def go2_natural(points_per_dim: int = 10, height_tail: float = 0.0,
+                height_weights: Sequence[float] | None = None) -> PerturbationSpace:
+    r"""The ``points_per_dim^4`` bumps on ``[-1, 1]^4`` with ``P`` shaped along the height axis.
 
-    .. math:: P(x) \propto \exp(-\lambda |x_{height}|)
+    .. math:: P(x) \propto \exp(-\lambda |x_{height}|) \quad\text{or}\quad P(x) \propto w_{k(x)}
 
-    uniform over forward, lateral and radius; ``lambda = 0`` is the paper's uniform ``P``.
+    uniform over forward, lateral and radius; ``lambda = 0`` without weights is the paper's uniform
+    ``P``. ``height_weights`` gives the height marginal directly: one relative weight per height level
+    (level ``k`` of ``points_per_dim``, lowest first), e.g. flat ground with rare tall obstacles.
 
     Args:
         points_per_dim: grid points per axis.
         height_tail: ``lambda >= 0``.
+        height_weights: ``points_per_dim`` relative weights ``> 0`` of the height levels (exclusive
+            with ``height_tail``).
 
     Returns:
         The :class:`~torchrl_crit.core.space.PerturbationSpace` (``natural`` is None when uniform).
@@ -46,11 +52,28 @@ def go2_natural(points_per_dim: int = 10, height_tail: float = 0.0) -> Perturbat
         35.01
     """
     space = PerturbationSpace.grid(points_per_dim, dims=4)
+    if height_weights is not None:
+        weights = _check_height_weights(height_weights, points_per_dim, height_tail)
+        level = space.candidates[:, 3].double().add(1.0).mul((points_per_dim - 1) / 2.0).round().long()
+        natural = weights[level] / weights[level].sum()  # P(x) = w_k / (sum_j w_j * points^3)
+        return PerturbationSpace(space.candidates, natural=natural, grid_shape=space.grid_shape)
     if height_tail == 0.0:
         return space
     log_natural = -height_tail * space.candidates[:, 3].double().abs()  # P(x) ~ exp(-lambda |x_height|)
     return PerturbationSpace(space.candidates, natural=torch.softmax(log_natural, 0),
                              grid_shape=space.grid_shape)
+
+
+def _check_height_weights(height_weights: Sequence[float], points_per_dim: int, height_tail: float) -> torch.Tensor:
+    """``height_weights`` as a float64 tensor, or a ValueError saying what is wrong with it."""
+    weights = torch.as_tensor([float(w) for w in height_weights], dtype=torch.float64)
+    if weights.numel() != points_per_dim:
+        raise ValueError(f"height_weights needs one weight per height level ({points_per_dim}), got {weights.numel()}")
+    if not bool(torch.isfinite(weights).all() and (weights > 0).all()):
+        raise ValueError(f"height_weights must be finite and > 0 (every bump keeps P > 0), got {list(height_weights)}")
+    if height_tail != 0.0:
+        raise ValueError("give height_weights or height_tail, not both (height_tail shapes the same marginal)")
+    return weights
 
 
 @dataclass
@@ -70,6 +93,8 @@ class Go2Config:
             ``P(x) ~ exp(-height_tail |x_height|)`` on the grid's ``[-1, 1]`` levels, uniform over the
             other three axes (0: uniform over the 10^4 bumps, the paper's ``P``). A positive tail makes
             large bumps rare, as on naturalistic terrain, so that failures come from rare bumps.
+        height_weights: the height marginal of ``P`` as one relative weight per height level (lowest
+            first; None: ``height_tail``'s shape), see :func:`go2_natural`.
     """
 
     env: dict[str, Any] = field(default_factory=dict)
@@ -79,10 +104,14 @@ class Go2Config:
     cells_per_dim: int | list[int] | None = None
     parallel: bool = False
     height_tail: float = 0.0
+    height_weights: list[float] | None = None
 
     def __post_init__(self) -> None:
         if not self.height_tail >= 0.0:
             raise ValueError(f"height_tail must be >= 0 (0: uniform P), got {self.height_tail}")
+        if self.height_weights is not None:
+            _check_height_weights(self.height_weights, self.points_per_dim, self.height_tail)
+            self.height_weights = [float(w) for w in self.height_weights]
         if self.points_per_dim < 2:
             raise ValueError("points_per_dim must be >= 2")
         if self.cells_per_dim is not None:
@@ -115,7 +144,7 @@ class Go2Domain(PerturbationDomain):
         self.config = config or Go2Config()
         self.env_config = Go2TerrainConfig(**{k: tuple(v) if isinstance(v, list) else v
                                               for k, v in dict(self.config.env).items()})
-        self.space = go2_natural(self.config.points_per_dim, self.config.height_tail)
+        self.space = go2_natural(self.config.points_per_dim, self.config.height_tail, self.config.height_weights)
         self.partition = (
             CellPartition.from_grid(self.space, self.config.cells_per_dim)
             if self.config.cells_per_dim is not None else None

@@ -93,6 +93,7 @@ def _go2(env: DictConfig, perturbation: DictConfig, criticality: DictConfig) -> 
         env=terrain, points_per_dim=perturbation.points_per_dim, last_k=criticality.last_k,
         negative_keep=criticality.negative_keep, parallel=bool(env.get("parallel", False)),
         cells_per_dim=_plain(perturbation.cells_per_dim), height_tail=float(perturbation.get("height_tail", 0.0)),
+        height_weights=_plain(perturbation.get("height_weights", None)),
     ))
 
 

@@ -1,0 +1,21 @@
+# The rare-obstacle regime of the Go2 recipe: flat-ish ground (+-0.022 m bumps) with rare tall bumps
+# (crit-eval --recipe go2 perturbation=obstacles). Chosen so that the failure rate is carried by one
+# rare, decisive bump (benchmarks/go2_single_bump_hazard.py: one +0.11 / +0.16 / +0.2 m bump fails
+# ~15-30% of episodes, a +-0.067 m one ~1-2%, +-0.022 m ~0), the case the one-deviation proposal is for;
+# in the tail regime the rate was carried by common mid-height bumps (benchmarks/README.md, Go2).
+points_per_dim: 10          # 10^4 = 10,000 bumps (cx, cy, radius, height) over [-1, 1]^4, as the paper
+forward_range: [0.1, 0.8]   # metres ahead of the base (the paper's ranges)
+lateral_range: [-0.30, 0.30]
+radius_range: [0.1, 0.5]
+height_range: [-0.2, 0.2]   # DEVIATION: twice the paper's range (levels +-0.022, 0.067, 0.111, 0.156, 0.2 m)
+height_tail: 0.0
+# DEVIATION: P's height marginal, one relative weight per level (lowest first; uniform over the other
+# three axes): +-0.022 m on 99.9% of steps, +-0.067 m 0.06%, each tall level 0.015% (0.09% of steps)
+height_weights: [1.5e-4, 1.5e-4, 1.5e-4, 3.0e-4, 0.5, 0.5, 3.0e-4, 1.5e-4, 1.5e-4, 1.5e-4]
+cells_per_dim: [5, 5, 2, 2] # as the tail regime, for crit-evolve (crit-eval scores every candidate)
+proposal:                   # per-step value proposal (evaluation=one_deviation replaces it in crit-eval)
+  epsilon: 0.05
+  kappa: value
+  beta: 1.0
+  gate_threshold: null
+  guard_threshold: null
