@@ -4,7 +4,7 @@ The operator fails a configuration with a known probability (a logistic rule: th
 the plate fails; ~2.4% of the workspace). One uniform round of ``--fit-trials`` trials trains the
 ``real_robot`` criticality preset; then, ``--reps`` times, a fresh plan of ``--trials`` guided trials
 (10,000 candidates, eps 0.1, with replacement) is drawn, the operator's outcomes simulated and the
-IS estimate with its 95% percentile-bootstrap CI computed (``lerobot_ext.trials``: the same
+IS estimate with its 95% CI computed, mid-p gamma (the default) and percentile bootstrap (``lerobot_ext.trials``: the same
 ``draw_plan`` -> outcomes -> ``estimate_trials`` path as ``crit-trials``); beside it uniform trials
 on the same budget with the exact Clopper-Pearson interval. Reports coverage of the truth (a
 200,000-configuration Monte Carlo of the rule) and the mean CI width per arm. Writes a JSON.
@@ -72,8 +72,8 @@ def main() -> None:
                              torch.as_tensor(fit_failed, dtype=torch.float32), config=config)
     model.eval()
     fit_seconds = time.perf_counter() - start
-    arms: dict[str, dict[str, list[float]]] = {"guided": {"rate": [], "low": [], "high": []},
-                                               "uniform": {"rate": [], "low": [], "high": []}}
+    arms: dict[str, dict[str, list[float]]] = {arm: {"rate": [], "low": [], "high": []}
+                                               for arm in ("guided", "guided_bootstrap", "uniform")}
     for rep in tqdm(range(args.reps), desc="plan -> record -> estimate"):
         for arm, arm_model in (("guided", model), ("uniform", None)):
             plan = draw_plan(arm_model, workspace, num_trials=args.trials, epsilon=args.epsilon,
@@ -82,9 +82,13 @@ def main() -> None:
             failed = np.random.default_rng([args.seed, rep, arm == "guided"]).random(len(features)) \
                 < failure_probability(features)
             outcomes = outcomes_from_flags(plan, failed)
-            est = estimate_trials(plan, outcomes, n_boot=1000, seed=rep)["policies"]["policy"]
+            est = estimate_trials(plan, outcomes, n_boot=1000, seed=rep)["policies"]["policy"]  # mid-p gamma CI
             for key in ("rate", "low", "high"):
                 arms[arm][key].append(est[key])
+            if arm == "guided":  # the same plan and outcomes with the percentile bootstrap CI
+                est = estimate_trials(plan, outcomes, n_boot=1000, seed=rep, interval="bootstrap")["policies"]["policy"]
+                for key in ("rate", "low", "high"):
+                    arms["guided_bootstrap"][key].append(est[key])
     summary = {}
     for arm, values in arms.items():
         low, high, rate = (np.array(values[k]) for k in ("low", "high", "rate"))

@@ -144,6 +144,36 @@ def test_value_excess_kappa_shapes_by_the_excess_over_the_mean():
                                -math.log(3) - q_rows.gather(-1, fused.index[:, None]).squeeze(-1).log())
 
 
+
+def test_excess_ratio_counts_only_candidates_above_rho_times_the_mean():
+    scores = torch.tensor([[0.1, 0.2, 0.5, 0.4], [0.3, 0.3, 0.3, 0.3]])
+    q = mixture_proposal(scores, epsilon=0.2, kappa="value_excess", excess_ratio=2.0)
+    # U = 0.3: nothing reaches 2 U = 0.6 -> no excess: P (the plain excess would pick 0.5 and 0.4)
+    torch.testing.assert_close(q, torch.full((2, 4), 0.25, dtype=torch.float64))
+    scores = torch.tensor([[0.1, 0.2, 0.9, 0.4]])  # U = 0.4: (V - 1.5 U)_+ = (0, 0, 0.3, 0) -> (0, 0, 1, 0)
+    q = mixture_proposal(scores, epsilon=0.2, kappa="value_excess", excess_ratio=1.5)
+    torch.testing.assert_close(q, torch.tensor([[0.05, 0.05, 0.85, 0.05]], dtype=torch.float64))
+    plain = mixture_proposal(scores, epsilon=0.2, kappa="value_excess")  # rho = 1: (0, 0, 0.5, 0) as well
+    torch.testing.assert_close(plain, q)
+    scores = torch.tensor([[0.1, 0.5, 0.9, 0.5]])  # U = 0.5: rho 1 -> (0, 0, 0.4, 0); rho 1.2 -> (0, 0, 0.3, 0)
+    natural = torch.tensor([0.4, 0.3, 0.1, 0.2], dtype=torch.float64)  # U = 0.04 + 0.15 + 0.09 + 0.1 = 0.38
+    q = mixture_proposal(scores, epsilon=0.1, kappa="value_excess", natural=natural, excess_ratio=1.25)
+    # P (V - 0.475)_+ = (0, 0.3 * 0.025, 0.1 * 0.425, 0.2 * 0.025) = (0, 0.0075, 0.0425, 0.005) / 0.055
+    shaped = torch.tensor([0.0, 0.0075, 0.0425, 0.005], dtype=torch.float64) / 0.055
+    torch.testing.assert_close(q, (0.9 * shaped + 0.1 * natural)[None])
+    config = ProposalConfig.one_deviation(5, excess_ratio=3.0)
+    scores = torch.rand(6, 9, generator=torch.Generator().manual_seed(0))
+    fused = draw_uniform_natural(scores, config, episode_log_weight=torch.zeros(6),
+                                 generator=torch.Generator().manual_seed(3))  # the uniform-P hot path: same q
+    q_rows = config.proposal(scores)
+    torch.testing.assert_close(fused.log_step_weight,
+                               -math.log(9) - q_rows.gather(-1, fused.index[:, None]).squeeze(-1).log())
+    for bad in (0.5, float("inf"), float("nan")):
+        with pytest.raises(ValueError, match="excess_ratio must be a finite number >= 1"):
+            ProposalConfig(epsilon=0.1, kappa="value_excess", excess_ratio=bad)
+    with pytest.raises(ValueError, match="only applies to kappa='value_excess'"):
+        ProposalConfig(epsilon=0.1, kappa="value", excess_ratio=2.0)
+
 def test_one_deviation_config_and_sampler_checks():
     for bad in (0, 2.5, True, -3):
         with pytest.raises(ValueError, match="deviation_steps"):

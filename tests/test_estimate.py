@@ -156,3 +156,55 @@ def test_is_interval_without_spread_is_everything_a_rate_can_be(failed, log_weig
 def test_is_interval_stays_inside_zero_one():
     est = failure_rate(torch.tensor([1, 0, 0]), torch.tensor([0.5, 0.0, 0.0], dtype=torch.float64))
     assert 0.0 <= est.low <= est.rate and est.high == 1.0  # the bootstrap's upper end was 1.65
+
+
+def test_gamma_midp_interval_is_the_poisson_mid_p_interval_with_unit_weights():
+    from scipy import stats
+    from scipy.optimize import brentq
+
+    from torchrl_crit.core.estimate import gamma_midp_interval
+
+    n, alpha = 200, 0.05
+    for k in (0, 1, 3, 10):
+        values = np.r_[np.ones(k), np.zeros(n - k)]
+        low, high = gamma_midp_interval(values, np.ones(n))
+
+        def mid_p_upper_tail(rate, k=k):  # P(X > k) + P(X = k) / 2, X ~ Poisson(n rate)
+            return stats.poisson.sf(k, n * rate) + 0.5 * stats.poisson.pmf(k, n * rate)
+
+        expected_low = 0.0 if k == 0 else brentq(lambda r: mid_p_upper_tail(r) - alpha / 2, 1e-12, 1.0)
+        expected_high = brentq(lambda r: mid_p_upper_tail(r) - (1 - alpha / 2), 1e-12, 1.0)
+        assert low == pytest.approx(expected_low, abs=1e-9)
+        assert high == pytest.approx(expected_high, rel=1e-6)
+    with pytest.raises(ValueError, match="one entry per trial"):
+        gamma_midp_interval(np.zeros(3), np.ones(4))
+    with pytest.raises(ValueError, match="interval must be"):
+        failure_rate([0, 1], [0.0, 0.0], interval="wald")
+
+
+def test_gamma_midp_covers_where_the_bootstrap_misses_unseen_heavy_failures():
+    """100 trials; q favours 20 hot configurations (fail 0.5) and misses 200 cold ones (fail 0.02,
+    W ~ 1 / eps = 10) that carry 29% of mu = 0.014: most samples hold no cold failure."""
+    g = torch.Generator().manual_seed(5)
+    fail_prob = torch.zeros(K, dtype=torch.float64)
+    order = torch.randperm(K, generator=g)
+    fail_prob[order[:20]], fail_prob[order[20:220]] = 0.5, 0.02
+    mu = float(fail_prob.mean())
+    scores = 0.01 * torch.rand(K, generator=g)
+    scores[order[:20]] += 0.5
+    q = mixture_proposal(scores, epsilon=0.1)
+    reps, n = 400, 100
+    draw = sample_proposal(q, generator=g, num_samples=reps * n)
+    index, log_w = draw.index.reshape(reps, n), draw.log_step_weight.reshape(reps, n)
+    failed = torch.bernoulli(fail_prob[index], generator=g)
+    coverage, width = {}, {}
+    for kind in ("bootstrap", "gamma_midp"):
+        est = [failure_rate(failed[r], log_w[r], interval=kind, seed=r, n_boot=500) for r in range(reps)]
+        coverage[kind] = np.mean([e.low <= mu <= e.high for e in est])
+        width[kind] = np.mean([e.high - e.low for e in est])
+    uniform = torch.bernoulli(torch.full((reps, n), mu, dtype=torch.float64), generator=g)
+    uniform_width = np.mean([(e := failure_rate(uniform[r])).high - e.low for r in range(reps)])
+    # measured (seed 5): bootstrap 0.32, gamma mid-p 0.997 at width 0.045; uniform Clopper-Pearson 0.058
+    assert coverage["bootstrap"] < 0.8, coverage
+    assert coverage["gamma_midp"] >= 0.95, coverage
+    assert width["gamma_midp"] < uniform_width, (width, uniform_width)

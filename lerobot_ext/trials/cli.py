@@ -157,7 +157,7 @@ def _estimate(args: argparse.Namespace) -> int:
 
     try:
         plan = load_plan(args.plan)
-        report = estimate_trials(plan, read_outcomes(args.outcomes, plan), seed=args.seed)
+        report = estimate_trials(plan, read_outcomes(args.outcomes, plan), seed=args.seed, interval=args.interval)
     except (FileNotFoundError, ValueError) as err:
         raise SystemExit(f"crit-trials estimate: {err}") from err
     args.out.mkdir(parents=True, exist_ok=True)
@@ -270,6 +270,8 @@ def main(argv: list[str] | None = None) -> int:
     estimate.add_argument("--outcomes", type=Path, required=True)
     estimate.add_argument("--out", type=Path, required=True, help="report folder")
     estimate.add_argument("--seed", type=int, default=0, help="bootstrap seed")
+    estimate.add_argument("--interval", choices=("gamma_midp", "bootstrap"), default="gamma_midp",
+                          help="CI of a guided plan: mid-p gamma (default; covers with tens of trials) or percentile bootstrap")
     curate = sub.add_parser("curate", help="the successful trials' episodes as a curated dataset (failures: refit only)")
     curate.add_argument("--dataset", type=Path, required=True, help="the recording (LeRobotDataset root)")
     curate.add_argument("--plan", type=Path, required=True)

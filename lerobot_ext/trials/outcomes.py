@@ -9,8 +9,9 @@ every answer and resumes where it stopped).
 
 .. math:: \hat\mu_{IS} = \frac{1}{n} \sum_i w_i 1_f(i), \qquad w_i = P_i / q_i
 
-with a percentile-bootstrap CI (:func:`torchrl_crit.core.estimate.failure_rate`; a uniform plan, every
-``w = 1``: the failure share with its Clopper-Pearson interval), and for two
+with a mid-p gamma CI by default (:func:`torchrl_crit.core.estimate.gamma_midp_interval`: with 50-100
+trials the percentile bootstrap under-covers, 0.73-0.87 in benchmarks/trials_coverage.py; a uniform plan,
+every ``w = 1``: the failure share with its Clopper-Pearson interval), and for two
 policies on the same plan the paired failure->success / success->failure counts with McNemar's
 p-value and the routed failure rate per ``tau`` (route to the second policy where ``C >= tau``).
 """
@@ -19,7 +20,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
 
@@ -140,10 +141,14 @@ def record_interactive(plan: TrialPlan, path: str | Path, *, policy: str = "poli
 
 
 def estimate_trials(plan: TrialPlan, outcomes: pd.DataFrame, *, confidence: float = 0.95, n_boot: int = 2000,
-                    seed: int = 0, thresholds: Any = None) -> dict[str, Any]:
+                    seed: int = 0, thresholds: Any = None,
+                    interval: Literal["gamma_midp", "bootstrap"] = "gamma_midp") -> dict[str, Any]:
     """The IS failure rate per policy; for two policies also the paired counts and the routing sweep.
 
     Every policy must have an outcome for every trial of the plan (the estimate needs all ``n``).
+    ``interval`` picks a guided plan's CI: ``"gamma_midp"`` (default; conservative: coverage 0.98-0.99
+    of 300 simulated plans of 100 trials, width 14-19% below uniform trials') or ``"bootstrap"``
+    (percentile; 0.73-0.87 there).
 
     Returns:
         ``{"policies": {name: {"rate", "low", "high", "trials", "failures", "ess"}}, "paired": {...},
@@ -173,7 +178,7 @@ def estimate_trials(plan: TrialPlan, outcomes: pd.DataFrame, *, confidence: floa
     for name, failed in per_policy.items():
         # uniform trials (every w = 1): the failure share with its exact Clopper-Pearson interval
         est = failure_rate(torch.as_tensor(failed), log_weight if guided else None, confidence=confidence,
-                           n_boot=n_boot, seed=seed)
+                           n_boot=n_boot, seed=seed, interval=interval)
         fail_lw = log_weight[torch.as_tensor(failed)]
         report["policies"][name] = {"rate": est.rate, "low": est.low, "high": est.high, "trials": int(len(failed)),
                                     "failures": int(failed.sum()),

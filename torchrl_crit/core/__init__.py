@@ -34,6 +34,7 @@ from torchrl_crit.core.estimate import (
     PairedComparison,
     SequentialFailureRate,
     failure_rate,
+    gamma_midp_interval,
     paired_outcomes,
 )
 from torchrl_crit.core.fit import (
@@ -122,6 +123,7 @@ __all__ = [
     "failure_rate",
     "fit_criticality",
     "future_log_ratio",
+    "gamma_midp_interval",
     "get_preset",
     "guard_active",
     "keys",

@@ -7,7 +7,8 @@ Episodes drawn from the proposal ``q`` with log weights ``log W_i`` give the unb
     \hat\mu_{IS} = \frac{1}{N} \sum_i W_i \, 1_f(s_i), \qquad
     E_q[\hat\mu_{IS}] = \mu \text{ whenever } q > 0 \text{ where } P > 0,
 
-with a percentile bootstrap confidence interval. Without weights the estimate is the failure
+with a percentile bootstrap confidence interval, or a mid-p gamma interval (``interval="gamma_midp"``:
+few failures, few trials). Without weights the estimate is the failure
 share with an exact (Clopper-Pearson) binomial interval. Paired outcomes of two policies on the
 same seeds are compared with McNemar's exact test.
 """
@@ -24,7 +25,8 @@ from scipy import stats
 
 from torchrl_crit.core.weights import effective_sample_size
 
-__all__ = ["FailureRateEstimate", "PairedComparison", "SequentialFailureRate", "failure_rate", "paired_outcomes"]
+__all__ = ["FailureRateEstimate", "PairedComparison", "SequentialFailureRate", "failure_rate", "gamma_midp_interval",
+           "paired_outcomes"]
 
 
 @dataclass(frozen=True)
@@ -99,6 +101,64 @@ def _bootstrap_weighted_mean(
     return float(low), float(high)
 
 
+def gamma_midp_interval(values: np.ndarray, weights: np.ndarray, *, confidence: float = 0.95) -> tuple[float, float]:
+    r"""Mid-p gamma CI of ``mean(values)`` for ``values = W_i 1_f(s_i)``, a weighted sum of rare events.
+
+    With :math:`y = \bar v`, :math:`s = \sum_i v_i^2 / n^2` and one more failure of the mean weight,
+    :math:`w = \bar W / n` (Tiwari et al.), the gamma laws of Fay & Feuer
+
+    .. math::
+
+        G_0 = \Gamma\big(y^2 / s,\ s / y\big), \qquad
+        G_1 = \Gamma\big((y + w)^2 / (s + w^2),\ (s + w^2) / (y + w)\big)
+
+    (shape, scale) are averaged, :math:`F = (G_0 + G_1) / 2` (the mid-p form, Fay & Kim), and the
+    interval is :math:`[F^{-1}(\alpha/2), F^{-1}(1 - \alpha/2)]` (``G_0`` is a point mass at 0 when no
+    trial failed). ``G_1`` stands for the failure a sample of tens of trials may lack, which a
+    bootstrap of the sample cannot see.
+
+    Args:
+        values: ``W_i 1_f(s_i)`` per trial ``[n]``.
+        weights: ``W_i`` of every trial, failed or not ``[n]``.
+        confidence: CI level.
+
+    Returns:
+        ``(low, high)`` clipped to ``[0, 1]``.
+
+    References:
+        Fay & Feuer, "Confidence intervals for directly standardized rates: a method based on the
+        gamma distribution", Statistics in Medicine 1997; Tiwari, Clegg & Zou, "Efficient interval
+        estimation for age-adjusted cancer rates", SMMR 2006; Fay & Kim, "Confidence intervals for
+        directly standardized rates using mid-p gamma intervals", Biometrical Journal 2017.
+
+    Examples:
+        >>> low, high = gamma_midp_interval(np.array([0.0] * 95 + [0.5] * 5), np.array([1.0] * 95 + [0.5] * 5))
+        >>> round(low, 4), round(high, 4)
+        (0.0093, 0.0633)
+    """
+    from scipy.optimize import brentq
+
+    values = np.asarray(values, dtype=np.float64).reshape(-1)
+    weights = np.asarray(weights, dtype=np.float64).reshape(-1)
+    if values.size == 0 or values.shape != weights.shape:
+        raise ValueError(f"values and weights need one entry per trial each, got {values.size} and {weights.size}")
+    n = values.size
+    alpha = 1.0 - confidence
+    y, spread, extra = values.mean(), float((values**2).sum()) / n**2, float(weights.mean()) / n
+    with_one_more = stats.gamma((y + extra) ** 2 / (spread + extra**2), scale=(spread + extra**2) / (y + extra))
+    if y <= 0:  # G_0 is a point mass at 0: F = 1/2 + G_1 / 2, so the low end is 0
+        return 0.0, min(1.0, float(with_one_more.ppf(1.0 - alpha)))
+    observed = stats.gamma(y**2 / spread, scale=spread / y)
+
+    def midp(rate: float) -> float:
+        return 0.5 * (observed.cdf(rate) + with_one_more.cdf(rate))
+
+    top = float(max(observed.ppf(1 - 1e-12), with_one_more.ppf(1 - 1e-12)))
+    low = brentq(lambda rate: midp(rate) - alpha / 2, 0.0, top)
+    high = brentq(lambda rate: midp(rate) - (1 - alpha / 2), 0.0, top)
+    return max(0.0, float(low)), min(1.0, float(high))
+
+
 def failure_rate(
     failed: Any,
     log_weight: Any = None,
@@ -106,6 +166,7 @@ def failure_rate(
     confidence: float = 0.95,
     n_boot: int = 2000,
     seed: int = 0,
+    interval: Literal["bootstrap", "gamma_midp"] = "bootstrap",
 ) -> FailureRateEstimate:
     """Estimate the failure rate ``mu = E_P[1_f]`` from episode outcomes.
 
@@ -119,6 +180,9 @@ def failure_rate(
         log_weight: per-episode ``log W``, shape ``[N]``, or ``None`` for Monte Carlo.
         confidence: confidence level of the interval.
         n_boot: bootstrap resamples (importance sampling only).
+        interval: the importance-sampling CI: ``"bootstrap"`` (percentile) or ``"gamma_midp"``
+            (:func:`gamma_midp_interval`: for tens of trials with a handful of failures, where
+            the bootstrap cannot see the failures a sample lacks and under-covers).
         seed: seed of the bootstrap.
 
     Returns:
@@ -135,6 +199,8 @@ def failure_rate(
     """
     if not 0.0 < confidence < 1.0:
         raise ValueError(f"confidence must lie in (0, 1), got {confidence}")
+    if interval not in ("bootstrap", "gamma_midp"):
+        raise ValueError(f"interval must be 'bootstrap' or 'gamma_midp', got {interval!r}")
     failed_np = np.asarray(torch.as_tensor(failed).cpu(), dtype=np.float64).reshape(-1)
     n = failed_np.size
     if n == 0:
@@ -161,6 +227,8 @@ def failure_rate(
         # no spread to resample (one episode, or all W_i 1_f equal): the data say nothing about
         # the error, so the interval is everything a rate can be
         low, high = 0.0, 1.0
+    elif interval == "gamma_midp":
+        low, high = gamma_midp_interval(values, np.exp(log_w), confidence=confidence)
     else:
         low, high = _bootstrap_weighted_mean(
             values, n_boot=n_boot, confidence=confidence, rng=np.random.default_rng(seed)

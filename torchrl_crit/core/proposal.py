@@ -41,7 +41,8 @@ __all__ = [
 #: scores are failure values ``V(s, a)``; equal to ``identity`` under a uniform ``P``) and
 #: ``value_excess`` (``P (V - U)_+ / sum``, ``U = E_P[V]``: the candidates that raise the failure
 #: value above the state's mean; the shape for one deviation per episode, where ``P V`` would
-#: spend most of ``q`` on harmless candidates whose ``V`` is the failures still to come).
+#: spend most of ``q`` on harmless candidates whose ``V`` is the failures still to come; with an
+#: ``excess_ratio`` ``rho``: ``P (V - rho U)_+``).
 KAPPAS = ("identity", "exp", "value", "value_excess")
 
 
@@ -64,6 +65,15 @@ def _check_epsilon(epsilon: Any) -> float:
             "zero proposal probability and breaks unbiasedness; use eps = 1 for uniform."
         )
     return epsilon
+
+
+def _check_excess_ratio(excess_ratio: Any, kappa: str) -> float:
+    excess_ratio = _real_scalar("excess_ratio", excess_ratio)
+    if not (math.isfinite(excess_ratio) and excess_ratio >= 1.0):
+        raise ValueError(f"excess_ratio must be a finite number >= 1 (1: the plain excess V - U), got {excess_ratio}")
+    if excess_ratio != 1.0 and kappa != "value_excess":
+        raise ValueError(f"excess_ratio only applies to kappa='value_excess'; leave it 1.0 with {kappa!r}")
+    return excess_ratio
 
 
 def _check_beta(beta: Any) -> float:
@@ -135,6 +145,7 @@ def mixture_proposal(
     natural: torch.Tensor | None = None,
     gate_threshold: float | None = None,
     gate_ratio: float | None = None,
+    excess_ratio: float = 1.0,
 ) -> torch.Tensor:
     r"""Epsilon-mixture proposal ``q`` over the last dim of ``scores``.
 
@@ -157,6 +168,10 @@ def mixture_proposal(
         natural: natural distribution ``P`` over the last dim (default uniform ``1/K``).
         gate_threshold: if given, use ``P`` on rows where ``max C <= gate_threshold``.
         gate_ratio: if given, use ``P`` on rows where ``max C <= gate_ratio * E_P[C]``.
+        excess_ratio: ``rho >= 1`` of ``kappa="value_excess"``, ``kappa = P (V - rho U)_+``: only
+            candidates that raise the failure value to ``rho`` times the state's mean draw ``q``'s
+            mass (``rho > 1`` keeps a learned ``V``'s noise on the common harmless candidates, each
+            ``P``-weighted, from outweighing rare decisive ones).
 
     Returns:
         ``q`` as a float64 tensor of the shape of ``scores``; every entry is ``>= eps * P``.
@@ -172,6 +187,7 @@ def mixture_proposal(
     """
     epsilon = _check_epsilon(epsilon)
     beta = _check_beta(beta)
+    excess_ratio = _check_excess_ratio(excess_ratio, kappa)
     _check_scores(scores)
     if kappa not in KAPPAS:
         raise ValueError(f"kappa must be one of {KAPPAS}, got {kappa!r}")
@@ -186,8 +202,8 @@ def mixture_proposal(
     if kappa == "exp":
         shaped = torch.softmax(beta * scores64, dim=-1)  # exp(beta C) / sum exp(beta C), stable
     else:
-        if kappa == "value_excess":  # P (V - U)_+, U = sum_a P(a) V(s, a)
-            mass = natural_q * (scores64 - (scores64 * natural_q).sum(-1, keepdim=True)).clamp_min(0.0)
+        if kappa == "value_excess":  # P (V - rho U)_+, U = sum_a P(a) V(s, a)
+            mass = natural_q * (scores64 - excess_ratio * (scores64 * natural_q).sum(-1, keepdim=True)).clamp_min(0.0)
         else:
             mass = scores64 * natural_q if kappa == "value" else scores64  # P V (value) or C (identity)
         total = mass.sum(-1, keepdim=True)
@@ -319,10 +335,12 @@ class ProposalConfig:
             others, weighted by the mixture over that step (evaluation where a failure follows
             one rare perturbation; not in the paper; checked unbiased through the transform, see
             the module's note).
+        excess_ratio: ``rho >= 1`` of ``kappa="value_excess"`` (``P (V - rho U)_+``; not in the
+            paper): 1 is the plain excess.
 
     Examples:
         >>> ProposalConfig.maniskill()
-        ProposalConfig(epsilon=0.01, kappa='exp', beta=3.0, gate_threshold=0.5, guard_threshold=0.01, gate_ratio=None, deviation_steps=None)
+        ProposalConfig(epsilon=0.01, kappa='exp', beta=3.0, gate_threshold=0.5, guard_threshold=0.01, gate_ratio=None, deviation_steps=None, excess_ratio=1.0)
     """
 
     epsilon: float = 0.01
@@ -332,12 +350,14 @@ class ProposalConfig:
     guard_threshold: float | None = None
     gate_ratio: float | None = None
     deviation_steps: int | None = None
+    excess_ratio: float = 1.0
 
     def __post_init__(self) -> None:
         self.epsilon = _check_epsilon(self.epsilon)
         self.beta = _check_beta(self.beta)
         if self.kappa not in KAPPAS:
             raise ValueError(f"kappa must be one of {KAPPAS}, got {self.kappa!r}")
+        self.excess_ratio = _check_excess_ratio(self.excess_ratio, self.kappa)
         if self.kappa != "exp" and self.beta != 1.0:
             raise ValueError(f"beta only applies to kappa='exp'; leave beta=1.0 with {self.kappa!r}")
         if self.gate_ratio is not None and not (math.isfinite(self.gate_ratio) and self.gate_ratio >= 1.0):
@@ -375,9 +395,11 @@ class ProposalConfig:
         return cls(epsilon=epsilon, kappa="value", gate_ratio=gate_ratio)
 
     @classmethod
-    def one_deviation(cls, steps: int, *, epsilon: float = 0.05, gate_ratio: float | None = None) -> ProposalConfig:
-        """One deviation per episode among its first ``steps`` draws, shaped ``P (V - U)_+`` (eps 0.05, no gate)."""
-        return cls(epsilon=epsilon, kappa="value_excess", gate_ratio=gate_ratio, deviation_steps=steps)
+    def one_deviation(cls, steps: int, *, epsilon: float = 0.05, gate_ratio: float | None = None,
+                      excess_ratio: float = 1.0) -> ProposalConfig:
+        """One deviation per episode among its first ``steps`` draws, shaped ``P (V - rho U)_+`` (eps 0.05, no gate)."""
+        return cls(epsilon=epsilon, kappa="value_excess", gate_ratio=gate_ratio, deviation_steps=steps,
+                   excess_ratio=excess_ratio)
 
     @classmethod
     def uniform(cls) -> ProposalConfig:
@@ -409,6 +431,7 @@ class ProposalConfig:
             natural=natural,
             gate_threshold=self.gate_threshold,
             gate_ratio=self.gate_ratio,
+            excess_ratio=self.excess_ratio,
         )
         if episode_log_weight is None or self.guard_threshold is None:
             return q
@@ -491,8 +514,9 @@ def draw_uniform_natural(
     if config.kappa == "exp":
         shaped = torch.softmax(config.beta * scores64, dim=-1)
         to_natural = torch.zeros(rows, dtype=torch.bool)
-    else:  # identity and value coincide under a uniform P; value_excess: (C - mean C)_+
-        mass = ((scores64 - scores64.mean(-1, keepdim=True)).clamp_min(0.0) if config.kappa == "value_excess"
+    else:  # identity and value coincide under a uniform P; value_excess: (C - rho mean C)_+
+        mass = ((scores64 - config.excess_ratio * scores64.mean(-1, keepdim=True)).clamp_min(0.0)
+                if config.kappa == "value_excess"
                 else scores64)
         total = mass.sum(-1, keepdim=True)
         to_natural = total.squeeze(-1) <= 0

@@ -3,8 +3,8 @@
 # weight is the mixture's, W = 1 / (1 + sum_t (q_t(i_t) / P(i_t) - 1) / 40), bounded by 1 / eps. For regimes
 # where a failure follows one rare bump (the tail regime: 18 of 21 failures had a bump >= 0.056 m within
 # 8 steps; benchmarks/go2_failure_anatomy.py), where the per-step product of value.yaml varies too much
-# (ESS 1.4 in 2,900 episodes). Not in the paper. Experimental and biased as it stands: on the ground-truth
-# pendulum its estimates ran 6-11% low (benchmarks/one_deviation_pendulum.py), a fault not yet found.
+# (ESS 1.4 in 2,900 episodes). Not in the paper. Checked unbiased through the transform with a learned V
+# on the ground-truth pendulum (benchmarks/one_deviation_unbiasedness.py; benchmarks/README.md).
 # crit-eval --recipe go2 perturbation=tail evaluation=one_deviation
 rel_half_width: 0.2         # stop at a 20% relative CI half-width
 confidence: 0.95
@@ -17,6 +17,7 @@ proposal:                   # the evaluation's draws (every step is scored: r_t 
   kappa: value_excess       # q ~ P (V - U)_+: bumps that raise the failure value above the state's mean
   gate_ratio: null          # the one deviation is spent wherever its slot falls
   deviation_steps: 40       # the horizon (env.max_steps)
+  excess_ratio: 1.0         # P (V - rho U)_+ with rho = 1: the plain excess
 fit:                        # as value.yaml at the tail regime's settings (benchmarks/README.md, Go2)
   proxy_episodes: 300
   proxy_temperature: 0.3    # P' ~ P^0.3: large bumps common (the tail regime's proxy)
