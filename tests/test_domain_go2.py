@@ -327,3 +327,13 @@ def test_height_weights_set_p_height_marginal_and_reject_bad_input():
     height = domain.space.natural_probs().reshape(domain.space.grid_shape).sum((0, 1, 2))
     assert abs(float(height[4] + height[5]) - 0.999) < 1e-3  # +-0.022 m on 99.9% of steps
     assert domain.env_config.height_range == (-0.2, 0.2)
+
+
+def test_the_sub_envs_of_a_batched_go2_env_reset_to_different_states():
+    env = Go2Domain().make_batched_env(3, 3)
+    try:
+        for _ in range(2):  # the first and a later reset: each sub-env draws its own initial joint noise
+            observation = env.reset()["observation"]
+            assert float((observation[1:] - observation[:1]).abs().amax()) > 1e-4
+    finally:
+        env.close()

@@ -88,3 +88,12 @@ def test_collect_episodes_stitches_batches_and_takes_first_episodes_per_env():
     # first two episodes of env 0 (3, 5 steps), then env 1's (6, 3 steps): stitched across batches
     assert records.length.tolist() == [3, 5, 6, 5]
     assert records.steps.numel() == 19
+
+
+def test_sub_envs_of_a_batched_env_get_their_own_seeds(monkeypatch):
+    from torchrl_crit.domains.base import SUB_ENV_SEED_STRIDE, sub_env_seed
+
+    domain = GymForceDomain()
+    monkeypatch.setattr(domain, "make_base_env", lambda seed: seed)
+    seeds = [factory() for factory in domain.sub_env_factories(3, 5)]
+    assert seeds == [5, 5 + SUB_ENV_SEED_STRIDE, 5 + 2 * SUB_ENV_SEED_STRIDE] == [sub_env_seed(5, i) for i in range(3)]

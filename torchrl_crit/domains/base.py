@@ -24,7 +24,21 @@ from torchrl_crit.core.proposal import ProposalConfig
 from torchrl_crit.core.space import PerturbationSpace
 from torchrl_crit.core.two_stage import CellPartition
 
-__all__ = ["InputStandardizer", "PerturbationDomain", "criticality_inputs"]
+__all__ = ["SUB_ENV_SEED_STRIDE", "InputStandardizer", "PerturbationDomain", "criticality_inputs", "sub_env_seed"]
+
+#: Sub-env ``i`` of a batched env seeded ``s`` is seeded ``s + SUB_ENV_SEED_STRIDE * i`` (sub-env 0: ``s``),
+#: so that its resets draw their own initial states (a prime, apart from the run's seed offsets).
+SUB_ENV_SEED_STRIDE = 100_003
+
+
+def sub_env_seed(seed: int, index: int) -> int:
+    """The seed of sub-env ``index`` of a batched env seeded ``seed`` (see :data:`SUB_ENV_SEED_STRIDE`).
+
+    Examples:
+        >>> sub_env_seed(7, 0), sub_env_seed(7, 2)
+        (7, 200013)
+    """
+    return int(seed) + SUB_ENV_SEED_STRIDE * int(index)
 
 
 class InputStandardizer(nn.Module):
@@ -172,8 +186,12 @@ class PerturbationDomain(abc.ABC):
         return (ParallelEnv if self.parallel else SerialEnv)(num_envs, factories)
 
     def sub_env_factories(self, num_envs: int, seed: int) -> list[Callable[[], Any]]:
-        """One factory per sub-env (the same env by default; multi-task domains cycle tasks)."""
-        return [functools.partial(self.make_base_env, seed)] * num_envs
+        """One factory per sub-env, each with its own seed (:func:`sub_env_seed`; multi-task domains cycle tasks).
+
+        (Until 2026-12-18 every sub-env got ``seed``: the sub-envs of a batch reset to the same
+        initial state, so a batch's episodes shared it.)
+        """
+        return [functools.partial(self.make_base_env, sub_env_seed(seed, i)) for i in range(num_envs)]
 
     def failed(self, episode: TensorDictBase) -> bool:
         """Failure rule: the env terminated (failures are terminal; success and time-outs truncate)."""

@@ -30,7 +30,7 @@ from torch import nn
 
 from torchrl_crit.core.labels import LastKLabeling
 from torchrl_crit.core.space import PerturbationSpace
-from torchrl_crit.domains.base import PerturbationDomain
+from torchrl_crit.domains.base import PerturbationDomain, sub_env_seed
 
 __all__ = ["OBJECTS", "ManiSkillConfig", "ManiSkillDomain", "ManiSkillForce", "ManiSkillTask"]
 
@@ -284,7 +284,8 @@ class ManiSkillDomain(PerturbationDomain):
     def sub_env_factories(self, num_envs: int, seed: int) -> list[Any]:
         """One factory per sub-env, cycling through the rollout tasks from ``config.task`` on.
 
-        One batched env serves the multi-task policy; a single env runs ``config.task``.
+        One batched env serves the multi-task policy; a single env runs ``config.task``. Each
+        sub-env has its own seed (:func:`~torchrl_crit.domains.base.sub_env_seed`).
         """
         import functools
 
@@ -292,7 +293,8 @@ class ManiSkillDomain(PerturbationDomain):
         if self.config.task in tasks:  # start the cycle at config.task
             start = tasks.index(self.config.task)
             tasks = tasks[start:] + tasks[:start]
-        return [functools.partial(self.make_base_env, seed, tasks[i % len(tasks)]) for i in range(num_envs)]
+        return [functools.partial(self.make_base_env, sub_env_seed(seed, i), tasks[i % len(tasks)])
+                for i in range(num_envs)]
 
     def make_base_env(self, seed: int = 0, task: str | None = None) -> Any:
         """One env: ``GymWrapper`` over :meth:`make_gym_env` plus the force applier."""
