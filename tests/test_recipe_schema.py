@@ -69,5 +69,5 @@ def test_help_lists_recipes_groups_options_and_no_progress():
     assert result.returncode == 0
     for recipe in shipped_recipes():
         assert f"  {recipe}:" in result.stdout, recipe
-    assert "perturbation: bump_grid, paper, rare" in result.stdout  # go2's options
+    assert "perturbation: bump_grid, obstacles, paper, rare" in result.stdout  # go2's options
     assert "--no-progress" in result.stdout and "no tqdm bars" in result.stdout
