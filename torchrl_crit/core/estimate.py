@@ -221,14 +221,15 @@ def failure_rate(
         raise ValueError(f"log_weight has {log_w.size} entries but failed has {n}: one per episode")
     if not np.isfinite(log_w).all():
         raise ValueError("log_weight must be finite (a -inf/NaN weight means q was 0 or broken)")
-    values = np.exp(log_w) * failed_np  # W_i 1_f(s_i)
+    weights = np.exp(log_w)
+    values = weights * failed_np  # W_i 1_f(s_i)
     rate = float(values.mean())
     if n < 2 or values.min() == values.max():
         # no spread to resample (one episode, or all W_i 1_f equal): the data say nothing about
         # the error, so the interval is everything a rate can be
         low, high = 0.0, 1.0
     elif interval == "gamma_midp":
-        low, high = gamma_midp_interval(values, np.exp(log_w), confidence=confidence)
+        low, high = gamma_midp_interval(values, weights, confidence=confidence)
     else:
         low, high = _bootstrap_weighted_mean(
             values, n_boot=n_boot, confidence=confidence, rng=np.random.default_rng(seed)

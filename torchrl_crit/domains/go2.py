@@ -54,8 +54,8 @@ def go2_natural(points_per_dim: int = 10, height_tail: float = 0.0,
     space = PerturbationSpace.grid(points_per_dim, dims=4)
     if height_weights is not None:
         weights = _check_height_weights(height_weights, points_per_dim, height_tail)
-        level = space.candidates[:, 3].double().add(1.0).mul((points_per_dim - 1) / 2.0).round().long()
-        natural = weights[level] / weights[level].sum()  # P(x) = w_k / (sum_j w_j * points^3)
+        # height is the grid's last (fastest) axis: P(x) = w_k / (sum_j w_j * points^3)
+        natural = (weights / weights.sum()).expand(space.grid_shape).reshape(-1) / points_per_dim**3
         return PerturbationSpace(space.candidates, natural=natural, grid_shape=space.grid_shape)
     if height_tail == 0.0:
         return space
