@@ -50,9 +50,10 @@ def run_seed(run_dir: Path, seed: int, rounds: int, overrides: list[str], progre
         cfg = OmegaConf.load(run_dir / "config.yaml")
     else:
         with initialize_config_dir(config_dir=str(recipe_dir), version_base=None):
-            # stop_threshold -1: every round runs (the study compares a fixed number of rounds)
+            # stop_threshold -inf: every round runs (the study compares a fixed number of rounds; -1 still
+            # stopped the guided arm where the classifier IS estimate of a round more than doubled)
             cfg = compose(config_name="config", overrides=[f"seed={seed}", f"loop.rounds={rounds}",
-                                                           "loop.stop_threshold=-1.0", *overrides])
+                                                           "loop.stop_threshold=-inf", *overrides])
         if int(cfg.eval.get("exact_episodes", 0)) <= 0:
             raise ValueError("the study needs the exact evaluation: eval.exact_episodes must be > 0")
     Evolve(cfg, run_dir, recipe_dir=recipe_dir, progress=progress).run_all()
