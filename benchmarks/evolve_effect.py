@@ -46,8 +46,11 @@ def run_seed(run_dir: Path, seed: int, rounds: int, overrides: list[str], progre
     from torchrl_crit.evolve.loop import Evolve
 
     recipe_dir = recipe_path("pendulum")
-    if (run_dir / "config.yaml").exists():
-        cfg = OmegaConf.load(run_dir / "config.yaml")
+    if (run_dir / "config.yaml").exists():  # a resumed seed: its config, with the dotted overrides given now
+        # (e.g. eval.evaluator=true adds the evaluator units to finished runs; a group choice such as
+        # env=rare cannot change a run that has started and is ignored here)
+        cfg = OmegaConf.merge(OmegaConf.load(run_dir / "config.yaml"),
+                              OmegaConf.from_dotlist([o for o in overrides if "." in o.split("=", 1)[0]]))
     else:
         with initialize_config_dir(config_dir=str(recipe_dir), version_base=None):
             # stop_threshold -inf: every round runs (the study compares a fixed number of rounds; -1 still
@@ -68,6 +71,14 @@ def _interval(outcomes: list[torch.Tensor]) -> dict[str, Any]:
             "per_seed": [{k: p[k] for k in ("rate", "low", "high")} for p in per_seed]}
 
 
+def _evaluator(run: RunDir, tag: str, unit: str) -> dict[str, Any]:
+    """The loop's ``<tag>_evaluator`` (value-criticality IS) of one seed, held to its exact MC."""
+    ev, exact = run.metric(f"{tag}_evaluator"), run.metric(unit)["exact"]
+    return {**{k: ev["estimate"][k] for k in ("rate", "low", "high")}, "episodes": ev["episodes"],
+            "fit_episodes": ev["fit_episodes"], "stopped_by": ev["stopped_by"], "exact": exact["rate"],
+            "covers_exact": bool(ev["estimate"]["low"] <= exact["rate"] <= ev["estimate"]["high"])}
+
+
 def summarise(runs: list[RunDir], rounds: int) -> dict[str, Any]:
     """results.json's content from finished run directories."""
     def exact(run: RunDir, unit: str) -> torch.Tensor:
@@ -84,6 +95,14 @@ def summarise(runs: list[RunDir], rounds: int) -> dict[str, Any]:
         for rnd in range(1, rounds + 1):
             out[arm].append({"round": rnd, **_interval([exact(r, f"{arm}_r{rnd}_eval") for r in runs]),
                              "loop_is_per_seed": [loop_is(r, f"{arm}_r{rnd}_eval") for r in runs]})
+    if all(r.is_done("baseline_evaluator") for r in runs):  # the value evaluator beside the exact MC
+        out["evaluator"] = {"baseline": [_evaluator(r, "baseline", "baseline_eval") for r in runs]}
+        for arm in ARMS:
+            out["evaluator"][arm] = [[_evaluator(r, f"{arm}_r{rnd}", f"{arm}_r{rnd}_eval") for r in runs]
+                                     for rnd in range(1, rounds + 1)]
+        rows = [row for rows in (out["evaluator"]["baseline"], *(x for arm in ARMS for x in out["evaluator"][arm]))
+                for row in rows]
+        out["evaluator"]["covers_exact"] = f"{sum(r['covers_exact'] for r in rows)}/{len(rows)}"
     routed = [exact(r, "routed_eval") for r in runs]
     out["routed"] = [{"round": rounds, **_interval(routed), "tau_per_seed": [r.metric("routing")["tau"] for r in runs]}]
     finals = {arm: [exact(r, f"{arm}_r{rounds}_eval") for r in runs] for arm in ARMS}
@@ -114,6 +133,17 @@ def table(results: dict[str, Any]) -> str:
                 continue
             seeds = ", ".join(f"{p['rate']:.2e}" for p in row["per_seed"])
             lines.append(f"| {arm} | {row['round']} | {row['rate']:.3e} | [{row['low']:.3e}, {row['high']:.3e}] | {seeds} |")
+    if "evaluator" in results:
+        ev = results["evaluator"]
+        lines += ["", "| value evaluator (IS, V of the baseline) | round | per seed: IS [95% CI] / exact, episodes (+ fit) |",
+                  "|---|---|---|"]
+        for arm, per_round in (("baseline", [ev["baseline"]]), *((a, ev[a]) for a in ARMS)):
+            for rnd, rows in enumerate(per_round, start=0 if arm == "baseline" else 1):
+                cells = "; ".join(f"{r['rate']:.2e} [{r['low']:.2e}, {r['high']:.2e}] / {r['exact']:.2e}"
+                                  f"{'' if r['covers_exact'] else ' (misses)'}, {r['episodes']} (+{r['fit_episodes']})"
+                                  for r in rows)
+                lines.append(f"| {arm} | {rnd} | {cells} |")
+        lines.append(f"\nevaluator CIs covering the exact rate: {ev['covers_exact']}")
     lines.append(f"\nguided reduction {results['guided_reduction']:.1%}, control {results['control_reduction']:.1%}; "
                  f"McNemar guided vs control (pooled) p = {results['mcnemar_p_guided_vs_control']:.2e}")
     return "\n".join(lines)

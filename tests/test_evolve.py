@@ -202,6 +202,8 @@ PENDULUM_TINY = [
     "loop.round0_episodes=400", "loop.episodes_per_round=200", "eval.is_episodes=200", "eval.paired_episodes=200",
     "eval.mc_episodes=1000", "eval.routing_episodes=2000", "eval.exact_episodes=20000", "eval.exact_routed_episodes=2000",
     "eval.routing_taus=[0.0,1.0]", "optim.steps=60", "optim.critic_warmup=30", "criticality.fit.epochs=5",
+    "evaluation.max_episodes=1000", "evaluation.fit.proxy_episodes=100", "evaluation.fit.rounds=1",
+    "evaluation.fit.round_episodes=100",
 ]
 
 
@@ -232,7 +234,18 @@ def test_pendulum_effect_study_end_to_end_at_tiny_scale(tmp_path):
     assert metrics["guided_r1_eval"]["exact"]["n"] == 20000
     assert metrics["guided_r1_eval"]["exact_paired_vs_baseline"]["n"] == 20000
     assert metrics["guided_r1_finetune"]["transitions"] > 0 and "loss_qvalue" in metrics["guided_r1_finetune"]["history"][0]
-    assert "| baseline |" in (run_dir / "report.md").read_text() and "guided reduction" in result.stdout
+    report = (run_dir / "report.md").read_text()
+    assert "| baseline |" in report and "guided reduction" in result.stdout
+    # the value evaluator (crit-eval's IS, the baseline's V) beside the exact MC, fit charged to the baseline once
+    assert metrics["value_baseline"]["episodes"] == 200 and metrics["baseline_evaluator"]["fit_episodes"] == 200
+    for tag in ("baseline", "guided_r1", "control_r1"):
+        ev = metrics[f"{tag}_evaluator"]
+        assert ev["value"] == "value_baseline" and 100 <= ev["episodes"] <= 1000 and "covers_exact" in ev, (tag, ev)
+    assert metrics["guided_r1_evaluator"]["fit_episodes"] == 0
+    rows = [results["evaluator"]["baseline"][0], results["evaluator"]["guided"][0][0], results["evaluator"]["control"][0][0]]
+    assert all(r["low"] <= r["rate"] <= r["high"] and r["exact"] > 0 for r in rows), rows
+    assert results["evaluator"]["covers_exact"].endswith("/3") and "Value-criticality evaluator" in report
+    assert "evaluator CIs covering the exact rate" in result.stdout
 
 
 MANISKILL_TINY = [

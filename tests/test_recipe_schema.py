@@ -55,6 +55,35 @@ def test_bad_settings_stop_before_anything_runs(tmp_path, capsys, override, mess
     assert not run_dir.exists()  # nothing written
 
 
+@pytest.mark.parametrize("override, message", [
+    ("+evaluation.typo=1", "evaluation.typo: Key 'typo' not in 'EvaluationSchema'"),
+    ("evaluation.batch=0", "evaluation.batch=0: must be a whole number >= 1"),
+    ("evaluation.rel_half_width=0", "evaluation.rel_half_width=0.0: must be > 0"),
+    ("evaluation.proposal.kappa=nope", "evaluation.proposal: kappa must be one of"),
+    ("+evaluation.fit.typo=1", "evaluation.fit has unknown keys ['typo']"),
+    ("eval.reference=no_such.json", "eval.reference='no_such.json': no file"),
+    ("eval.evaluator=false", "eval.reference is shown beside the evaluator's estimate"),
+])
+def test_bad_evaluator_settings_stop_crit_evolve_and_crit_eval_before_anything_runs(tmp_path, capsys, override,
+                                                                                      message):
+    """The loop's evaluator units and crit-eval read the evaluation group: both check it first."""
+    from torchrl_crit.evolve.cli import main
+    from torchrl_crit.evolve.eval_cli import main as eval_main
+
+    run_dir = tmp_path / "run"
+    extra = ["eval.reference=baseline.pt"] if override == "eval.evaluator=false" else []  # a file that exists
+    with pytest.raises(SystemExit) as stop:
+        main(["--recipe", "pendulum", "--run-dir", str(run_dir), "--no-progress", *extra, override])
+    err = capsys.readouterr().err
+    assert stop.value.code == 2 and message in err and "Traceback" not in err, err[-2000:]
+    assert not run_dir.exists()  # nothing written
+    if override.startswith("evaluation."):
+        out = tmp_path / "eval.json"
+        with pytest.raises(SystemExit, match=message.replace("[", r"\[").replace("]", r"\]")):
+            eval_main(["--recipe", "pendulum", "--no-progress", "--out", str(out), override])
+        assert not out.exists()
+
+
 def test_schema_messages_name_key_value_and_what_is_allowed():
     folder = recipe_path("gym_force")
     with initialize_config_dir(config_dir=str(folder), version_base=None):

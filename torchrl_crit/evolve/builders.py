@@ -38,10 +38,12 @@ __all__ = [
     "hidden_widths",
     "make_collector",
     "make_domain",
+    "make_evaluation_proposal",
     "make_fit_config",
     "make_logger",
     "make_loss",
     "make_proposal",
+    "make_value_fit_config",
     "register_domain",
 ]
 
@@ -259,6 +261,37 @@ def _failure_critic_setup(loss: DictConfig, actor: nn.Module, domain: Perturbati
 def make_proposal(perturbation: DictConfig) -> ProposalConfig:
     """The guided proposal of the ``perturbation`` group."""
     return ProposalConfig(**OmegaConf.to_container(perturbation.proposal))
+
+
+def _dataclass_from(cls: type, settings: Any, where: str) -> Any:
+    """``cls(**settings)`` with unknown keys and invalid values named after the group ``where``."""
+    from dataclasses import fields
+
+    given = dict(settings or {})
+    known = {f.name for f in fields(cls)}
+    unknown = sorted(set(given) - known)
+    if unknown:
+        raise ValueError(f"{where} has unknown keys {unknown}; known: {sorted(known)}")
+    try:
+        return cls(**given)
+    except (TypeError, ValueError) as err:
+        raise ValueError(f"{where}: {err}") from err
+
+
+def make_evaluation_proposal(evaluation: DictConfig) -> ProposalConfig:
+    """The value evaluator's proposal (``evaluation.proposal``; ``crit-eval`` and the loop's ``evaluator`` units)."""
+    return _dataclass_from(ProposalConfig, OmegaConf.to_container(evaluation.proposal, resolve=True),
+                           "evaluation.proposal")
+
+
+def make_value_fit_config(evaluation: DictConfig) -> Any:
+    """The value criticality's fit settings (``evaluation.fit``; its ``proposal`` defaults to the evaluation's)."""
+    from torchrl_crit.evolve.evaluate import ValueFitConfig
+
+    given = OmegaConf.to_container(evaluation.get("fit", {}), resolve=True) or {}
+    proposal = (_dataclass_from(ProposalConfig, given.pop("proposal"), "evaluation.fit.proposal")
+                if "proposal" in given else make_evaluation_proposal(evaluation))
+    return _dataclass_from(ValueFitConfig, {**given, "proposal": proposal}, "evaluation.fit")
 
 
 def make_fit_config(criticality: DictConfig, seed: int) -> FitConfig:

@@ -19,7 +19,6 @@ from __future__ import annotations
 import argparse
 import json
 import time
-from dataclasses import fields
 from pathlib import Path
 from typing import Any
 
@@ -53,34 +52,6 @@ def _shown(path: Path) -> str:
         return str(path)
 
 
-def _fit_config(evaluation: Any, proposal: Any) -> Any:
-    from omegaconf import OmegaConf
-
-    from torchrl_crit.evolve.evaluate import ValueFitConfig
-
-    given = OmegaConf.to_container(evaluation.get("fit", {}), resolve=True)
-    known = {f.name for f in fields(ValueFitConfig)}
-    unknown = sorted(set(given) - known)
-    if unknown:
-        raise SystemExit(f"crit-eval: evaluation.fit has unknown keys {unknown}; known: {sorted(known)}")
-    if "proposal" in given:  # the guided fitting rounds' own proposal (e.g. per-step, beside a one-deviation evaluation)
-        proposal = _proposal(given.pop("proposal"), "evaluation.fit.proposal")
-    return ValueFitConfig(**given, proposal=proposal)
-
-
-def _proposal(settings: Any, where: str) -> Any:
-    from torchrl_crit.core.proposal import ProposalConfig
-
-    known = {f.name for f in fields(ProposalConfig)}
-    unknown = sorted(set(settings or {}) - known)
-    if unknown:
-        raise SystemExit(f"crit-eval: {where} has unknown keys {unknown}; known: {sorted(known)}")
-    try:
-        return ProposalConfig(**(settings or {}))
-    except ValueError as err:
-        raise SystemExit(f"crit-eval: {where}: {err}") from err
-
-
 def main(argv: list[str] | None = None) -> dict[str, Any]:
     """Console entry point; returns the result dict."""
     parser = argparse.ArgumentParser(prog="crit-eval", description=__doc__,
@@ -101,22 +72,33 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
 
     import torch
     from hydra import compose, initialize_config_dir
-    from omegaconf import OmegaConf
     from torchrl.envs.utils import ExplorationType, set_exploration_type
 
     from torchrl_crit.core.fit import load_criticality, save_criticality
     from torchrl_crit.core.io import atomic_write_json
-    from torchrl_crit.evolve.builders import make_domain
+    from torchrl_crit.evolve.builders import (
+        make_domain,
+        make_evaluation_proposal,
+        make_value_fit_config,
+    )
     from torchrl_crit.evolve.cli import recipe_path
     from torchrl_crit.evolve.evaluate import evaluate_failure_rate, fit_value_criticality
+    from torchrl_crit.evolve.schema import RecipeConfigError, validate_recipe_config
 
     recipe_dir = recipe_path(args.recipe)
     with initialize_config_dir(config_dir=str(recipe_dir), version_base=None):
         cfg = compose(config_name="config", overrides=args.overrides)
     if "evaluation" not in cfg:
         raise SystemExit(f"crit-eval: recipe {recipe_dir.name} has no evaluation group (see recipes/pendulum)")
+    try:  # every group's schema (evaluation's included) before an env is made
+        validate_recipe_config(cfg, recipe_dir)
+    except RecipeConfigError as err:
+        raise SystemExit(f"crit-eval: {err}") from err
     evaluation = cfg.evaluation
-    proposal = _proposal(OmegaConf.to_container(evaluation.proposal, resolve=True), "evaluation.proposal")
+    try:
+        proposal, fit_config = make_evaluation_proposal(evaluation), make_value_fit_config(evaluation)
+    except ValueError as err:
+        raise SystemExit(f"crit-eval: {err}") from err
     torch.manual_seed(args.seed)
     domain = make_domain(cfg.env, cfg.perturbation, cfg.criticality)
     policy = _policy(domain, cfg, recipe_dir, args.policy)
@@ -139,7 +121,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
                 model = domain.make_criticality_model(tuple(hidden) if hidden else None)
                 try:
                     fitted = fit_value_criticality(make_env, policy, model,
-                                                   _fit_config(evaluation, proposal), seed=args.seed + 1, **common)
+                                                   fit_config, seed=args.seed + 1, **common)
                 except ValueError as err:  # e.g. a proxy round without a failure: say what to change
                     raise SystemExit(f"crit-eval: fitting the value criticality failed: {err} "
                                      "(settings: the recipe's evaluation.fit group)") from err

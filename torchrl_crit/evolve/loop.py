@@ -11,7 +11,11 @@ Units (each resumable, see :class:`~torchrl_crit.evolve.rundir.RunDir`):
    round's policy on all rounds merged), ``eval`` (IS + shared-seed episodes, plus the domain's
    exact Monte Carlo where ``eval.exact_episodes > 0``); the guided arm re-fits the criticality
    model on its new policy's evaluation rollouts, uniform and IS (``criticality``); the control
-   arm runs the same rounds, steps and settings;
+   arm runs the same rounds, steps and settings; with ``eval.evaluator: true``, ``evaluator`` (the
+   ``crit-eval`` estimate: IS with the value criticality ``V`` of ``value_baseline``, fitted once on
+   the baseline by the recipe's ``evaluation`` group, or of ``value_<policy>`` per policy with
+   ``eval.evaluator_refit: true``; sequential stopping at ``evaluation.rel_half_width`` under
+   ``evaluation.max_episodes``);
 5. ``routing``: the routed policy's failure rate for each tau on validation seeds, the best tau,
    then ``routed_eval``;
 6. ``report``.
@@ -42,11 +46,17 @@ from torchrl_crit.evolve.builders import (
     hidden_widths,
     make_collector,
     make_domain,
+    make_evaluation_proposal,
     make_fit_config,
     make_logger,
     make_proposal,
+    make_value_fit_config,
 )
-from torchrl_crit.evolve.evaluate import evaluation_metrics
+from torchrl_crit.evolve.evaluate import (
+    evaluate_failure_rate,
+    evaluation_metrics,
+    fit_value_criticality,
+)
 from torchrl_crit.evolve.finetune import finetune
 from torchrl_crit.evolve.rundir import RunDir
 from torchrl_crit.modules import RoutedPolicy
@@ -74,6 +84,8 @@ SEEDS: dict[str, _Seed] = {
     "routing": _Seed(5_000),
     "routed_eval": _Seed(999),
     "eval_exact": _Seed(8_000),        # the exact Monte Carlo every evaluation shares (common random numbers)
+    "value_fit": _Seed(9_000, 1),      # the evaluator's V: the baseline's (round 0), a round-r policy's (refit)
+    "evaluator": _Seed(9_500, 10),     # the evaluator's episodes; a round's two arms share them
 }
 WORKER_SEED_STRIDE = 1009
 
@@ -96,8 +108,17 @@ class Evolve:
 
     def __init__(self, cfg: DictConfig, run_dir: str | Path, *, recipe_dir: str | Path, progress: bool = True) -> None:
         self.cfg = cfg
-        self.run = RunDir(run_dir)
         self.recipe_dir = Path(recipe_dir)
+        self.evaluator = bool(cfg.eval.get("evaluator", False))
+        if self.evaluator:  # fail before anything is written
+            if "evaluation" not in cfg:
+                raise ValueError("eval.evaluator=true needs the recipe's evaluation group (crit-eval's settings; "
+                                 "see recipes/pendulum/evaluation/value.yaml), or set eval.evaluator=false")
+            self.evaluation_proposal = make_evaluation_proposal(cfg.evaluation)
+            self.value_fit_config = make_value_fit_config(cfg.evaluation)
+            if cfg.eval.get("reference"):
+                self._reference(str(cfg.eval.reference))
+        self.run = RunDir(run_dir)
         self.progress = progress
         self.domain = make_domain(cfg.env, cfg.perturbation, cfg.criticality)
         self.proposal = make_proposal(cfg.perturbation)
@@ -296,6 +317,69 @@ class Evolve:
             out["exact_paired_vs_baseline"] = paired_outcomes(base[:n], failed[:n]).as_dict()
         return out
 
+    def _evaluation_env(self, seed: int) -> Any:
+        """The evaluator's batched env (``evaluation.batch`` sub-envs, each seeded apart)."""
+        return self.domain.make_batched_env(seed, int(self.cfg.evaluation.batch))
+
+    def _fit_value(self, name: str, policy: nn.Module, seed: int) -> dict[str, Any]:
+        """``value_<name>``: the failure value ``V(s, a)`` of ``policy`` (``crit-eval``'s fit; its episodes are counted)."""
+        from torchrl.envs.utils import set_exploration_type
+
+        hidden = self.cfg.evaluation.get("hidden")  # the value model's widths (None: the domain's preset)
+        torch.manual_seed(seed)
+        model = self.domain.make_criticality_model(tuple(hidden) if hidden else None)
+        with set_exploration_type(ExplorationType.DETERMINISTIC):
+            fitted = fit_value_criticality(self._evaluation_env, policy, model, self.value_fit_config,
+                                           in_keys=self.domain.crit_state_keys, space=self.domain.space, seed=seed,
+                                           progress=self.progress)
+        save_criticality(fitted.model, self.run.checkpoint(f"value_{name}.pt"))
+        return {"episodes": int(fitted.episodes), "policy": name}
+
+    def _value_for(self, name: str, policy: nn.Module, rnd: int) -> tuple[nn.Module, dict[str, Any]]:
+        """The evaluator's ``V`` for policy ``name``: the baseline's, or (``eval.evaluator_refit``) its own."""
+        own = name == "baseline" or bool(self.cfg.eval.get("evaluator_refit", False))
+        value_name = name if own else "baseline"
+        record = self._unit(f"value_{value_name}", functools.partial(
+            self._fit_value, value_name, policy if own else self.baseline(), self._seed("value_fit", rnd)))
+        return load_criticality(self.run.checkpoint(f"value_{value_name}.pt"))[0], record
+
+    def _evaluator(self, unit: str, name: str, policy: nn.Module, rnd: int) -> dict[str, Any]:
+        """``<unit>_evaluator``: ``crit-eval``'s sequential IS estimate of ``policy`` beside the unit's MC / exact."""
+        from torchrl.envs.utils import set_exploration_type
+
+        value, fit = self._value_for(name, policy, rnd)
+        evaluation = self.cfg.evaluation
+        with set_exploration_type(ExplorationType.DETERMINISTIC), torch.no_grad():
+            result = evaluate_failure_rate(
+                self._evaluation_env, policy, value, self.evaluation_proposal,
+                rel_half_width=float(evaluation.rel_half_width), confidence=float(evaluation.confidence),
+                min_failures=int(evaluation.min_failures), max_episodes=int(evaluation.max_episodes),
+                in_keys=self.domain.crit_state_keys, space=self.domain.space, seed=self._seed("evaluator", rnd),
+                progress=self.progress)
+        out = result.as_dict()
+        out.pop("batches")
+        # the fit is charged to the policy it was fitted for (a shared baseline V: to the baseline only)
+        out["fit_episodes"] = int(fit["episodes"]) if fit["policy"] == name else 0
+        out["value"] = f"value_{fit['policy']}"
+        exact = self.run.metric(unit).get("exact")
+        if exact is not None:  # the truth it is held to, where the domain has one
+            out["covers_exact"] = bool(out["estimate"]["low"] <= exact["rate"] <= out["estimate"]["high"])
+        if name == "baseline" and self.cfg.eval.get("reference"):
+            out["reference"] = self._reference(str(self.cfg.eval.reference))
+        return out
+
+    def _reference(self, path: str) -> dict[str, Any]:
+        """A stored Monte Carlo reference of the baseline (``benchmarks/go2_reference.py``'s JSON), recipe-relative."""
+        file = (self.recipe_dir / path).resolve()
+        if not file.exists():
+            raise FileNotFoundError(f"eval.reference={path!r}: no file {file} (a path relative to the recipe folder "
+                                    "to a benchmarks/reference/*.json; or eval.reference=null)")
+        ref = json.loads(file.read_text())
+        missing = sorted({"episodes", "rate", "low", "high"} - set(ref))
+        if missing:
+            raise ValueError(f"eval.reference {file} lacks {missing}: not a Monte Carlo reference JSON")
+        return {"path": path, **{k: ref[k] for k in ("episodes", "failures", "rate", "low", "high") if k in ref}}
+
     def _evaluate_round(self, tag: str, rnd: int) -> dict[str, Any]:
         """Evaluate the round-``rnd`` policy ``tag`` with the criticality model of round ``rnd - 1``."""
         return self._evaluate(f"{tag}_eval", self.policy(tag), self.criticality(f"r{rnd - 1}"),
@@ -357,23 +441,34 @@ class Evolve:
                 self.logger.log_scalar(f"{name}/{key}", value)
         return self.run.metric(name)
 
+    def _stopping_rate(self, tag: str, record: dict[str, Any]) -> float:
+        """The estimate the guided arm's stopping rule reads: the value evaluator's where it runs (the
+        classifier IS of ``<tag>_eval`` is off by orders of magnitude at rare rates; benchmarks/README.md).
+        """
+        if self.evaluator:
+            return float(self.run.metric(f"{tag}_evaluator")["estimate"]["rate"])
+        return float(record["is"]["rate"])
+
     def _run_arm(self, arm: str, max_rounds: int) -> int:
-        """The rounds of ``arm`` (guided: until the IS rate stops falling); returns how many ran."""
+        """The rounds of ``arm`` (guided: until the failure rate stops falling); returns how many ran."""
         policy_name, crit_name = "baseline", "r0"
-        previous_rate = self.run.metric("baseline_eval")["is"]["rate"]
+        previous_rate = self._stopping_rate("baseline", self.run.metric("baseline_eval"))
         for rnd in range(1, max_rounds + 1):
             tag = f"{arm}_r{rnd}"
             self._unit(f"{tag}_collect", functools.partial(self._collect, arm, rnd, policy_name, crit_name))
             self._unit(f"{tag}_finetune", functools.partial(self._finetune, arm, rnd, policy_name))
             # both arms' round-r policies are evaluated with the model the guided arm used in round r
             record = self._unit(f"{tag}_eval", functools.partial(self._evaluate_round, tag, rnd))
+            if self.evaluator:
+                self._unit(f"{tag}_evaluator", functools.partial(self._evaluator, f"{tag}_eval", tag,
+                                                                 self.policy(tag), rnd))
             if arm == "guided":  # re-fit on the new policy's evaluation rollouts: uniform ones and (where
                 # failures are rare, the only ones that fail) the IS episodes, guided by the previous model
                 self._unit(f"{tag}_criticality", functools.partial(
                     self._refit_criticality, [f"{tag}_eval_uniform", f"{tag}_eval_guided"], rnd))
                 crit_name = f"r{rnd}"
             policy_name = tag
-            rate = record["is"]["rate"]
+            rate = self._stopping_rate(tag, record)
             reduction = (previous_rate - rate) / previous_rate if previous_rate > 0 else 0.0
             previous_rate = rate
             if arm == "guided" and rnd < max_rounds and reduction < self.cfg.loop.stop_threshold:
@@ -389,6 +484,9 @@ class Evolve:
         self._unit("round0_criticality", functools.partial(self._fit_criticality, round0, 0))
         self._unit("baseline_eval", lambda: self._evaluate("baseline_eval", self.baseline(), self.criticality("r0"),
                                                            self._seed("eval_is", 0)))
+        if self.evaluator:
+            self._unit("baseline_evaluator", functools.partial(self._evaluator, "baseline_eval", "baseline",
+                                                               self.baseline(), 0))
         guided_rounds = self._run_arm("guided", cfg.loop.rounds)
         if cfg.loop.control_arm:  # the same rounds, steps and settings, collected uniformly
             self._run_arm("control", guided_rounds)

@@ -45,7 +45,7 @@ def report_rows(run: RunDir) -> list[dict[str, Any]]:
 
 
 def _fmt(est: dict[str, Any]) -> str:
-    return f"{est['rate']:.4f} [{est['low']:.4f}, {est['high']:.4f}]"
+    return f"{est['rate']:.3g} [{est['low']:.3g}, {est['high']:.3g}]"
 
 
 def _save(fig, path: Path) -> None:
@@ -56,6 +56,39 @@ def _save(fig, path: Path) -> None:
 def _yerr(estimates: list[dict[str, Any]]) -> list[list[float]]:
     """Error bars of interval estimates, >= 0 (an interval's bound can sit a rounding error inside the rate)."""
     return [[max(0.0, e["rate"] - e["low"]) for e in estimates], [max(0.0, e["high"] - e["rate"]) for e in estimates]]
+
+
+def _evaluator_lines(rows: list[dict[str, Any]], done: dict[str, Any], run: RunDir) -> list[str]:
+    """The ``evaluator`` units (``eval.evaluator``: ``crit-eval``'s value-criticality IS) beside MC and the truth."""
+    def unit(row: dict[str, Any]) -> str:  # baseline_eval -> baseline_evaluator, guided_r1_eval -> guided_r1_evaluator
+        return f"{row['unit'].removesuffix('_eval')}_evaluator"
+
+    measured = [row for row in rows if unit(row) in done]
+    if not measured:
+        return []
+    lines = ["", "## Value-criticality evaluator (crit-eval: IS with V, sequential stopping)", "",
+             "| policy | IS failure rate [95% CI] | episodes (+ fitting V) | stopped by | failures | ESS | "
+             "MC on shared seeds | exact MC | CI covers exact |", "|---|---|---|---|---|---|---|---|---|"]
+    for row in measured:
+        ev, record = done[unit(row)], done[row["unit"]]
+        exact = record.get("exact")
+        lines.append(
+            f"| {row['name']} | {_fmt(ev['estimate'])} | {ev['episodes']} (+ {ev['fit_episodes']}) | {ev['stopped_by']} | "
+            f"{ev['failures']} | {ev['ess']:.1f} | {_fmt(record['mc'])} | {_fmt(exact) if exact else '-'} | "
+            f"{('yes' if ev['covers_exact'] else 'no') if 'covers_exact' in ev else '-'} |")
+    value = {done[unit(row)]["value"] for row in measured}
+    lines.append("")
+    lines.append(f"V: {', '.join(sorted(value))} (a policy evaluated with another policy's V is still unbiased; "
+                 "its fit is charged to the policy it was fitted for). The routed policy is not evaluated this way.")
+    reference = done["baseline_evaluator"].get("reference") if "baseline_evaluator" in done else None
+    if reference:
+        ev = done["baseline_evaluator"]
+        lines += ["", f"Baseline vs the Monte Carlo reference {reference['path']}: IS {_fmt(ev['estimate'])} from "
+                  f"{ev['episodes'] + ev['fit_episodes']} episodes (fitting included); reference {_fmt(reference)} "
+                  f"from {reference['episodes']} episodes; the IS CI "
+                  f"{'covers' if ev['estimate']['low'] <= reference['rate'] <= ev['estimate']['high'] else 'misses'} "
+                  "the reference rate."]
+    return lines
 
 
 def write_report(run: RunDir) -> Path:
@@ -99,6 +132,7 @@ def write_report(run: RunDir) -> Path:
         half = 0.5 * (est["high"] - est["low"])
         return est["n"] * (half / (0.2 * est["rate"])) ** 2 if est["rate"] > 0 else float("inf")
 
+    lines += _evaluator_lines(rows, done, run)
     lines += [
         "", "## Baseline: importance sampling vs a large Monte Carlo run", "",
         f"- Monte Carlo, {mc['n']} uniform episodes: {_fmt(mc)}; episodes for a 20% relative CI half-width: "

@@ -2,7 +2,7 @@
 
 Each group is a dataclass merged under OmegaConf's structured-config rules (wrong types and
 unknown keys are refused by OmegaConf) and then built, so that ``__post_init__`` checks ranges:
-``loop``, ``eval``, ``collector``, ``optim``, ``logger`` and ``loss`` (one schema per
+``loop``, ``eval``, ``evaluation``, ``collector``, ``optim``, ``logger`` and ``loss`` (one schema per
 ``loss.type``). :func:`validate_recipe_config` also refuses top-level keys that are no group of
 the recipe (``+no_such_group=x``), and builds the domain from the domain groups (``env``,
 ``perturbation``, ``criticality``), whose config dataclasses check them; no env is made.
@@ -15,7 +15,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-__all__ = ["AWRBCLossSchema", "CollectorSchema", "EvalSchema", "FailureCriticBCLossSchema", "LoggerSchema",
+__all__ = ["AWRBCLossSchema", "CollectorSchema", "EvalSchema", "EvaluationSchema", "FailureCriticBCLossSchema",
+           "LoggerSchema",
            "LoopSchema", "OfflinePPOLossSchema", "OptimSchema", "RecipeConfigError", "validate_recipe_config"]
 
 
@@ -55,8 +56,16 @@ class EvalSchema:
     routing_episodes: int = 100
     exact_episodes: int = 0
     exact_routed_episodes: int = 0
+    evaluator: bool = False         # crit-eval's value-criticality estimate of every policy (the evaluation group)
+    evaluator_refit: bool = False   # fit V per policy (False: the baseline's V proposes for every policy)
+    reference: str | None = None    # a stored MC reference JSON of the baseline, relative to the recipe folder
 
     def __post_init__(self) -> None:
+        if self.evaluator_refit and not self.evaluator:
+            raise RecipeConfigError("eval.evaluator_refit=true needs eval.evaluator=true")
+        if self.reference and not self.evaluator:
+            raise RecipeConfigError("eval.reference is shown beside the evaluator's estimate: set eval.evaluator=true "
+                                    "or eval.reference=null")
         for name in ("is_episodes", "paired_episodes", "routing_episodes"):
             _whole(f"eval.{name}", getattr(self, name), 1)
         for name in ("mc_episodes", "exact_episodes", "exact_routed_episodes"):
@@ -64,6 +73,31 @@ class EvalSchema:
         taus = list(self.routing_taus)
         if not taus or any(not 0.0 <= float(t) <= 1.0 for t in taus):
             raise RecipeConfigError(f"eval.routing_taus={taus}: must be a non-empty list of thresholds in [0, 1]")
+
+
+@dataclass
+class EvaluationSchema:
+    """``evaluation``: ``crit-eval``'s settings (and the loop's ``evaluator`` units'); ``proposal`` and ``fit``
+    are checked by :class:`~torchrl_crit.core.proposal.ProposalConfig` / ``ValueFitConfig`` when built.
+    """
+
+    rel_half_width: float = 0.2
+    confidence: float = 0.95
+    min_failures: int = 10
+    max_episodes: int = 100_000
+    batch: int = 100
+    hidden: list[int] | None = None
+    proposal: dict[str, Any] = field(default_factory=dict)
+    fit: dict[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        if not self.rel_half_width > 0:
+            raise RecipeConfigError(f"evaluation.rel_half_width={self.rel_half_width}: must be > 0")
+        if not 0.0 < self.confidence < 1.0:
+            raise RecipeConfigError(f"evaluation.confidence={self.confidence}: must lie in (0, 1)")
+        _whole("evaluation.min_failures", self.min_failures, 0)
+        _whole("evaluation.max_episodes", self.max_episodes, 1)
+        _whole("evaluation.batch", self.batch, 1)
 
 
 @dataclass
@@ -195,7 +229,7 @@ class LoggerSchema:
 
 
 SCHEMAS: dict[str, type] = {"loop": LoopSchema, "eval": EvalSchema, "collector": CollectorSchema,
-                            "optim": OptimSchema, "logger": LoggerSchema}
+                            "optim": OptimSchema, "logger": LoggerSchema, "evaluation": EvaluationSchema}
 
 
 def _recipe_keys(recipe_dir: Path) -> set[str]:
@@ -255,9 +289,15 @@ def validate_recipe_config(cfg: Any, recipe_dir: str | Path, *, build_domain: bo
             detail = str(err).splitlines()[0]
             raise RecipeConfigError(f"{group}.{key}: {detail} ({group} takes {fields})"
                                     if key else f"{group}: {detail} ({group} takes {fields})") from None
-    if build_domain and all(group in cfg for group in ("env", "perturbation", "criticality")):
-        from torchrl_crit.evolve.builders import make_domain, make_fit_config, make_proposal
+    from torchrl_crit.evolve.builders import (
+        make_domain,
+        make_evaluation_proposal,
+        make_fit_config,
+        make_proposal,
+        make_value_fit_config,
+    )
 
+    if build_domain and all(group in cfg for group in ("env", "perturbation", "criticality")):
         try:
             make_domain(cfg.env, cfg.perturbation, cfg.criticality)
             if "proposal" in cfg.perturbation:
@@ -267,3 +307,16 @@ def validate_recipe_config(cfg: Any, recipe_dir: str | Path, *, build_domain: bo
         except (ValueError, TypeError, KeyError, AttributeError, OmegaConfBaseException) as err:
             raise RecipeConfigError(f"the env / perturbation / criticality groups do not make a "
                                     f"{cfg.env.get('domain', 'gym_force')} domain: {str(err).splitlines()[0]}") from None
+    if "eval" in cfg and cfg.eval.get("evaluator", False) and "evaluation" not in cfg:
+        raise RecipeConfigError("eval.evaluator=true needs the recipe's evaluation group (crit-eval's settings; see "
+                                "recipes/pendulum/evaluation/value.yaml), or eval.evaluator=false")
+    reference = cfg.eval.get("reference") if "eval" in cfg else None
+    if reference and not (Path(recipe_dir) / str(reference)).is_file():
+        raise RecipeConfigError(f"eval.reference={reference!r}: no file {(Path(recipe_dir) / str(reference)).resolve()} "
+                                "(a Monte Carlo reference JSON, relative to the recipe folder; or eval.reference=null)")
+    if build_domain and "evaluation" in cfg:
+        try:
+            make_evaluation_proposal(cfg.evaluation)
+            make_value_fit_config(cfg.evaluation)
+        except (ValueError, TypeError) as err:
+            raise RecipeConfigError(str(err).splitlines()[0]) from None
