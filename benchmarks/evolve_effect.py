@@ -15,7 +15,12 @@ Carlo, common random numbers across the policies of a seed) next to the loop's I
 seed's ``{rate, low, high}``); rounds start at 0 (the baseline) for guided and control, the routed
 policy is the final round's; ``paired`` holds the F->S / S->F counts of each arm's final policy vs
 the baseline on shared episodes, and guided vs control, with McNemar's exact p-values
-(``mcnemar_p_guided_vs_control``: pooled over seeds). A table goes to stdout and
+(``mcnemar_p_guided_vs_control``: pooled over seeds); ``evaluator`` (where the recipe's
+``eval.evaluator`` is on, the pendulum's default) holds per policy and seed the loop's value-criticality
+estimate (``crit-eval``'s: IS with the baseline's ``V``, sequential stopping) with its episodes, fit
+episodes and whether its CI covers the exact rate (``covers_exact``: the count over every row). A seed
+whose run directory exists is resumed with the dotted overrides given now (``eval.evaluator=true`` adds
+the evaluator to finished runs). A table goes to stdout and
 ``evolve_effect.png`` (round on x, failure rate on a log y axis, one line per arm with its CI band)
 beside the json.
 """
@@ -49,8 +54,12 @@ def run_seed(run_dir: Path, seed: int, rounds: int, overrides: list[str], progre
     if (run_dir / "config.yaml").exists():  # a resumed seed: its config, with the dotted overrides given now
         # (e.g. eval.evaluator=true adds the evaluator units to finished runs; a group choice such as
         # env=rare cannot change a run that has started and is ignored here)
-        cfg = OmegaConf.merge(OmegaConf.load(run_dir / "config.yaml"),
-                              OmegaConf.from_dotlist([o for o in overrides if "." in o.split("=", 1)[0]]))
+        from hydra.core.override_parser.overrides_parser import OverridesParser
+
+        cfg = OmegaConf.load(run_dir / "config.yaml")
+        dotted = [o for o in overrides if "." in o.split("=", 1)[0].lstrip("+")]
+        for override in OverridesParser.create().parse_overrides(dotted):  # Hydra's values: -inf is a float
+            OmegaConf.update(cfg, override.key_or_group.lstrip("+"), override.value(), merge=True)
     else:
         with initialize_config_dir(config_dir=str(recipe_dir), version_base=None):
             # stop_threshold -inf: every round runs (the study compares a fixed number of rounds; -1 still
@@ -59,6 +68,9 @@ def run_seed(run_dir: Path, seed: int, rounds: int, overrides: list[str], progre
                                                            "loop.stop_threshold=-inf", *overrides])
         if int(cfg.eval.get("exact_episodes", 0)) <= 0:
             raise ValueError("the study needs the exact evaluation: eval.exact_episodes must be > 0")
+    from torchrl_crit.evolve.schema import validate_recipe_config
+
+    validate_recipe_config(cfg, recipe_dir)
     Evolve(cfg, run_dir, recipe_dir=recipe_dir, progress=progress).run_all()
     return RunDir(run_dir)
 
