@@ -7,7 +7,9 @@ the plate fails; ~2.4% of the workspace). One uniform round of ``--fit-trials`` 
 IS estimate with its 95% CI computed, mid-p gamma (the default) and percentile bootstrap (``lerobot_ext.trials``: the same
 ``draw_plan`` -> outcomes -> ``estimate_trials`` path as ``crit-trials``); beside it uniform trials
 on the same budget with the exact Clopper-Pearson interval. Reports coverage of the truth (a
-200,000-configuration Monte Carlo of the rule) and the mean CI width per arm. Writes a JSON.
+200,000-configuration Monte Carlo of the rule) and the mean CI width per arm, and (diagnostics,
+``guided_interval_variants``) the guided plans' coverage under the mid-p gamma interval with its
+extra event's weight scaled by 0 / 0.3 / 0.5 / 1 and a Jeffreys-type gamma. Writes a JSON.
 
 Usage:
     python benchmarks/trials_coverage.py [--reps 300] [--trials 100] [--fit-trials 2000] [--epsilon 0.1] [--seed 0] \\
@@ -30,6 +32,42 @@ def failure_probability(features):
 
     distance = np.hypot(features[:, 2] - features[:, 0], features[:, 3] - features[:, 1])
     return 1.0 / (1.0 + np.exp(-(distance - 230.0) / 12.0))
+
+
+def scaled_midp_interval(values, weights, fraction: float, confidence: float = 0.95) -> tuple[float, float]:
+    """The mid-p gamma interval with the extra event's weight scaled by ``fraction`` (1: the default; a diagnostic)."""
+    from scipy import stats
+    from scipy.optimize import brentq
+
+    n, alpha = values.size, 1.0 - confidence
+    y, spread, extra = values.mean(), float((values**2).sum()) / n**2, fraction * float(weights.mean()) / n
+    observed = stats.gamma(y**2 / spread, scale=spread / y) if y > 0 else None
+    if extra == 0:
+        return (0.0, 0.0) if observed is None else (float(observed.ppf(alpha / 2)), float(observed.ppf(1 - alpha / 2)))
+    more = stats.gamma((y + extra) ** 2 / (spread + extra**2), scale=(spread + extra**2) / (y + extra))
+    if observed is None:
+        return 0.0, float(more.ppf(1 - alpha))
+
+    def midp(rate):
+        return 0.5 * (observed.cdf(rate) + more.cdf(rate))
+
+    top = float(max(observed.ppf(1 - 1e-12), more.ppf(1 - 1e-12)))
+    return (float(brentq(lambda r: midp(r) - alpha / 2, 0.0, top)),
+            float(brentq(lambda r: midp(r) - (1 - alpha / 2), 0.0, top)))
+
+
+def jeffreys_gamma_interval(values, weights, confidence: float = 0.95) -> tuple[float, float]:
+    """One gamma with half an extra event of the mean weight (the Jeffreys Poisson interval at unit weights)."""
+    from scipy import stats
+
+    n, alpha = values.size, 1.0 - confidence
+    y, spread, extra = values.mean(), float((values**2).sum()) / n**2, float(weights.mean()) / n
+    mean, var = y + extra / 2, spread + extra**2 / 2
+    law = stats.gamma(mean**2 / var, scale=var / mean)
+    return (0.0 if y <= 0 else float(law.ppf(alpha / 2))), min(1.0, float(law.ppf(1 - alpha / 2)))
+
+
+FRACTIONS = (0.0, 0.3, 0.5, 1.0)
 
 
 def main() -> None:
@@ -74,6 +112,7 @@ def main() -> None:
     fit_seconds = time.perf_counter() - start
     arms: dict[str, dict[str, list[float]]] = {arm: {"rate": [], "low": [], "high": []}
                                                for arm in ("guided", "guided_bootstrap", "uniform")}
+    guided_plans = []
     for rep in tqdm(range(args.reps), desc="plan -> record -> estimate"):
         for arm, arm_model in (("guided", model), ("uniform", None)):
             plan = draw_plan(arm_model, workspace, num_trials=args.trials, epsilon=args.epsilon,
@@ -82,6 +121,9 @@ def main() -> None:
             failed = np.random.default_rng([args.seed, rep, arm == "guided"]).random(len(features)) \
                 < failure_probability(features)
             outcomes = outcomes_from_flags(plan, failed)
+            if arm == "guided":  # per-trial W 1_f and W, for the interval variants below
+                weights = plan.table["w"].to_numpy(float)
+                guided_plans.append((weights * failed, weights))
             est = estimate_trials(plan, outcomes, n_boot=1000, seed=rep)["policies"]["policy"]  # mid-p gamma CI
             for key in ("rate", "low", "high"):
                 arms[arm][key].append(est[key])
@@ -95,12 +137,22 @@ def main() -> None:
         summary[arm] = {"coverage": float(np.mean((low <= truth) & (truth <= high))),
                         "mean_width": float(np.mean(high - low)), "mean_rate": float(rate.mean()),
                         "rate_std": float(rate.std(ddof=1))}
+    variants = {f"extra_event_x{f:g}": [scaled_midp_interval(v, w, f) for v, w in guided_plans] for f in FRACTIONS}
+    variants["jeffreys_gamma"] = [jeffreys_gamma_interval(v, w) for v, w in guided_plans]
+    variant_summary = {}
+    for name, intervals in variants.items():  # the same plans and outcomes, other intervals (diagnostics)
+        low, high = np.array(intervals).T
+        variant_summary[name] = {"coverage": float(np.mean((low <= truth) & (truth <= high))),
+                                 "mean_width": float(np.mean(high - low)), "upper_misses": float(np.mean(high < truth)),
+                                 "lower_misses": float(np.mean(low > truth))}
     record = {"what": "coverage of the truth and CI width of crit-trials' estimate vs uniform trials, simulated operator",
               "truth": truth, "reps": args.reps, "trials": args.trials, "fit_trials": args.fit_trials,
               "fit_failures": int(fit_failed.sum()), "fit_val_metrics": fitted.val_metrics,
-              "fit_seconds": fit_seconds, "epsilon": args.epsilon, "seed": args.seed, "arms": summary}
+              "fit_seconds": fit_seconds, "epsilon": args.epsilon, "seed": args.seed, "arms": summary,
+              "guided_interval_variants": variant_summary}
     atomic_write_json(args.out, record)
     print({arm: {k: round(v, 4) for k, v in s.items()} for arm, s in summary.items()}, "truth", round(truth, 4))
+    print({name: {k: round(v, 4) for k, v in s.items()} for name, s in variant_summary.items()})
 
 
 if __name__ == "__main__":
