@@ -69,7 +69,7 @@ def test_run_directory_report_and_plots_agree_with_metrics(tiny_run):
                         ("control_r2_eval", "random control r2")):
         est = metrics[unit]["is"]
         row = next(line for line in report.splitlines() if line.startswith(f"| {label} |"))
-        assert f"{est['rate']:.4f} [{est['low']:.4f}, {est['high']:.4f}]" in row
+        assert f"{est['rate']:.3g} [{est['low']:.3g}, {est['high']:.3g}]" in row  # 3 significant digits: rare rates show
     tau = metrics["routing"]["tau"]
     assert re.search(rf"\| routed \(tau={tau:g}\) \|", report)
     # episodes used: round 0 plus the rounds collected so far
@@ -255,6 +255,25 @@ def test_pendulum_effect_study_end_to_end_at_tiny_scale(tmp_path):
     assert all(r["low"] <= r["rate"] <= r["high"] and r["exact"] > 0 for r in rows), rows
     assert results["evaluator"]["covers_exact"].endswith("/3") and "Value-criticality evaluator" in report
     assert "evaluator CIs covering the exact rate" in result.stdout
+
+
+@pytest.mark.slow
+def test_evaluator_refit_fits_v_per_policy_and_stops_on_the_evaluators_estimate(tmp_path):
+    """eval.evaluator_refit: each evaluated policy gets its own V (its fit charged to it); the guided arm's stopping
+    rule runs on the evaluator's records (a threshold no reduction meets stops it after round 1; control follows)."""
+    run_dir = tmp_path / "refit"
+    overrides = [o for o in PENDULUM_TINY if not o.startswith("eval.exact")] + [
+        "eval.exact_episodes=2000", "eval.exact_routed_episodes=500", "loop.rounds=2", "loop.stop_threshold=2.0",
+        "eval.evaluator_refit=true", "evaluation.max_episodes=300", "evaluation.fit.rounds=0"]
+    _run(run_dir, overrides=overrides, recipe="pendulum")
+    metrics = {m["unit"]: m for m in _metrics(run_dir)}
+    for tag in ("baseline", "guided_r1", "control_r1"):
+        assert metrics[f"value_{tag}"]["episodes"] == 100 and metrics[f"value_{tag}"]["policy"] == tag, tag
+        ev = metrics[f"{tag}_evaluator"]
+        assert ev["value"] == f"value_{tag}" and ev["fit_episodes"] == 100 and ev["episodes"] <= 300, (tag, ev)
+        assert (run_dir / "checkpoints" / f"value_{tag}.pt").exists()
+    assert "guided_r2_collect" not in metrics and "control_r2_collect" not in metrics  # stopped after round 1
+    assert metrics["routing"]["policy"] == "guided_r1"
 
 
 MANISKILL_TINY = [
