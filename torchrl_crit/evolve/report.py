@@ -58,7 +58,7 @@ def _yerr(estimates: list[dict[str, Any]]) -> list[list[float]]:
     return [[max(0.0, e["rate"] - e["low"]) for e in estimates], [max(0.0, e["high"] - e["rate"]) for e in estimates]]
 
 
-def _evaluator_lines(rows: list[dict[str, Any]], done: dict[str, Any], run: RunDir) -> list[str]:
+def _evaluator_lines(rows: list[dict[str, Any]], done: dict[str, Any]) -> list[str]:
     """The ``evaluator`` units (``eval.evaluator``: ``crit-eval``'s value-criticality IS) beside MC and the truth."""
     def unit(row: dict[str, Any]) -> str:  # baseline_eval -> baseline_evaluator, guided_r1_eval -> guided_r1_evaluator
         return f"{row['unit'].removesuffix('_eval')}_evaluator"
@@ -132,7 +132,7 @@ def write_report(run: RunDir) -> Path:
         half = 0.5 * (est["high"] - est["low"])
         return est["n"] * (half / (0.2 * est["rate"])) ** 2 if est["rate"] > 0 else float("inf")
 
-    lines += _evaluator_lines(rows, done, run)
+    lines += _evaluator_lines(rows, done)
     lines += [
         "", "## Baseline: importance sampling vs a large Monte Carlo run", "",
         f"- Monte Carlo, {mc['n']} uniform episodes: {_fmt(mc)}; episodes for a 20% relative CI half-width: "
