@@ -3,9 +3,9 @@
 # rare, decisive bump (benchmarks/go2_single_bump_hazard.py: one +0.11 / +0.16 / +0.2 m bump fails
 # ~15-30% of episodes, a +-0.067 m one ~1-2%, +-0.022 m ~0), the case the one-deviation proposal is for;
 # in the tail regime the rate was carried by common mid-height bumps (benchmarks/README.md, Go2).
-# Measured: Monte Carlo 3.6e-3 at 24,000 episodes (benchmarks/reference/go2_obstacles.json, in progress); the ground alone
+# Measured: Monte Carlo 3.63e-3 [2.98e-3, 4.38e-3] over 30,000 episodes (benchmarks/reference/go2_obstacles.json); the ground alone
 # (+-0.022 m only) 2 of 2,400. The one-deviation IS (evaluation.proposal.excess_ratio=3) stops at 20% in
-# 380-560 episodes but 2 of its 3 CIs miss the reference (benchmarks/README.md, "The rare-obstacle regime").
+# 380-560 episodes but none of its 3 CIs covers the reference (benchmarks/README.md, "The rare-obstacle regime").
 points_per_dim: 10          # 10^4 = 10,000 bumps (cx, cy, radius, height) over [-1, 1]^4, as the paper
 forward_range: [0.1, 0.8]   # metres ahead of the base (the paper's ranges)
 lateral_range: [-0.30, 0.30]
