@@ -255,6 +255,26 @@ def test_pendulum_effect_study_end_to_end_at_tiny_scale(tmp_path):
     assert all(r["low"] <= r["rate"] <= r["high"] and r["exact"] > 0 for r in rows), rows
     assert results["evaluator"]["covers_exact"].endswith("/3") and "Value-criticality evaluator" in report
     assert "evaluator CIs covering the exact rate" in result.stdout
+    # benchmarks/finetune_variants.py on the same run: no override reproduces the loop's round-1 policy
+    # outcome for outcome; another setting is judged on the same shared episodes
+    variants = tmp_path / "variants.jsonl"
+    for extra in ([], ["optim.steps=80", "loss.lambda_bc=0.5"], ["perturbation.proposal.deviation_steps=40"]):
+        cmd = [sys.executable, "benchmarks/finetune_variants.py", "--run", str(run_dir), "--out", str(variants), *extra]
+        result = subprocess.run(cmd, capture_output=True, text=True, timeout=600, cwd=Path(__file__).resolve().parents[1])
+        assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
+    same, other, recollected = (json.loads(line) for line in variants.read_text().splitlines())
+    assert same["exact"]["rate"] == metrics["guided_r1_eval"]["exact"]["rate"]
+    assert same["paired_vs_run_policy"]["fail_to_success"] == same["paired_vs_run_policy"]["success_to_fail"] == 0
+    assert other["overrides"] == ["optim.steps=80", "loss.lambda_bc=0.5"] and other["exact"]["n"] == 20000
+    assert other["paired_vs_baseline"]["n"] == 20000 and other["collected"] is None
+    # a proposal override re-collects guided round 1 in a scratch copy; the run keeps its own rollouts
+    assert recollected["collected"]["episodes"] == 200 and recollected["exact"]["n"] == 20000
+    assert _metrics(run_dir) == list(metrics.values())
+    bad = subprocess.run([sys.executable, "benchmarks/finetune_variants.py", "--run", str(run_dir), "--out",
+                          str(variants), "env.push_scale=3"], capture_output=True, text=True, timeout=300,
+                         cwd=Path(__file__).resolve().parents[1])
+    assert bad.returncode == 2 and "only loss.*, optim.*" in bad.stderr
+    assert len(variants.read_text().splitlines()) == 3  # the refused call appended nothing
 
 
 @pytest.mark.slow

@@ -32,6 +32,7 @@ from typing import Any, NamedTuple
 
 import torch
 from omegaconf import DictConfig, OmegaConf
+from tensordict import TensorDictBase
 from torch import nn
 from torchrl.envs.utils import ExplorationType
 
@@ -396,8 +397,12 @@ class Evolve:
         return {"episodes": len(rec), "failures": int(rec.failed.sum()),
                 "log_weight_mean": float(rec.log_weight.mean())}
 
-    def _finetune(self, arm: str, rnd: int, policy_name: str) -> dict[str, Any]:
-        """Finetune from ``policy_name`` on rounds 0..rnd of ``arm`` merged, drawn by episode weight."""
+    def merged_rollouts(self, arm: str, rnd: int) -> tuple[TensorDictBase, torch.Tensor]:
+        """Rounds 0..``rnd`` of ``arm``'s saved rollouts merged (what round ``rnd`` finetunes on).
+
+        Returns:
+            The transitions the finetuning reads and a distinct id per episode ``[N]``.
+        """
         names = ["round0"] + [f"{arm}_r{i}" for i in range(1, rnd + 1)]
         state_keys = [k for k in self.domain.crit_state_keys if k != "observation"]
         parts = [self.run.load_rollouts(name).to_tensordict().select(
@@ -405,8 +410,13 @@ class Evolve:
             *(("next", k) for k in state_keys), ("next", "terminated"), ("next", "done"),
             keys.EPISODE_FINAL_LOG_WEIGHT) for name in names]
         episode_id = torch.cat([p["episode"] + 1_000_000 * i for i, p in enumerate(parts)])
+        return torch.cat(parts), episode_id
+
+    def _finetune(self, arm: str, rnd: int, policy_name: str) -> dict[str, Any]:
+        """Finetune from ``policy_name`` on rounds 0..rnd of ``arm`` merged, drawn by episode weight."""
+        data, episode_id = self.merged_rollouts(arm, rnd)
         actor, info = finetune(
-            self.policy(policy_name), torch.cat(parts), episode_id=episode_id, domain=self.domain,
+            self.policy(policy_name), data, episode_id=episode_id, domain=self.domain,
             loss=self.cfg.loss, optim=self.cfg.optim, value_hidden=tuple(self.cfg.env.actor_hidden),
             seed=self._seed("finetune", rnd), scratch_dir=self.run.path / "rollouts" / f".buffer_{arm}_r{rnd}",
             logger=self.logger, tag=f"{arm}/r{rnd}", progress=self.progress)
