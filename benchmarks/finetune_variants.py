@@ -1,7 +1,7 @@
 """Finetuning settings on a finished loop run's saved rollouts, each judged by the domain's exact Monte Carlo.
 
     python benchmarks/finetune_variants.py --run RUN_DIR [--arm guided] [--round 1] --out variants.jsonl \\
-        [--tag NAME] [dotted overrides of the loss / optim groups ...]
+        [--tag NAME] [--finetune-seed N] [dotted overrides: loss.* / optim.* / perturbation.proposal.* ...]
 
 A ``crit-evolve`` run keeps every round's rollouts; round ``r`` of an arm finetunes its starting
 policy on rounds ``0..r`` merged (``Evolve.merged_rollouts``). This script repeats that one step
@@ -14,7 +14,7 @@ With no override it reproduces the run's own round-``r`` policy (checked on the 
 Round ``r > 1`` starts from the run's saved round ``r - 1`` policy, as the loop does. A
 ``perturbation.proposal.*`` override (e.g. ``perturbation.proposal.deviation_steps=40``) re-collects
 the guided round-1 episodes first, with the loop's own collection and seed, in a scratch copy of the
-run's round 0 (the run is never written to).
+run's round 0 (the run's rollouts, checkpoints and metrics are never written to; its logger may add files).
 Needs a domain with ``exact_outcomes`` (the pendulum). One json line per call is appended to ``--out``.
 """
 
