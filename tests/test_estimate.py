@@ -208,3 +208,46 @@ def test_gamma_midp_covers_where_the_bootstrap_misses_unseen_heavy_failures():
     assert coverage["bootstrap"] < 0.8, coverage
     assert coverage["gamma_midp"] >= 0.95, coverage
     assert width["gamma_midp"] < uniform_width, (width, uniform_width)
+
+
+# -- rate_ratio_interval: the CI of a ratio of two independent estimates (the report's change vs baseline) -------
+def test_rate_ratio_interval_covers_the_true_ratio_at_its_nominal_level():
+    """Two independent Monte Carlo runs (Clopper-Pearson CIs) at 1% and 2%, 2,000 episodes each: the MOVER
+    log-ratio interval covers 1 / 2 in 93.5-98% of 2,000 replications (measured 95.65%; the binomial 3-sigma
+    band at 2,000 replications is +-1.5%, and Clopper-Pearson errs high, so does the ratio's CI)."""
+    from scipy import stats
+
+    from torchrl_crit import rate_ratio_interval
+
+    rng = np.random.default_rng(0)
+    p_num, p_den, n, reps = 0.01, 0.02, 2000, 2000
+
+    def clopper_pearson(k):  # failure_rate's Monte Carlo interval, vectorised over replications
+        return {"rate": k / n, "low": np.nan_to_num(stats.beta.ppf(0.025, k, n - k + 1)),
+                "high": np.nan_to_num(stats.beta.ppf(0.975, k + 1, n - k), nan=1.0)}
+
+    num, den = clopper_pearson(rng.binomial(n, p_num, reps)), clopper_pearson(rng.binomial(n, p_den, reps))
+    assert failure_rate(torch.tensor([1.0] * 20 + [0.0] * (n - 20))).low == pytest.approx(
+        clopper_pearson(np.array([20]))["low"][0])  # the same interval as failure_rate's
+    covered = 0
+    for i in range(reps):
+        _, low, high = rate_ratio_interval({k: v[i] for k, v in num.items()}, {k: v[i] for k, v in den.items()})
+        covered += low <= p_num / p_den <= high
+    assert 0.935 <= covered / reps <= 0.98, covered / reps  # Clopper-Pearson errs high: the ratio's CI too
+
+
+def test_rate_ratio_interval_concrete_values_and_edges():
+    from torchrl_crit import rate_ratio_interval
+
+    # symmetric on the log scale: ln U - ln r = sqrt(2) ln(u / r) for two intervals of the same log half-width
+    ratio, low, high = rate_ratio_interval({"rate": 0.01, "low": 0.005, "high": 0.02},
+                                           {"rate": 0.02, "low": 0.01, "high": 0.04})
+    assert ratio == pytest.approx(0.5) and high == pytest.approx(0.5 * 2 ** math.sqrt(2))
+    assert low == pytest.approx(0.5 / 2 ** math.sqrt(2))
+    # no failure seen: ratio 0, the conservative [l1 / u2, u1 / l2]
+    assert rate_ratio_interval({"rate": 0.0, "low": 0.0, "high": 0.01},
+                               {"rate": 0.02, "low": 0.01, "high": 0.04}) == (0.0, 0.0, 1.0)
+    assert all(math.isnan(v) for v in rate_ratio_interval({"rate": 0.01, "low": 0.0, "high": 0.02},
+                                                          {"rate": 0.0, "low": 0.0, "high": 0.01}))
+    with pytest.raises(ValueError, match="low <= rate <= high"):
+        rate_ratio_interval({"rate": 0.01, "low": 0.02, "high": 0.03}, {"rate": 0.02, "low": 0.01, "high": 0.04})

@@ -100,3 +100,47 @@ def test_help_lists_recipes_groups_options_and_no_progress():
         assert f"  {recipe}:" in result.stdout, recipe
     assert "perturbation: bump_grid, obstacles, paper, rare" in result.stdout  # go2's options
     assert "--no-progress" in result.stdout and "no tqdm bars" in result.stdout
+
+
+# -- eval.reference: a stored MC reference belongs to a run only in the regime it was measured in ---------------
+def _go2_config(overrides=()):
+    folder = recipe_path("go2")
+    with initialize_config_dir(config_dir=str(folder), version_base=None):
+        return compose(config_name="config", overrides=list(overrides)), folder
+
+
+def test_a_reference_is_found_for_its_own_regime_only():
+    """The quick recipe's default folder finds the bump_grid reference for the default regime, the obstacles one
+    for perturbation=obstacles, and none for a regime no reference was measured in (the report says so)."""
+    from torchrl_crit.evolve.reference import load_reference
+
+    cfg, folder = _go2_config()
+    found = load_reference("../../benchmarks/reference", cfg, folder)
+    assert found["path"].endswith("go2_bump_grid.json") and found["episodes"] >= 5000
+    cfg, _ = _go2_config(["perturbation=obstacles", "eval.reference=../../benchmarks/reference"])
+    assert load_reference("../../benchmarks/reference", cfg, folder)["path"].endswith("go2_obstacles.json")
+    cfg, _ = _go2_config(["perturbation.height_range=[-0.1,0.1]"])
+    assert load_reference("../../benchmarks/reference", cfg, folder) is None
+    validate_recipe_config(cfg, folder)  # a folder without this regime's reference is not an error
+
+
+@pytest.mark.parametrize("overrides, message", [
+    (["perturbation.height_range=[-0.1,0.1]"], "perturbation.height_range: reference [-0.05, 0.05], run [-0.1, 0.1]"),
+    (["env.terrain.max_steps=30"], "env.terrain.max_steps: reference 40, run 30"),
+    (["env.baseline=train_baseline.py"], "env.baseline: reference sha256"),
+])
+def test_a_reference_file_of_another_regime_is_a_clear_error(tmp_path, capsys, overrides, message):
+    """A reference file named outright must be the run's regime: crit-evolve stops before writing anything."""
+    from torchrl_crit.evolve.cli import main
+
+    run_dir = tmp_path / "run"
+    with pytest.raises(SystemExit) as stop:
+        main(["--recipe", "go2", "--run-dir", str(run_dir), "--no-progress",
+              "eval.reference=../../benchmarks/reference/go2_bump_grid.json", *overrides])
+    err = capsys.readouterr().err
+    assert stop.value.code == 2 and "was measured in another regime" in err and message in err, err[-2000:]
+    assert "eval.reference=null" in err and "Traceback" not in err and not run_dir.exists()
+    # the proposal steers q, not P: another proposal is the same regime
+    cfg, folder = _go2_config(["eval.reference=../../benchmarks/reference/go2_bump_grid.json",
+                               "perturbation.proposal.beta=5.0"])
+    validate_recipe_config(cfg, folder)

@@ -36,6 +36,7 @@ from torchrl_crit.core.estimate import (
     failure_rate,
     gamma_midp_interval,
     paired_outcomes,
+    rate_ratio_interval,
 )
 from torchrl_crit.core.fit import (
     FitConfig,
@@ -137,6 +138,7 @@ __all__ = [
     "normalized_weights",
     "one_deviation_log_weight",
     "paired_outcomes",
+    "rate_ratio_interval",
     "predict_proba",
     "right_pad",
     "best_threshold",

@@ -27,6 +27,7 @@ import functools
 import json
 import math
 import shutil
+import time
 from pathlib import Path
 from typing import Any, NamedTuple
 
@@ -59,6 +60,7 @@ from torchrl_crit.evolve.evaluate import (
     fit_value_criticality,
 )
 from torchrl_crit.evolve.finetune import finetune
+from torchrl_crit.evolve.reference import load_reference
 from torchrl_crit.evolve.rundir import RunDir
 from torchrl_crit.modules import RoutedPolicy
 
@@ -354,7 +356,7 @@ class Evolve:
             result = evaluate_failure_rate(
                 self._evaluation_env, policy, value, self.evaluation_proposal,
                 rel_half_width=float(evaluation.rel_half_width), confidence=float(evaluation.confidence),
-                min_failures=int(evaluation.min_failures), max_episodes=int(evaluation.max_episodes),
+                min_failures=int(evaluation.min_failures), max_episodes=self._evaluator_max_episodes(),
                 in_keys=self.domain.crit_state_keys, space=self.domain.space, seed=self._seed("evaluator", rnd),
                 progress=self.progress)
         out = result.as_dict()
@@ -366,20 +368,18 @@ class Evolve:
         if exact is not None:  # the truth it is held to, where the domain has one
             out["covers_exact"] = bool(out["estimate"]["low"] <= exact["rate"] <= out["estimate"]["high"])
         if name == "baseline" and self.cfg.eval.get("reference"):
-            out["reference"] = self._reference(str(self.cfg.eval.reference))
+            out["reference"] = self._reference(str(self.cfg.eval.reference))  # None: no JSON of the folder is this regime's
+            out["reference_searched"] = str(self.cfg.eval.reference)
         return out
 
-    def _reference(self, path: str) -> dict[str, Any]:
-        """A stored Monte Carlo reference of the baseline (``benchmarks/go2_reference.py``'s JSON), recipe-relative."""
-        file = (self.recipe_dir / path).resolve()
-        if not file.exists():
-            raise FileNotFoundError(f"eval.reference={path!r}: no file {file} (a path relative to the recipe folder "
-                                    "to a benchmarks/reference/*.json; or eval.reference=null)")
-        ref = json.loads(file.read_text())
-        missing = sorted({"episodes", "rate", "low", "high"} - set(ref))
-        if missing:
-            raise ValueError(f"eval.reference {file} lacks {missing}: not a Monte Carlo reference JSON")
-        return {"path": path, **{k: ref[k] for k in ("episodes", "failures", "rate", "low", "high") if k in ref}}
+    def _evaluator_max_episodes(self) -> int:
+        """The evaluator's episode cap per policy: ``eval.evaluator_max_episodes`` (the loop's budget) or crit-eval's."""
+        cap = self.cfg.eval.get("evaluator_max_episodes")
+        return int(cap if cap is not None else self.cfg.evaluation.max_episodes)
+
+    def _reference(self, path: str) -> dict[str, Any] | None:
+        """``eval.reference``: the stored Monte Carlo reference of this run's regime (:mod:`~torchrl_crit.evolve.reference`)."""
+        return load_reference(path, self.cfg, self.recipe_dir)
 
     def _evaluate_round(self, tag: str, rnd: int) -> dict[str, Any]:
         """Evaluate the round-``rnd`` policy ``tag`` with the criticality model of round ``rnd - 1``."""
@@ -444,7 +444,9 @@ class Evolve:
     def _unit(self, name: str, fn) -> dict[str, Any]:
         if self.run.is_done(name):
             return self.run.metric(name)
+        start = time.perf_counter()
         metrics = fn()
+        self.run.record_seconds(name, time.perf_counter() - start)  # before the commit point: a unit done has its time
         self.run.mark_done(name, metrics)
         for key, value in _flatten(metrics).items():
             if isinstance(value, (int, float)) and math.isfinite(value):

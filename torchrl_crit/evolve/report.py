@@ -8,11 +8,13 @@ episodes collected so far, and the paired F->S / S->F counts against the baselin
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from torchrl_crit.core.estimate import rate_ratio_interval
 from torchrl_crit.core.io import atomic_path, atomic_write_text
 from torchrl_crit.evolve.rundir import RunDir
 
@@ -67,20 +69,33 @@ def _evaluator_lines(rows: list[dict[str, Any]], done: dict[str, Any]) -> list[s
     if not measured:
         return []
     lines = ["", "## Value-criticality evaluator (crit-eval: IS with V, sequential stopping)", "",
-             "| policy | IS failure rate [95% CI] | episodes (+ fitting V) | stopped by | failures | ESS | "
-             "MC on shared seeds | exact MC | CI covers exact |", "|---|---|---|---|---|---|---|---|---|"]
+             "| policy | IS failure rate [95% CI] | change vs baseline [95% CI] | episodes (+ fitting V) | stopped by | "
+             "failures | ESS | MC on shared seeds | exact MC | CI covers exact |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
+    base = done.get("baseline_evaluator")
     for row in measured:
         ev, record = done[unit(row)], done[row["unit"]]
         exact = record.get("exact")
+        change = "-"
+        if base is not None and row["unit"] != "baseline_eval":
+            # the policy's and the baseline's evaluator episodes are drawn apart (seeds per round): independent
+            ratio, low, high = rate_ratio_interval(ev["estimate"], base["estimate"])
+            change = "-" if math.isnan(ratio) else f"{ratio - 1:+.0%} [{low - 1:+.0%}, {high - 1:+.0%}]"
         lines.append(
-            f"| {row['name']} | {_fmt(ev['estimate'])} | {ev['episodes']} (+ {ev['fit_episodes']}) | {ev['stopped_by']} | "
-            f"{ev['failures']} | {ev['ess']:.1f} | {_fmt(record['mc'])} | {_fmt(exact) if exact else '-'} | "
-            f"{('yes' if ev['covers_exact'] else 'no') if 'covers_exact' in ev else '-'} |")
+            f"| {row['name']} | {_fmt(ev['estimate'])} | {change} | {ev['episodes']} (+ {ev['fit_episodes']}) | "
+            f"{ev['stopped_by']} | {ev['failures']} | {ev['ess']:.1f} | {_fmt(record['mc'])} | "
+            f"{_fmt(exact) if exact else '-'} | {('yes' if ev['covers_exact'] else 'no') if 'covers_exact' in ev else '-'} |")
     value = {done[unit(row)]["value"] for row in measured}
     lines.append("")
     lines.append(f"V: {', '.join(sorted(value))} (a policy evaluated with another policy's V is still unbiased; "
                  "its fit is charged to the policy it was fitted for). The routed policy is not evaluated this way.")
+    lines.append("The change's CI combines the two estimates' own CIs on the log scale (MOVER, "
+                 "torchrl_crit.rate_ratio_interval).")
     reference = done["baseline_evaluator"].get("reference") if "baseline_evaluator" in done else None
+    searched = done["baseline_evaluator"].get("reference_searched") if "baseline_evaluator" in done else None
+    if searched and not reference:
+        lines += ["", f"No Monte Carlo reference in {searched} was measured in this run's regime (perturbation, "
+                  "terrain, baseline): the baseline's estimate is held to the shared-seed MC only."]
     if reference:
         ev = done["baseline_evaluator"]
         lines += ["", f"Baseline vs the Monte Carlo reference {reference['path']}: IS {_fmt(ev['estimate'])} from "
@@ -88,6 +103,27 @@ def _evaluator_lines(rows: list[dict[str, Any]], done: dict[str, Any]) -> list[s
                   f"from {reference['episodes']} episodes; the IS CI "
                   f"{'covers' if ev['estimate']['low'] <= reference['rate'] <= ev['estimate']['high'] else 'misses'} "
                   "the reference rate."]
+    return lines
+
+
+def _timing_lines(timings: dict[str, float]) -> list[str]:
+    """Wall time per kind of unit (``timings.json``); a ``value_*`` fit runs inside its first evaluator unit."""
+    if not timings:
+        return []
+    kinds = {"collect": "collection", "finetune": "finetuning", "criticality": "criticality fits",
+             "evaluator": "value evaluator (V's fit included)", "eval": "evaluation (IS + shared-seed MC)",
+             "mc": "evaluation (IS + shared-seed MC)", "topup": "collection", "routing": "routing sweep"}
+    per_kind: dict[str, float] = {}
+    for unit, seconds in timings.items():
+        if unit.startswith("value_"):
+            continue  # nested in the evaluator unit that first needed it
+        kind = next((label for suffix, label in kinds.items() if unit.endswith(suffix) or f"_{suffix}" in unit),
+                    "other")
+        per_kind[kind] = per_kind.get(kind, 0.0) + seconds
+    total = sum(per_kind.values())
+    lines = ["", "## Wall time", "", "| units | seconds | share |", "|---|---|---|"]
+    lines += [f"| {kind} | {seconds:,.0f} | {seconds / total:.0%} |" for kind, seconds in per_kind.items()]
+    lines.append(f"| all (this folder's units; a resumed run counts each unit once) | {total:,.0f} | 100% |")
     return lines
 
 
@@ -144,8 +180,9 @@ def write_report(run: RunDir) -> Path:
           f"- {u}: val AP {r['val']['average_precision']:.3f}, ROC AUC {r['val']['roc_auc']:.3f}, ECE "
           f"{r['val']['ece']:.3f} ({r['samples']} samples, {r['positives']} positive)"
           for u, r in done.items() if u.endswith("criticality")],
-        "", "Plots: " + ", ".join(f"[{p}](plots/{p})" for p in PLOTS), "",
     ]
+    lines += _timing_lines(run.timings())
+    lines += ["", "Plots: " + ", ".join(f"[{p}](plots/{p})" for p in PLOTS), ""]
 
     plots = run.path / "plots"
     # 1. failure rate per round, ours vs control

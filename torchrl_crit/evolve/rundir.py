@@ -1,7 +1,8 @@
 """The run directory: the loop's only state.
 
 Layout: ``config.yaml`` (the composed config), ``state.json`` (completed units, in order),
-``metrics.jsonl`` (one record per completed unit), ``checkpoints/`` (criticality and policy
+``metrics.jsonl`` (one record per completed unit), ``timings.json`` (wall seconds per unit, kept apart
+so that a resumed run's metrics equal an uninterrupted one's), ``checkpoints/`` (criticality and policy
 weights), ``rollouts/`` (episode records as memory-mapped tensordicts), ``eval/`` (per-episode
 outcomes), ``report.md`` and ``plots/``. A unit writes its outputs first and is marked complete
 last (atomically), so a run killed anywhere resumes at the first incomplete unit without losing
@@ -85,6 +86,18 @@ class RunDir:
         if self.state_file.exists():  # the way back should state.json ever be damaged
             atomic_write_text(self.previous_state_file, self.state_file.read_text())
         atomic_write_json(self.state_file, {"completed": [*done, unit]})
+
+    @property
+    def timings_file(self) -> Path:
+        return self.path / "timings.json"
+
+    def record_seconds(self, unit: str, seconds: float) -> None:
+        """Store the wall seconds ``unit`` took (``timings.json``; a unit run again replaces its time)."""
+        atomic_write_json(self.timings_file, {**self.timings(), unit: float(seconds)})
+
+    def timings(self) -> dict[str, float]:
+        """Wall seconds per unit that ran in this folder (units of an interrupted attempt are not there)."""
+        return json.loads(self.timings_file.read_text()) if self.timings_file.exists() else {}
 
     def metrics(self) -> list[dict[str, Any]]:
         """All metrics records."""

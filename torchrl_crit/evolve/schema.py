@@ -58,7 +58,9 @@ class EvalSchema:
     exact_routed_episodes: int = 0
     evaluator: bool = False         # crit-eval's value-criticality estimate of every policy (the evaluation group)
     evaluator_refit: bool = False   # fit V per policy (False: the baseline's V proposes for every policy)
-    reference: str | None = None    # a stored MC reference JSON of the baseline, relative to the recipe folder
+    evaluator_max_episodes: int | None = None  # the evaluator's episode cap per policy (None: evaluation.max_episodes)
+    reference: str | None = None    # a stored MC reference JSON of the baseline, or a folder of them (the one of the
+                                    # run's regime, if any), relative to the recipe folder
 
     def __post_init__(self) -> None:
         if self.evaluator_refit and not self.evaluator:
@@ -66,8 +68,13 @@ class EvalSchema:
         if self.reference and not self.evaluator:
             raise RecipeConfigError("eval.reference is shown beside the evaluator's estimate: set eval.evaluator=true "
                                     "or eval.reference=null")
+        if self.evaluator_max_episodes is not None and not self.evaluator:
+            raise RecipeConfigError("eval.evaluator_max_episodes caps the evaluator's episodes: set eval.evaluator=true "
+                                    "or eval.evaluator_max_episodes=null")
         for name in ("is_episodes", "paired_episodes", "routing_episodes"):
             _whole(f"eval.{name}", getattr(self, name), 1)
+        if self.evaluator_max_episodes is not None:
+            _whole("eval.evaluator_max_episodes", self.evaluator_max_episodes, 1)
         for name in ("mc_episodes", "exact_episodes", "exact_routed_episodes"):
             _whole(f"eval.{name}", getattr(self, name), 0)
         taus = list(self.routing_taus)
@@ -311,9 +318,13 @@ def validate_recipe_config(cfg: Any, recipe_dir: str | Path, *, build_domain: bo
         raise RecipeConfigError("eval.evaluator=true needs the recipe's evaluation group (crit-eval's settings; see "
                                 "recipes/pendulum/evaluation/value.yaml), or eval.evaluator=false")
     reference = cfg.eval.get("reference") if "eval" in cfg else None
-    if reference and not (Path(recipe_dir) / str(reference)).is_file():
-        raise RecipeConfigError(f"eval.reference={reference!r}: no file {(Path(recipe_dir) / str(reference)).resolve()} "
-                                "(a Monte Carlo reference JSON, relative to the recipe folder; or eval.reference=null)")
+    if reference:
+        from torchrl_crit.evolve.reference import load_reference
+
+        try:
+            load_reference(str(reference), cfg, recipe_dir)
+        except (FileNotFoundError, ValueError) as err:
+            raise RecipeConfigError(str(err)) from None
     if build_domain and "evaluation" in cfg:
         try:
             make_evaluation_proposal(cfg.evaluation)

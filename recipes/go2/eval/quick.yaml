@@ -4,7 +4,9 @@ mc_episodes: 600            # large MC run of the baseline (cross-check of its I
 routing_taus: [0.0, 0.5, 0.8]
 routing_episodes: 100       # validation episodes per tau
 # (sizes chosen so that the whole quick loop fits 30 min on 2 cores: ~100 Go2 steps/s)
-evaluator: false            # crit-eval's IS with the value criticality beside every policy (the evaluation group):
-                            # V's fit (~900 episodes) and each policy's sequential run do not fit the quick 30 min
-evaluator_refit: false      # one V, the baseline's, for every policy
-reference: null             # e.g. ../../benchmarks/reference/go2_obstacles.json with perturbation=obstacles
+evaluator: true             # crit-eval's IS with the value criticality beside every policy (the evaluation group)
+evaluator_refit: false      # one V, the baseline's (~900 fitting episodes), for every policy
+evaluator_max_episodes: 400 # DEVIATION (quick scale): each policy's sequential run stops here (crit-eval's
+                            # evaluation.max_episodes is 20,000) so that the main job stays within 30 min
+reference: ../../benchmarks/reference   # the stored Monte Carlo reference of the run's regime, where one is there
+                            # (benchmarks/reference/go2_bump_grid.json for this recipe's defaults)
