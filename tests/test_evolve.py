@@ -305,6 +305,43 @@ def test_evaluator_refit_fits_v_per_policy_and_stops_on_the_evaluators_estimate(
     assert metrics["routing"]["policy"] == "guided_r1"
 
 
+@pytest.mark.slow
+def test_finetune_candidates_keep_the_one_the_value_evaluator_rates_lowest(tmp_path):
+    """loop.finetune_candidates=2: two finetunes per round and arm (candidate 0 with the loop's usual seed), each
+    estimated on the round's shared selection episodes; the kept one (or the starting policy, where no candidate is
+    lower) becomes the round's policy, and its reported estimate comes from the evaluator's other episodes."""
+    import torch
+
+    from torchrl_crit.evolve.loop import unit_seed
+
+    run_dir = tmp_path / "candidates"
+    overrides = [o for o in PENDULUM_TINY if not o.startswith("eval.exact")] + [
+        "eval.exact_episodes=2000", "eval.exact_routed_episodes=500", "loop.finetune_candidates=2",
+        "loop.candidate_episodes=200", "evaluation.max_episodes=300"]
+    _run(run_dir, overrides=overrides, recipe="pendulum")
+    metrics = {m["unit"]: m for m in _metrics(run_dir)}
+    for arm in ("guided", "control"):
+        chosen = metrics[f"{arm}_r1_finetune"]
+        candidates, start = chosen["candidates"], chosen["start"]
+        assert len(candidates) == 2 and start["policy"] == "baseline" and start["episodes"] <= 200
+        assert candidates[0]["seed"] == unit_seed(0, "finetune", 1) != candidates[1]["seed"]
+        rates = [c["estimate"]["rate"] for c in candidates]
+        kept = chosen["kept"]
+        if kept is None:
+            assert min(rates) >= start["estimate"]["rate"]
+            source = None
+        else:
+            assert rates[kept] == min(rates) < start["estimate"]["rate"]
+            source = torch.load(run_dir / "checkpoints" / f"policy_{arm}_r1_c{kept}.pt", weights_only=True)
+        policy = torch.load(run_dir / "checkpoints" / f"policy_{arm}_r1.pt", weights_only=True)
+        if source is not None:
+            assert all(torch.equal(policy[k], source[k]) for k in policy)
+        assert metrics[f"{arm}_r1_evaluator"]["episodes"] <= 300 and "routing" in metrics
+    # the two arms' candidates are estimated on the same selection episodes (seeded per round)
+    for key in ("estimate", "episodes", "failures"):
+        assert metrics["guided_r1_start"][key] == metrics["control_r1_start"][key], key
+
+
 MANISKILL_TINY = [
     "loop.rounds=1", "loop.round0_episodes=8", "loop.episodes_per_round=4", "eval.is_episodes=4",
     "eval.paired_episodes=4", "eval.mc_episodes=4", "eval.routing_taus=[0.0]", "eval.routing_episodes=4",

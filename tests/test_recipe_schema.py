@@ -42,6 +42,8 @@ def test_every_shipped_recipe_and_group_option_validates(recipe):
     ("+loss.lambda_typo=1", "loss.lambda_typo"),
     ("loss.type=sac", "loss.type='sac': one of"),
     ("logger.backend=paper", "logger.backend='paper'"),
+    ("loop.finetune_candidates=0", "loop.finetune_candidates=0: must be a whole number >= 1"),
+    ("loop.finetune_candidates=3", "the candidates are chosen by the value evaluator; set eval.evaluator=true"),
 ])
 def test_bad_settings_stop_before_anything_runs(tmp_path, capsys, override, message):
     from torchrl_crit.evolve.cli import main

@@ -190,6 +190,25 @@ def test_gate_ratio_uses_natural_where_no_candidate_is_decisive():
         ProposalConfig(kappa="value", gate_ratio=0.5)
 
 
+def test_sequential_failure_rate_below_min_failures_gives_the_gamma_interval_and_covers():
+    """An episode cap that stops a run with fewer than min_failures failures: the mid-p gamma interval, which
+    covers Bernoulli(0.017) at 160 episodes in 93-99.5% of 1,000 replications (measured 97.5%; the normal
+    interval 93.6%, with [0, 0] for every run without a failure)."""
+    from torchrl_crit.core.estimate import gamma_midp_interval
+
+    rng = np.random.default_rng(1)
+    covered = 0
+    for _ in range(1000):
+        seq = SequentialFailureRate(rel_half_width=0.2, min_failures=10, max_episodes=160)
+        failed = rng.random(160) < 0.017
+        seq.update(torch.from_numpy(failed), torch.zeros(160))
+        est = seq.estimate()
+        covered += est.low <= 0.017 <= est.high
+        if failed.sum() < 10:  # (10 or more: the normal interval, as before)
+            assert (est.low, est.high) == gamma_midp_interval(failed.astype(float), np.ones(160))
+    assert 0.93 <= covered / 1000 <= 0.995, covered
+
+
 def test_sequential_failure_rate_stops_and_covers():
     """Sequential stopping at 20% on Bernoulli(0.05) Monte Carlo data: coverage near 95%."""
     rng = np.random.default_rng(0)

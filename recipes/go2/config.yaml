@@ -13,7 +13,9 @@ defaults:
   - loop: quick
   - eval: quick
   - logger: csv
-  - evaluation: value
+  - evaluation: one_deviation # crit-eval's and the main job's evaluator: the per-step value proposal
+                            # (evaluation=value) gave ESS 16 of 400 episodes here (one episode 91% of the
+                            # estimate: 12.9% vs the reference's 1.72%); one deviation per episode 186 of 200
   - _self_
 seed: 0
 hydra:

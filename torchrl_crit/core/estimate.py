@@ -256,6 +256,9 @@ class SequentialFailureRate:
     Stopping on the estimate's own half-width biases coverage a little low when few failures
     carry most of the weight; ``min_failures`` guards against stopping on a lucky early batch.
     No correction is applied: ``benchmarks/is_efficiency.py`` measures the coverage it gets.
+    Below ``min_failures`` failures (a run the episode cap stopped) the normal interval is not
+    trusted: :meth:`estimate` gives the mid-p gamma interval (:func:`gamma_midp_interval`) instead
+    (one failure in 160 unit-weight episodes: normal ``[0, 1.85%]``, gamma ``[0.03%, 3.08%]``).
 
     Args:
         rel_half_width: target relative half-width ``d`` (> 0).
@@ -330,13 +333,18 @@ class SequentialFailureRate:
         return (self.max_episodes is not None and self.n >= self.max_episodes) or self.target_reached
 
     def estimate(self) -> FailureRateEstimate:
-        """The current estimate with its normal interval clipped to ``[0, 1]``."""
+        """The current estimate with its normal interval clipped to ``[0, 1]`` (the mid-p gamma interval
+        below ``min_failures`` failures).
+        """
         if not self.values:
             raise ValueError("no episodes yet: call update() first")
         rate, half = self.rate, self.half_width
         log_w = np.concatenate(self.log_weights)
+        low, high = max(0.0, rate - half), min(1.0, rate + half)
+        if self.n_failures < self.min_failures:  # too few failures for the normal approximation
+            low, high = gamma_midp_interval(np.concatenate(self.values), np.exp(log_w), confidence=self.confidence)
         return FailureRateEstimate(
-            rate=rate, low=max(0.0, rate - half), high=min(1.0, rate + half), n=self.n,
+            rate=rate, low=low, high=high, n=self.n,
             ess=effective_sample_size(torch.from_numpy(log_w)), n_failures=self.n_failures,
             std_error=half / self._z, confidence=self.confidence,
             method="importance_sampling",

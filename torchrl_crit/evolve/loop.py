@@ -15,7 +15,11 @@ Units (each resumable, see :class:`~torchrl_crit.evolve.rundir.RunDir`):
    ``crit-eval`` estimate: IS with the value criticality ``V`` of ``value_baseline``, fitted once on
    the baseline by the recipe's ``evaluation`` group, or of ``value_<policy>`` per policy with
    ``eval.evaluator_refit: true``; sequential stopping at ``evaluation.rel_half_width`` under
-   ``evaluation.max_episodes``);
+   ``evaluation.max_episodes``); with ``loop.finetune_candidates: K > 1`` (not in the paper),
+   ``candidate<k>`` finetunes K policies with their own seeds, each estimated by the value evaluator
+   on the round's shared selection episodes, and ``finetune`` keeps the lowest, or the starting
+   policy (``start``, the same episodes) where none is lower; the kept policy's ``evaluator``
+   estimate comes from other episodes (no winner's curse in what is reported);
 5. ``routing``: the routed policy's failure rate for each tau on validation seeds, the best tau,
    then ``routed_eval``;
 6. ``report``.
@@ -38,7 +42,7 @@ from torch import nn
 from torchrl.envs.utils import ExplorationType
 
 from torchrl_crit.core import keys
-from torchrl_crit.core.estimate import failure_rate, paired_outcomes
+from torchrl_crit.core.estimate import failure_rate, paired_outcomes, rate_ratio_interval
 from torchrl_crit.core.fit import fit_criticality, load_criticality, save_criticality
 from torchrl_crit.core.io import atomic_torch_save, atomic_write_json
 from torchrl_crit.core.labels import episode_failed
@@ -83,7 +87,9 @@ SEEDS: dict[str, _Seed] = {
     "eval_paired": _Seed(7_000),       # the uniform episodes every evaluation shares
     "collect_guided": _Seed(0, 100),
     "collect_control": _Seed(50, 100),
-    "finetune": _Seed(0, 1),
+    "finetune": _Seed(0, 1),           # candidate 0 (the only one unless loop.finetune_candidates > 1)
+    "finetune_candidate": _Seed(20_000, 100),  # candidate k >= 1 of round r: seed + 20,000 + 100 r + k
+    "candidate_select": _Seed(11_000, 10),      # the evaluator episodes every candidate of a round shares
     "routing": _Seed(5_000),
     "routed_eval": _Seed(999),
     "eval_exact": _Seed(8_000),        # the exact Monte Carlo every evaluation shares (common random numbers)
@@ -346,21 +352,25 @@ class Evolve:
             self._fit_value, value_name, policy if own else self.baseline(), self._seed("value_fit", rnd)))
         return load_criticality(self.run.checkpoint(f"value_{value_name}.pt"))[0], record
 
-    def _evaluator(self, unit: str, name: str, policy: nn.Module, rnd: int) -> dict[str, Any]:
-        """``<unit>_evaluator``: ``crit-eval``'s sequential IS estimate of ``policy`` beside the unit's MC / exact."""
+    def _value_estimate(self, policy: nn.Module, value: nn.Module, seed: int, max_episodes: int) -> dict[str, Any]:
+        """``crit-eval``'s sequential IS estimate of ``policy`` with the value criticality ``value``."""
         from torchrl.envs.utils import set_exploration_type
 
-        value, fit = self._value_for(name, policy, rnd)
         evaluation = self.cfg.evaluation
         with set_exploration_type(ExplorationType.DETERMINISTIC), torch.no_grad():
             result = evaluate_failure_rate(
                 self._evaluation_env, policy, value, self.evaluation_proposal,
                 rel_half_width=float(evaluation.rel_half_width), confidence=float(evaluation.confidence),
-                min_failures=int(evaluation.min_failures), max_episodes=self._evaluator_max_episodes(),
-                in_keys=self.domain.crit_state_keys, space=self.domain.space, seed=self._seed("evaluator", rnd),
-                progress=self.progress)
+                min_failures=int(evaluation.min_failures), max_episodes=int(max_episodes),
+                in_keys=self.domain.crit_state_keys, space=self.domain.space, seed=seed, progress=self.progress)
         out = result.as_dict()
         out.pop("batches")
+        return out
+
+    def _evaluator(self, unit: str, name: str, policy: nn.Module, rnd: int) -> dict[str, Any]:
+        """``<unit>_evaluator``: ``crit-eval``'s sequential IS estimate of ``policy`` beside the unit's MC / exact."""
+        value, fit = self._value_for(name, policy, rnd)
+        out = self._value_estimate(policy, value, self._seed("evaluator", rnd), self._evaluator_max_episodes())
         # the fit is charged to the policy it was fitted for (a shared baseline V: to the baseline only)
         out["fit_episodes"] = int(fit["episodes"]) if fit["policy"] == name else 0
         out["value"] = f"value_{fit['policy']}"
@@ -412,16 +422,55 @@ class Evolve:
         episode_id = torch.cat([p["episode"] + 1_000_000 * i for i, p in enumerate(parts)])
         return torch.cat(parts), episode_id
 
-    def _finetune(self, arm: str, rnd: int, policy_name: str) -> dict[str, Any]:
-        """Finetune from ``policy_name`` on rounds 0..rnd of ``arm`` merged, drawn by episode weight."""
+    def _finetune(self, arm: str, rnd: int, policy_name: str, candidate: int | None = None) -> dict[str, Any]:
+        """Finetune from ``policy_name`` on rounds 0..rnd of ``arm`` merged, drawn by episode weight.
+
+        ``candidate`` ``k`` (``loop.finetune_candidates > 1``) writes ``policy_<arm>_r<rnd>_c<k>.pt`` with
+        its own finetune seed (candidate 0 has the loop's usual one) instead of the round's policy.
+        """
         data, episode_id = self.merged_rollouts(arm, rnd)
+        seed = self._seed("finetune", rnd) if not candidate else self._seed("finetune_candidate", rnd) + candidate
         actor, info = finetune(
             self.policy(policy_name), data, episode_id=episode_id, domain=self.domain,
             loss=self.cfg.loss, optim=self.cfg.optim, value_hidden=tuple(self.cfg.env.actor_hidden),
-            seed=self._seed("finetune", rnd), scratch_dir=self.run.path / "rollouts" / f".buffer_{arm}_r{rnd}",
-            logger=self.logger, tag=f"{arm}/r{rnd}", progress=self.progress)
-        atomic_torch_save(actor.state_dict(), self.run.checkpoint(f"policy_{arm}_r{rnd}.pt"))
-        return info
+            seed=seed, scratch_dir=self.run.path / "rollouts" / f".buffer_{arm}_r{rnd}",
+            logger=self.logger, tag=f"{arm}/r{rnd}" if candidate is None else f"{arm}/r{rnd}/c{candidate}",
+            progress=self.progress)
+        name = f"{arm}_r{rnd}" if candidate is None else f"{arm}_r{rnd}_c{candidate}"
+        atomic_torch_save(actor.state_dict(), self.run.checkpoint(f"policy_{name}.pt"))
+        return info if candidate is None else {**info, "seed": seed}
+
+    def _candidate_estimate(self, name: str, policy: nn.Module, rnd: int) -> dict[str, Any]:
+        """The value evaluator's estimate of a candidate on the round's selection episodes (shared by all
+        candidates and both arms; apart from the ``evaluator`` episodes the kept policy is reported on).
+        """
+        value, _ = self._value_for("baseline", self.baseline(), 0)  # the baseline's V: one proposal for all
+        cap = self.cfg.loop.get("candidate_episodes") or self._evaluator_max_episodes()
+        return {"policy": name, **self._value_estimate(policy, value, self._seed("candidate_select", rnd), cap)}
+
+    def _candidate(self, arm: str, rnd: int, policy_name: str, k: int) -> dict[str, Any]:
+        """``<arm>_r<rnd>_candidate<k>``: candidate ``k``'s finetuning and its selection estimate."""
+        info = self._finetune(arm, rnd, policy_name, candidate=k)
+        name = f"{arm}_r{rnd}_c{k}"
+        return {"finetune": info, **self._candidate_estimate(name, self.policy(name), rnd)}
+
+    def _select(self, arm: str, rnd: int, policy_name: str) -> dict[str, Any]:
+        """``<arm>_r<rnd>_finetune`` with candidates: keep the candidate of the lowest selection estimate,
+        or the starting policy where none is lower than its own estimate on the same episodes.
+        """
+        records = [self.run.metric(f"{arm}_r{rnd}_candidate{k}") for k in range(int(self.cfg.loop.finetune_candidates))]
+        start = self._unit(f"{arm}_r{rnd}_start", functools.partial(
+            self._candidate_estimate, policy_name, self.policy(policy_name), rnd))
+        rates = [r["estimate"]["rate"] for r in records]
+        best = min(range(len(rates)), key=rates.__getitem__)
+        kept = best if rates[best] < start["estimate"]["rate"] else None
+        source = self.run.checkpoint(f"policy_{arm}_r{rnd}_c{best}.pt") if kept is not None else None
+        state = torch.load(source, weights_only=True) if source else self.policy(policy_name).state_dict()
+        atomic_torch_save(state, self.run.checkpoint(f"policy_{arm}_r{rnd}.pt"))
+        return {"candidates": [{"seed": r["finetune"]["seed"], "estimate": r["estimate"], "episodes": r["episodes"]}
+                               for r in records],
+                "start": {"policy": policy_name, "estimate": start["estimate"], "episodes": start["episodes"]},
+                "kept": kept, **(records[kept]["finetune"] if kept is not None else {})}
 
     def _routing(self, final: str, crit_name: str) -> dict[str, Any]:
         """Routed failure rate per tau on validation seeds (uniform episodes); pick the best."""
@@ -453,22 +502,39 @@ class Evolve:
                 self.logger.log_scalar(f"{name}/{key}", value)
         return self.run.metric(name)
 
-    def _stopping_rate(self, tag: str, record: dict[str, Any]) -> float:
+    def _stopping_estimate(self, tag: str, record: dict[str, Any]) -> dict[str, Any]:
         """The estimate the guided arm's stopping rule reads: the value evaluator's where it runs (the
         classifier IS of ``<tag>_eval`` is off by orders of magnitude at rare rates; benchmarks/README.md).
         """
         if self.evaluator:
-            return float(self.run.metric(f"{tag}_evaluator")["estimate"]["rate"])
-        return float(record["is"]["rate"])
+            return self.run.metric(f"{tag}_evaluator")["estimate"]
+        return record["is"]
+
+    @staticmethod
+    def _worse_beyond(threshold: float, previous: dict[str, Any], current: dict[str, Any]) -> bool:
+        """Whether a round's reduction ``1 - current / previous`` is below ``threshold`` even at the upper end
+        of its 95% CI (the two estimates' CIs combined: :func:`~torchrl_crit.core.estimate.rate_ratio_interval`),
+        so that a noisy estimate of a few failures does not end the arm.
+        """
+        if previous["rate"] <= 0:  # nothing to reduce: a reduction of 0
+            return 0.0 < threshold
+        _, ratio_low, _ = rate_ratio_interval(current, previous)
+        return 1.0 - ratio_low < threshold  # the reduction's upper end: 1 - (the ratio's lower end)
 
     def _run_arm(self, arm: str, max_rounds: int) -> int:
         """The rounds of ``arm`` (guided: until the failure rate stops falling); returns how many ran."""
         policy_name, crit_name = "baseline", "r0"
-        previous_rate = self._stopping_rate("baseline", self.run.metric("baseline_eval"))
+        previous = self._stopping_estimate("baseline", self.run.metric("baseline_eval"))
         for rnd in range(1, max_rounds + 1):
             tag = f"{arm}_r{rnd}"
             self._unit(f"{tag}_collect", functools.partial(self._collect, arm, rnd, policy_name, crit_name))
-            self._unit(f"{tag}_finetune", functools.partial(self._finetune, arm, rnd, policy_name))
+            candidates = int(self.cfg.loop.get("finetune_candidates", 1))
+            if candidates > 1:  # K finetunes, the one the value evaluator rates lowest (if below where it started)
+                for k in range(candidates):
+                    self._unit(f"{tag}_candidate{k}", functools.partial(self._candidate, arm, rnd, policy_name, k))
+                self._unit(f"{tag}_finetune", functools.partial(self._select, arm, rnd, policy_name))
+            else:
+                self._unit(f"{tag}_finetune", functools.partial(self._finetune, arm, rnd, policy_name))
             # both arms' round-r policies are evaluated with the model the guided arm used in round r
             record = self._unit(f"{tag}_eval", functools.partial(self._evaluate_round, tag, rnd))
             if self.evaluator:
@@ -480,10 +546,10 @@ class Evolve:
                     self._refit_criticality, [f"{tag}_eval_uniform", f"{tag}_eval_guided"], rnd))
                 crit_name = f"r{rnd}"
             policy_name = tag
-            rate = self._stopping_rate(tag, record)
-            reduction = (previous_rate - rate) / previous_rate if previous_rate > 0 else 0.0
-            previous_rate = rate
-            if arm == "guided" and rnd < max_rounds and reduction < self.cfg.loop.stop_threshold:
+            current = self._stopping_estimate(tag, record)
+            stop = self._worse_beyond(float(self.cfg.loop.stop_threshold), previous, current)
+            previous = current
+            if arm == "guided" and rnd < max_rounds and stop:
                 return rnd
         return max_rounds
 

@@ -107,16 +107,19 @@ def _evaluator_lines(rows: list[dict[str, Any]], done: dict[str, Any]) -> list[s
 
 
 def _timing_lines(timings: dict[str, float]) -> list[str]:
-    """Wall time per kind of unit (``timings.json``); a ``value_*`` fit runs inside its first evaluator unit."""
+    """Wall time per kind of unit (``timings.json``); a ``value_*`` fit runs inside the first unit that needs it,
+    a ``<arm>_r<r>_start`` estimate inside its round's ``finetune`` (selection) unit.
+    """
     if not timings:
         return []
-    kinds = {"collect": "collection", "finetune": "finetuning", "criticality": "criticality fits",
+    kinds = {"collect": "collection", "candidate": "finetuning candidates (their selection estimates included)",
+             "finetune": "finetuning (a selection: the starting policy's estimate)", "criticality": "criticality fits",
              "evaluator": "value evaluator (V's fit included)", "eval": "evaluation (IS + shared-seed MC)",
              "mc": "evaluation (IS + shared-seed MC)", "topup": "collection", "routing": "routing sweep"}
     per_kind: dict[str, float] = {}
     for unit, seconds in timings.items():
-        if unit.startswith("value_"):
-            continue  # nested in the evaluator unit that first needed it
+        if unit.startswith("value_") or unit.endswith("_start"):
+            continue  # nested in the evaluator (candidate, selection) unit that first needed it
         kind = next((label for suffix, label in kinds.items() if unit.endswith(suffix) or f"_{suffix}" in unit),
                     "other")
         per_kind[kind] = per_kind.get(kind, 0.0) + seconds

@@ -36,13 +36,22 @@ class LoopSchema:
     rounds: int = 2
     round0_episodes: int = 600
     episodes_per_round: int = 300
-    stop_threshold: float = -1.0
+    stop_threshold: float = -1.0    # DEVIATION: the guided arm stops when a round's reduction is below this at the
+                                    # upper end of its 95% CI (the paper reads the point estimate)
     control_arm: bool = True
+    finetune_candidates: int = 1    # NOT IN THE PAPER where > 1: finetunes per round and arm, the one the value
+                                    # evaluator rates lowest kept (the starting policy where none is lower)
+    candidate_episodes: int | None = None  # selection episodes per candidate (None: the evaluator's cap)
 
     def __post_init__(self) -> None:
         _whole("loop.rounds", self.rounds, 0)
         _whole("loop.round0_episodes", self.round0_episodes, 1)
         _whole("loop.episodes_per_round", self.episodes_per_round, 1)
+        _whole("loop.finetune_candidates", self.finetune_candidates, 1)
+        if self.finetune_candidates > 100:  # the seed table gives each round 100 candidate seeds
+            raise RecipeConfigError(f"loop.finetune_candidates={self.finetune_candidates}: at most 100 per round")
+        if self.candidate_episodes is not None:
+            _whole("loop.candidate_episodes", self.candidate_episodes, 1)
 
 
 @dataclass
@@ -317,6 +326,10 @@ def validate_recipe_config(cfg: Any, recipe_dir: str | Path, *, build_domain: bo
     if "eval" in cfg and cfg.eval.get("evaluator", False) and "evaluation" not in cfg:
         raise RecipeConfigError("eval.evaluator=true needs the recipe's evaluation group (crit-eval's settings; see "
                                 "recipes/pendulum/evaluation/value.yaml), or eval.evaluator=false")
+    if "loop" in cfg and int(cfg.loop.get("finetune_candidates", 1)) > 1 and not (
+            "eval" in cfg and cfg.eval.get("evaluator", False)):
+        raise RecipeConfigError(f"loop.finetune_candidates={cfg.loop.finetune_candidates}: the candidates are chosen "
+                                "by the value evaluator; set eval.evaluator=true or loop.finetune_candidates=1")
     reference = cfg.eval.get("reference") if "eval" in cfg else None
     if reference:
         from torchrl_crit.evolve.reference import load_reference

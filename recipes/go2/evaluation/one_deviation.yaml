@@ -6,6 +6,8 @@
 # (ESS 1.4 in 2,900 episodes). Not in the paper. Checked unbiased through the transform with a learned V
 # on the ground-truth pendulum (benchmarks/one_deviation_unbiasedness.py; benchmarks/README.md).
 # crit-eval --recipe go2 perturbation=tail evaluation=one_deviation
+# The recipe's default (config.yaml): in the quick regime (1.72% failures) the per-step product of value.yaml
+# gave ESS 16 of 400 episodes and this one 186 of 200, with the same V (crit-eval, benchmarks/README.md, Go2).
 rel_half_width: 0.2         # stop at a 20% relative CI half-width
 confidence: 0.95
 min_failures: 10

@@ -7,4 +7,5 @@ routing_taus: [0.0, 0.2, 1.0]   # 0: always the finetuned policy; 1: always the 
 routing_episodes: 30000     # validation seeds of the tau sweep (exact MC)
 evaluator: true             # crit-eval's estimate of every policy (the evaluation group) beside the exact MC
 evaluator_refit: false      # one V, the baseline's, proposes for every policy (unbiased for any; fit charged once)
+evaluator_max_episodes: null # the evaluator's episode cap per policy (null: evaluation.max_episodes)
 reference: null             # a stored MC reference of the baseline (the exact MC above is this domain's truth)
