@@ -113,7 +113,7 @@ def _timing_lines(timings: dict[str, float]) -> list[str]:
     if not timings:
         return []
     kinds = {"collect": "collection", "candidate": "finetuning candidates (their selection estimates included)",
-             "finetune": "finetuning (a selection: the starting policy's estimate)", "criticality": "criticality fits",
+             "finetune": "finetuning (with candidates: the selection)", "criticality": "criticality fits",
              "evaluator": "value evaluator (V's fit included)", "eval": "evaluation (IS + shared-seed MC)",
              "mc": "evaluation (IS + shared-seed MC)", "topup": "collection", "routing": "routing sweep"}
     per_kind: dict[str, float] = {}
