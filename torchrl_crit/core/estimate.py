@@ -448,8 +448,13 @@ def rate_ratio_interval(numerator: dict[str, float] | FailureRateEstimate,
             return est.rate, est.low, est.high
         return float(est["rate"]), float(est["low"]), float(est["high"])
 
-    rate1, low1, high1 = parts(numerator)
-    rate2, low2, high2 = parts(denominator)
+    def rounded_in(rate: float, low: float, high: float) -> tuple[float, float, float]:
+        # an interval's bound can sit a rounding error inside its rate (a bootstrap of equal values): clamp that much
+        slack = 1e-9 * abs(rate)
+        return rate, (min(low, rate) if low - rate <= slack else low), (max(high, rate) if rate - high <= slack else high)
+
+    rate1, low1, high1 = rounded_in(*parts(numerator))
+    rate2, low2, high2 = rounded_in(*parts(denominator))
     if not (0.0 <= low1 <= rate1 <= high1 and 0.0 <= low2 <= rate2 <= high2):
         raise ValueError(f"rate_ratio_interval needs low <= rate <= high, all >= 0 (got numerator {low1, rate1, high1}, "
                          f"denominator {low2, rate2, high2})")

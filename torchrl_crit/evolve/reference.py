@@ -104,10 +104,10 @@ def load_reference(path: str, cfg: DictConfig, recipe_dir: str | Path) -> dict[s
         file = find_reference(target, cfg, recipe_dir)
         if file is None:
             return None
-        shown = str(Path(path) / file.name)
+        shown, reference = str(Path(path) / file.name), _read(file)
     elif target.is_file():
-        file, shown = target, path
-        mismatches = reference_mismatches(_read(file), cfg, recipe_dir)
+        shown, reference = path, _read(target)
+        mismatches = reference_mismatches(reference, cfg, recipe_dir)
         if mismatches:
             raise ValueError(f"eval.reference={path!r} was measured in another regime than this run's "
                              f"({'; '.join(mismatches[:3])}{'; ...' if len(mismatches) > 3 else ''}): point it at a "
@@ -116,7 +116,6 @@ def load_reference(path: str, cfg: DictConfig, recipe_dir: str | Path) -> dict[s
     else:
         raise FileNotFoundError(f"eval.reference={path!r}: no file or folder {target} (a Monte Carlo reference JSON "
                                 "or a folder of them, relative to the recipe folder; or eval.reference=null)")
-    reference = _read(file)
     return {"path": shown, **{k: reference[k] for k in ("episodes", "failures", *REFERENCE_FIELDS[1:]) if k in reference}}
 
 
