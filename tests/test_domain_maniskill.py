@@ -224,7 +224,7 @@ def test_horizon_per_task_falls_back_to_the_registered_one():
         ManiSkillConfig(horizon={"PickCube-v1": 10})
 
 
-@pytest.mark.parametrize(("task", "horizon", "min_successes"), [("StackCube-v1", 80, 3), ("PegInsertionSide-v1", 150, 5)])
+@pytest.mark.parametrize(("task", "horizon", "min_successes"), [("StackCube-v1", 80, 5), ("PegInsertionSide-v1", 150, 5)])
 def test_scripted_expert_labels_solve_the_task_through_torchrl(domain, task, horizon, min_successes):
     """The expert's joint-delta labels, executed in the TorchRL env, solve the task (5 fixed seeds)."""
     from torchrl_crit.domains.maniskill import ManiSkillConfig, ManiSkillDomain
@@ -270,3 +270,66 @@ def test_expert_rotation_actions_turn_the_tcp_towards_the_target(domain):
             env.step(action)
         assert errors[-1] < errors[0] - 0.03, (axis, errors)
     env.close()
+
+
+def test_batched_env_specs_resets_and_the_recipes_observation_layout(domain):
+    """ManiSkillBatchedEnv: TorchRL's spec check, truncation at the horizon with the done sub-envs reset,
+    the task one-hot per slice, the recipe wrapper's padded layout, and clear errors."""
+    from torchrl.envs.utils import check_env_specs
+
+    from torchrl_crit.domains.maniskill_batched import ManiSkillBatchedEnv, pad_observation
+
+    tasks = ["StackCube-v1", "PegInsertionSide-v1"]
+    env = ManiSkillBatchedEnv(tasks, 1, one_hot_tasks=tasks, horizon={"StackCube-v1": 3, "PegInsertionSide-v1": 4},
+                              sim_backend="cpu")
+    check_env_specs(env)
+    env.set_seed(0)
+    td = env.rollout(9, break_when_any_done=False)
+    truncated = td["next", "truncated"].squeeze(-1)
+    assert truncated[0].nonzero().reshape(-1).tolist() == [2, 5, 8]  # StackCube every 3 steps
+    assert truncated[1].nonzero().reshape(-1).tolist() == [3, 7]  # PegInsertionSide every 4
+    assert not torch.equal(td["observation"][0, 3], td["next", "observation"][0, 2])  # a reset started anew
+    one_hot = td["observation"][..., 48:]
+    assert (one_hot[0] == torch.tensor([1.0, 0.0])).all() and (one_hot[1] == torch.tensor([0.0, 1.0])).all()
+    env.close()
+
+    state = torch.arange(43, dtype=torch.float32)
+    recipe_env = domain.make_gym_env("PegInsertionSide-v1")  # the recipe's ManiSkillTask wrapper
+    assert torch.equal(pad_observation(state, 1, 2), torch.as_tensor(recipe_env._obs(state.numpy())["observation"]))
+    recipe_env.close()
+    with pytest.raises(ValueError, match="does not fit"):
+        pad_observation(torch.zeros(49), 0, 2)
+    with pytest.raises(ValueError, match="one env per process"):
+        ManiSkillBatchedEnv(["StackCube-v1"], 2, sim_backend="cpu")
+    with pytest.raises(ValueError, match="not among one_hot_tasks"):
+        ManiSkillBatchedEnv(["StackCube-v1"], 1, one_hot_tasks=["PegInsertionSide-v1"], sim_backend="cpu")
+
+
+def test_ppo_script_cpu_path_trains_evaluates_and_writes_a_checkpoint_the_recipe_loads(tmp_path):
+    """recipes/maniskill/train_ppo.py at tiny scale on the CPU backend (its GPU path is the same code):
+    two PPO batches from the shipped clone, a deterministic evaluation, a checkpoint the recipe's actor loads."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    from torchrl_crit.domains.maniskill import ManiSkillDomain
+
+    root = Path(__file__).resolve().parents[1]
+    out = tmp_path / "ppo.pt"
+    cmd = [sys.executable, "recipes/maniskill/train_ppo.py", "--sim-backend", "cpu", "--envs-per-task", "1",
+           "--device", "cpu", "--steps-per-env", "10", "--total-frames", "40", "--minibatches", "2", "--epochs", "1",
+           "--eval-episodes", "1", "--out", str(out)]
+    result = subprocess.run(cmd, cwd=root, capture_output=True, text=True, timeout=600)
+    assert result.returncode == 0, result.stderr[-3000:]
+    state = torch.load(out, weights_only=True)
+    assert [h["frames"] for h in state["train"]["history"]] == [20, 40]  # 2 tasks x 10 steps per batch
+    assert set(state["train"]["eval_success_no_force"]) == {"StackCube-v1", "PegInsertionSide-v1"}
+    actor = ManiSkillDomain().make_actor(tuple(state["config"]["hidden"]))
+    actor.load_state_dict(state["actor"])  # what Evolve.baseline() does with env.baseline=<file>
+    init = torch.load(root / "recipes" / "maniskill" / "baseline_both.pt", weights_only=True)["actor"]
+    assert any(not torch.equal(init[k], v) for k, v in state["actor"].items())  # PPO moved the clone
+
+    bad = subprocess.run([sys.executable, "recipes/maniskill/train_ppo.py", "--sim-backend", "cpu",
+                          "--envs-per-task", "4", "--device", "cpu", "--out", str(tmp_path / "bad.pt")],
+                         cwd=root, capture_output=True, text=True, timeout=300)
+    assert bad.returncode == 2 and "one env per process" in bad.stderr and not (tmp_path / "bad.pt").exists()

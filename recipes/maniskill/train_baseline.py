@@ -14,7 +14,11 @@ Usage: python recipes/maniskill/train_baseline.py [--tasks StackCube-v1 PegInser
        [--episodes 100] [--dagger-rounds 4] [--epochs 40] [--out recipes/maniskill/baseline_both.pt]
 
 The StackCube-only ``baseline.pt`` of ``env=stackcube``: ``--tasks StackCube-v1 --hidden 256 256
---dagger-rounds 3 --epochs 100 --dagger-exploration random --out recipes/maniskill/baseline.pt``.
+--dagger-rounds 4 --epochs 100 --eval-episodes 100 --out recipes/maniskill/baseline.pt`` (637 s; 89% of
+100 evaluation episodes, 90% of 200 held-out ones in ``benchmarks/maniskill_baselines.py``). With the
+top-down expert, DAgger rollouts must act with the policy's mode: sampled rollouts
+(``--dagger-exploration random``, 3 rounds) gave 66%, 6 rounds of the mode 88%, and at 512 x 512
+79%.
 """
 
 from __future__ import annotations

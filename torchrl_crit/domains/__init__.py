@@ -10,5 +10,6 @@ lazy_exports(globals(), {
     "torchrl_crit.domains.gym_force": ["GymForceConfig", "GymForceDomain"],
     "torchrl_crit.domains.go2": ["Go2Config", "Go2Domain", "go2_natural"],
     "torchrl_crit.domains.maniskill": ["ManiSkillConfig", "ManiSkillDomain"],
+    "torchrl_crit.domains.maniskill_batched": ["ManiSkillBatchedEnv"],
     "torchrl_crit.domains.pendulum": ["PendulumConfig", "PendulumDomain"],
 })

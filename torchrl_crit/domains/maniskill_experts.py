@@ -7,9 +7,10 @@ policy visits, DAgger-style). Each returns a ``pd_ee_delta_pose`` action (normal
 delta, rotation delta, gripper); :class:`JointDeltaLabeler` turns it into the
 ``pd_joint_delta_pos`` action of the policy with the end-effector controller's own IK:
 
-.. math::  a_{\text{joint}} = \operatorname{clip}\big((q_{\text{IK}}(T_{\text{ee}} \oplus \Delta) - q) / 0.1,\ -1, 1\big)
+.. math::  d = (q_{\text{IK}}(T_{\text{ee}} \oplus \Delta) - q) / 0.1, \qquad a_{\text{joint}} = d / \max(1, \lVert d \rVert_\infty)
 
-(the delta controller's range is +-0.1 rad per step; the experts move at most 3 cm and a few
+(the delta controller's range is +-0.1 rad per step, a larger step is scaled as a whole so
+that the tcp keeps its direction; the experts move at most 3 cm and a few
 hundredths of a radian per step so that the IK target stays within it; the gripper action is
 shared by both control modes).
 """
@@ -59,32 +60,77 @@ def _ee_action(delta_position: np.ndarray, delta_rotation: np.ndarray | None, gr
     return np.concatenate([*parts, [grip]]).astype(np.float32)
 
 
-def stack_cube_expert(base: Any) -> np.ndarray:
-    """``pd_ee_delta_pos`` action (4) of the scripted StackCube expert, from the state of ``base`` alone.
+#: The closing axis of the Panda's rest pose (world x).
+REST_CLOSING_AXIS = np.array([1.0, 0.0])
 
-    Go above cube A, descend, close, carry above cube B, descend, open. Continuous in the state
-    wherever it can be: the approach height over a cube falls smoothly with the horizontal
-    distance to it (no switch between "go above" and "descend"), so that a clone does not hover.
+
+def _top_down(closing_axis: np.ndarray) -> np.ndarray:
+    """Quaternion (w, x, y, z) of a top-down tcp (z axis down) whose fingers close along a horizontal 2-vector."""
+    from scipy.spatial.transform import Rotation
+
+    across = np.array([*closing_axis[:2], 0.0]) / max(float(np.linalg.norm(closing_axis[:2])), 1e-9)
+    down = np.array([0.0, 0.0, -1.0])
+    return Rotation.from_matrix(np.stack([np.cross(across, down), across, down], 1)).as_quat(scalar_first=True)
+
+
+def _approach_closing_axis(cube_a: np.ndarray, cube_b: np.ndarray) -> np.ndarray:
+    """The rest pose's closing axis (world x), or world y when cube B stands within 10 cm of A more along x than y.
+
+    A function of where the cubes stand only: the clone of a target that depends on the wrist's
+    own turn (the cube face nearest it) or on the cube's yaw (a 90-degree symmetry, whose
+    nearest face flips at 45 degrees) hovered above the cube in 99-100% of episodes, so the
+    fingers do not align with the faces (closing on a cube turned up to 45 degrees turns it,
+    measured on 200 episodes). Across x the open fingers reach 4 cm beyond A's centre: with B
+    there they landed on it and the tcp could not descend.
     """
-    tcp, cube_a, cube_b = (x.pose.p[0].cpu().numpy() for x in (base.agent.tcp, base.cubeA, base.cubeB))
+    to_b = cube_b[:2] - cube_a[:2]
+    if float(np.linalg.norm(to_b)) < 0.1 and abs(float(to_b[0])) > abs(float(to_b[1])):
+        return np.array([0.0, 1.0])
+    return REST_CLOSING_AXIS
+
+
+def stack_cube_expert(base: Any, *, max_rotation: float = 0.06) -> np.ndarray:
+    """``pd_ee_delta_pose`` action (7) of the scripted StackCube expert, from the state of ``base`` alone.
+
+    Go above cube A, descend, close, carry above cube B, descend, open: 196 of 200 episodes
+    through :class:`JointDeltaLabeler` (env seed 1; the 4 it loses end stacked, not yet
+    released). The tcp is held top-down (``pd_ee_delta_pose``): with position-only
+    control its orientation drifted as the arm reached out (17 degrees of tilt at 0.73 m from the
+    base), the tilted fingers pushed the cube away and the IK failed there, most of the 28% of
+    episodes the position-only expert lost. The approach's yaw is :func:`_approach_closing_axis`;
+    carrying keeps the grasp's. A is carried to where it rests on B (the target is A's position,
+    not the tcp's: a grasp 2 mm high otherwise held A outside the 5-mm stacking band).
+    Continuous in the state wherever it can be: the approach height over a cube falls smoothly
+    with the horizontal distance and the turn still to make (no switch between "go above" and
+    "descend"), so that a clone does not hover. Fingers closed on nothing open again and rise (as
+    the peg expert).
+    """
+    tcp_pose, cube_a_pose = base.agent.tcp.pose.sp, base.cubeA.pose.sp
+    tcp, cube_a, cube_b = tcp_pose.p, cube_a_pose.p, base.cubeB.pose.sp.p
     grasped = bool(base.agent.is_grasping(base.cubeA)[0])
     a_to_b = float(np.linalg.norm(cube_a[:2] - cube_b[:2]))
     on_b = a_to_b < 0.01 and abs(cube_a[2] - cube_b[2] - 0.04) < 0.006
+    # top-down; carrying keeps the grasp's yaw, approaching takes the axis of where the cubes stand
+    rotation = _top_down(tcp_pose.to_transformation_matrix()[:2, 1] if grasped else _approach_closing_axis(cube_a, cube_b))
     if on_b:  # release on top of cube B and back off upward
         target, grip = (tcp + [0, 0, 0.03]) if not grasped else tcp, 1.0
-    elif grasped:  # carry over B at a height that falls to the stacking height as A comes over B
-        target = cube_b + [0, 0, 0.045 + 0.05 * _smooth(a_to_b, 0.04)]
-        target[:2] = tcp[:2] + (cube_b[:2] - cube_a[:2])
+    elif grasped:  # carry A over B at a height that falls to the stacking height as A comes over B
+        # the target is where the tcp must be for A (not the tcp) to sit 2 mm above its resting height
+        # on B: with the tcp at B + 4.5 cm a grasp 2 mm high held A at 4.7 cm, outside the 5 mm band
+        target = tcp + (cube_b + [0, 0, 0.042 + 0.05 * _smooth(a_to_b, 0.04)] - cube_a)
         grip = -1.0
-    else:  # approach A: height falls with the horizontal distance; close once at the cube
+    else:  # approach A: height falls with the horizontal distance and the angle; close once at the cube
         horizontal = float(np.linalg.norm(tcp[:2] - cube_a[:2]))
-        target = cube_a + [0, 0, 0.08 * _smooth(horizontal, 0.03)]
-        grip = -1.0 if horizontal < 0.01 and tcp[2] - cube_a[2] < 0.01 else 1.0
+        angle = float(np.linalg.norm(_rotation_vector(tcp_pose.q, rotation)))
+        missed = float(base.agent.robot.get_qpos()[0, -1]) < 0.005  # closed on nothing: open, rise, retry
+        height = 1.0 if missed else max(_smooth(horizontal, 0.03), _smooth(angle, 0.6))
+        target = cube_a + [0, 0, 0.08 * height]
+        grip = -1.0 if horizontal < 0.01 and tcp[2] - cube_a[2] < 0.01 and angle < 0.3 and not missed else 1.0
     step = np.clip((target - tcp) * 1.5, -0.03, 0.03)
     norm = float(np.linalg.norm(step))
     if 1e-9 < norm < 0.01 and np.linalg.norm(target - tcp) > 0.003:
         step = step * (0.01 / norm)  # at least 1 cm per step until 3 mm away: no creeping a clone can stall in
-    return _ee_action(step, None, grip, max_step=np.inf, max_rotation=np.inf)
+    return _ee_action(step, _rotation_vector(tcp_pose.q, rotation), grip, max_step=np.inf, max_rotation=max_rotation)
 
 
 def _top_down_grasp(peg_pose: Any, tcp_pose: Any, back: float) -> Any:
@@ -159,7 +205,7 @@ def peg_insertion_expert(base: Any, *, max_step: float = 0.03, max_rotation: flo
 
 #: The scripted expert of each task and the control mode its action is in.
 EXPERTS = {
-    "StackCube-v1": (stack_cube_expert, "pd_ee_delta_pos"),
+    "StackCube-v1": (stack_cube_expert, "pd_ee_delta_pose"),
     "PegInsertionSide-v1": (peg_insertion_expert, "pd_ee_delta_pose"),
 }
 
@@ -173,6 +219,7 @@ class JointDeltaLabeler:
 
     Args:
         task: a task of :data:`EXPERTS`.
+        ik_retries: how many times a step without IK solution is halved.
 
     Examples:
         >>> from torchrl_crit.domains.maniskill_experts import EXPERTS
@@ -180,7 +227,7 @@ class JointDeltaLabeler:
         'pd_ee_delta_pose'
     """
 
-    def __init__(self, task: str) -> None:
+    def __init__(self, task: str, *, ik_retries: int = 3) -> None:
         import gymnasium as gym
         import mani_skill.envs  # noqa: F401  (registers the tasks)
 
@@ -190,15 +237,30 @@ class JointDeltaLabeler:
         self.twin = gym.make(task, obs_mode="state", control_mode=mode, sim_backend="cpu")
         self.twin.reset(seed=0)
         self.arm = self.twin.unwrapped.agent.controller.controllers["arm"]
+        self.ik_retries = int(ik_retries)
 
     def __call__(self, base: Any) -> np.ndarray:
-        """The 8-D label (7 joint deltas in [-1, 1], gripper) at the current state of ``base``."""
+        """The 8-D label (7 joint deltas in [-1, 1], gripper) at the current state of ``base``.
+
+        Where the IK finds no solution for the expert's step (the controller then holds the
+        arm, a label of zero that a clone would stall on), the step is halved, up to
+        ``ik_retries`` times. A joint step beyond the controller's 0.1 rad is scaled as a whole
+        rather than clipped per joint: clipping turned the tcp off its path (at full reach a
+        top-down approach tilted by 0.5 rad until the IK failed).
+        """
         ee_action = self.expert(base)
         qpos = base.agent.robot.get_qpos()
+        current = qpos[0, :7].cpu().numpy()
         self.twin.unwrapped.agent.robot.set_qpos(qpos)
-        self.arm.set_action(torch.as_tensor(ee_action[None, :-1]))
-        target = self.arm._target_qpos[0, :7].cpu().numpy()
-        joint_delta = np.clip((target - qpos[0, :7].cpu().numpy()) / 0.1, -1, 1)
+        arm_action = ee_action[:-1]
+        for _ in range(self.ik_retries + 1):
+            self.arm.set_action(torch.as_tensor(arm_action[None]))
+            joint_step = self.arm._target_qpos[0, :7].cpu().numpy() - current
+            if np.abs(joint_step).max() > 1e-6 or np.abs(arm_action).max() < 1e-6:
+                break
+            arm_action = arm_action / 2  # no IK solution: the controller held the arm
+        joint_delta = joint_step / 0.1
+        joint_delta = joint_delta / max(1.0, float(np.abs(joint_delta).max()))  # a_joint = delta / max(1, |delta|_inf)
         return np.concatenate([joint_delta, ee_action[-1:]]).astype(np.float32)
 
     def close(self) -> None:
