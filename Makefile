@@ -38,11 +38,13 @@ test-fast: venv
 	$(PY) -m pytest -m "not slow" $(PYTEST_ARGS)
 
 # The main job of the README: the self-evolving loop on Go2 at quick scale (report in runs/go2/).
+# OVERRIDES: Hydra overrides of a fresh run, e.g. OVERRIDES=env=stackcube
 RECIPE ?= go2
 RUN_DIR ?= runs/$(RECIPE)
+OVERRIDES ?=
 run: venv vulkan
 	@if [ -f $(RUN_DIR)/state.json ]; then $(VENV)/bin/crit-evolve --run-dir $(RUN_DIR) --resume; \
-	else $(VENV)/bin/crit-evolve --recipe $(RECIPE) --run-dir $(RUN_DIR); fi
+	else $(VENV)/bin/crit-evolve --recipe $(RECIPE) --run-dir $(RUN_DIR) $(OVERRIDES); fi
 
 # The information-density experiment (a few minutes).
 toy: venv

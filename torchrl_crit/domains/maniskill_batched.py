@@ -98,13 +98,15 @@ class ManiSkillBatchedEnv(EnvBase):
 
     def _reset(self, tensordict: TensorDictBase | None, **kwargs) -> TensorDictBase:
         mask = None if tensordict is None else tensordict.get("_reset", None)
-        mask = torch.ones(self.batch_size, dtype=torch.bool, device=self.device) if mask is None else mask.reshape(-1)
+        if mask is None or self._seed is not None:  # the first reset after set_seed resets (and seeds) every sub-env
+            mask = torch.ones(self.batch_size, dtype=torch.bool, device=self.device)
+        mask = mask.reshape(-1).to(self.device)
         for index, env in enumerate(self._envs):
             part = self._slice(index)
             env_idx = mask[part].nonzero().reshape(-1)
             if env_idx.numel() == 0:
                 continue
-            if self._seed is not None:  # the first reset after set_seed seeds every sub-env
+            if self._seed is not None:
                 state, _ = env.reset(seed=self._seed + index)
             else:
                 state, _ = env.reset(options={"env_idx": env_idx.to(env.device)})
