@@ -28,7 +28,12 @@ __all__ = ["ManiSkillBatchedEnv", "pad_observation"]
 
 
 def pad_observation(state: torch.Tensor, task_index: int, num_tasks: int) -> torch.Tensor:
-    """``[..., D]`` ManiSkill state -> ``[..., 48 + num_tasks]``: zero-padded to 48-D, then the task one-hot."""
+    """``[..., D]`` ManiSkill state -> ``[..., 48 + num_tasks]``: zero-padded to 48-D, then the task one-hot.
+
+    Examples:
+        >>> pad_observation(torch.ones(2, 43), task_index=1, num_tasks=2)[0, 40:].tolist()
+        [1.0, 1.0, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0]
+    """
     if state.shape[-1] > PADDED_OBS_DIM:
         raise ValueError(f"a {state.shape[-1]}-D state does not fit the {PADDED_OBS_DIM}-D padded observation")
     out = state.new_zeros((*state.shape[:-1], PADDED_OBS_DIM + num_tasks))
@@ -49,9 +54,10 @@ class ManiSkillBatchedEnv(EnvBase):
         device: where the tensordicts live (the simulation's tensors are moved there).
 
     Examples:
-        >>> env = ManiSkillBatchedEnv(["StackCube-v1"], 1, sim_backend="cpu", horizon=80)  # doctest: +SKIP
-        >>> env.rollout(3)["next", "observation"].shape  # doctest: +SKIP
-        torch.Size([1, 3, 50])
+        On a CUDA machine (a doctest would start SAPIEN in the test process, so this is not one)::
+
+            env = ManiSkillBatchedEnv(["StackCube-v1", "PegInsertionSide-v1"], 1024, horizon=80, device="cuda")
+            env.rollout(3)["next", "observation"].shape  # torch.Size([2048, 3, 50])
     """
 
     def __init__(self, tasks: Sequence[str], envs_per_task: int, *, one_hot_tasks: Sequence[str] | None = None,

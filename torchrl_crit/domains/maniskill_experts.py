@@ -76,12 +76,12 @@ def _top_down(closing_axis: np.ndarray) -> np.ndarray:
 def _approach_closing_axis(cube_a: np.ndarray, cube_b: np.ndarray) -> np.ndarray:
     """The rest pose's closing axis (world x), or world y when cube B stands within 10 cm of A more along x than y.
 
-    A function of where the cubes stand only: the clone of a target that depends on the wrist's
-    own turn (the cube face nearest it) or on the cube's yaw (a 90-degree symmetry, whose
-    nearest face flips at 45 degrees) hovered above the cube in 99-100% of episodes, so the
-    fingers do not align with the faces (closing on a cube turned up to 45 degrees turns it,
-    measured on 200 episodes). Across x the open fingers reach 4 cm beyond A's centre: with B
-    there they landed on it and the tcp could not descend.
+    A function of where the cubes stand only. Clones of targets that depend on the wrist's own
+    turn (the cube face nearest it) or on the cube's yaw (a 90-degree symmetry whose nearest
+    face flips at 45 degrees) succeeded in 0% and 1% of 100 episodes (traced: hovering above the
+    cube), so the fingers do not align with the faces; the expert still stacks 196 of 200
+    episodes with cubes turned up to 45 degrees. Across x the open fingers reach 4 cm beyond A's
+    centre: with B there they landed on it and the tcp could not descend.
     """
     to_b = cube_b[:2] - cube_a[:2]
     if float(np.linalg.norm(to_b)) < 0.1 and abs(float(to_b[0])) > abs(float(to_b[1])):
