@@ -10,7 +10,7 @@ rates with Clopper-Pearson 95% intervals (``scipy.stats.binomtest``); the failur
 recipe is one minus them.
 
 Usage: python benchmarks/maniskill_baselines.py [--tasks StackCube-v1] [--checkpoint recipes/maniskill/baseline.pt]
-       [--hidden 256 256] [--force-scales 0 0.3 0.6] [--episodes 100] [--policies expert clone]
+       [--force-scales 0 0.3 0.6] [--episodes 100] [--seed 20000] [--policies expert clone]
        [--out benchmarks/results/maniskill_baselines.json]
 """
 
@@ -21,6 +21,7 @@ import time
 from pathlib import Path
 
 import torch
+from omegaconf import OmegaConf
 from scipy.stats import binomtest
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 from tqdm.auto import tqdm
@@ -30,7 +31,7 @@ from torchrl_crit.core.io import atomic_write_json
 HERE = Path(__file__).parent
 RECIPE = HERE.parent / "recipes" / "maniskill"
 #: The recipe's horizons (recipes/maniskill/env/both.yaml).
-HORIZONS = {"StackCube-v1": 80, "PegInsertionSide-v1": 150}
+HORIZONS = {str(task): int(steps) for task, steps in OmegaConf.load(RECIPE / "env" / "both.yaml").horizon.items()}
 
 
 def run_episodes(domain, task: str, policy, episodes: int, seed: int, desc: str) -> list[bool]:
@@ -80,12 +81,11 @@ def main() -> None:
     from torchrl_crit.domains.maniskill import ManiSkillConfig, ManiSkillDomain
 
     state = torch.load(args.checkpoint, weights_only=True)
-    hidden = tuple(state["config"]["hidden"])
+    actor = ManiSkillDomain().make_actor(tuple(state["config"]["hidden"]))  # the actor does not depend on the force
+    actor.load_state_dict(state["actor"])
     rows = []
     for scale in args.force_scales:
         domain = ManiSkillDomain(ManiSkillConfig(force_scale=scale, horizon=HORIZONS))
-        actor = domain.make_actor(hidden)
-        actor.load_state_dict(state["actor"])
         for task in args.tasks:
             for name in args.policies:
                 start = time.perf_counter()

@@ -277,7 +277,8 @@ def test_batched_env_specs_resets_and_the_recipes_observation_layout(domain):
     the task one-hot per slice, the recipe wrapper's padded layout, and clear errors."""
     from torchrl.envs.utils import check_env_specs
 
-    from torchrl_crit.domains.maniskill_batched import ManiSkillBatchedEnv, pad_observation
+    from torchrl_crit.domains.maniskill import pad_observation
+    from torchrl_crit.domains.maniskill_batched import ManiSkillBatchedEnv
 
     tasks = ["StackCube-v1", "PegInsertionSide-v1"]
     env = ManiSkillBatchedEnv(tasks, 1, one_hot_tasks=tasks, horizon={"StackCube-v1": 3, "PegInsertionSide-v1": 4},

@@ -29,6 +29,7 @@ import time
 from pathlib import Path
 
 import torch
+from omegaconf import OmegaConf
 from torchrl.collectors import Collector
 from torchrl.data import LazyTensorStorage, ReplayBuffer
 from torchrl.data.replay_buffers.samplers import SamplerWithoutReplacement
@@ -43,9 +44,10 @@ from torchrl_crit.domains.maniskill import ManiSkillConfig, ManiSkillDomain
 from torchrl_crit.domains.maniskill_batched import ManiSkillBatchedEnv
 
 HERE = Path(__file__).parent
-#: The recipe's horizons (env/both.yaml).
-HORIZONS = {"StackCube-v1": 80, "PegInsertionSide-v1": 150}
-ONE_HOT_TASKS = ("StackCube-v1", "PegInsertionSide-v1")
+_BOTH = OmegaConf.load(HERE / "env" / "both.yaml")
+#: The recipe's horizons and the policy's one-hot tasks (env/both.yaml).
+HORIZONS = {str(task): int(steps) for task, steps in _BOTH.horizon.items()}
+ONE_HOT_TASKS = tuple(str(task) for task in _BOTH.one_hot_tasks)
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
@@ -159,7 +161,7 @@ def train(env: ManiSkillBatchedEnv, actor, value, args: argparse.Namespace, star
 def evaluate(env: ManiSkillBatchedEnv, actor, episodes: int, seed: int) -> dict[str, float]:
     """Deterministic success per task: the first episode of every sub-env, repeated until ``episodes``."""
     successes = {task: [] for task in env.tasks}
-    horizon = int(env._horizon.max())
+    horizon = max(HORIZONS[task] for task in env.tasks)
     rounds = -(-episodes // env.envs_per_task)
     with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
         for rnd in range(rounds):
@@ -169,7 +171,7 @@ def evaluate(env: ManiSkillBatchedEnv, actor, episodes: int, seed: int) -> dict[
             first = done.int().argmax(-1)  # the first episode's end (every env ends by the horizon)
             success = terminated.gather(-1, first[:, None]).squeeze(-1) & done.any(-1)
             for index, task in enumerate(env.tasks):
-                successes[task].append(success[env._slice(index)].cpu())
+                successes[task].append(success[env.task_slice(index)].cpu())
     return {task: float(torch.cat(values)[:episodes].float().mean()) for task, values in successes.items()}
 
 

@@ -32,7 +32,7 @@ from torchrl_crit.core.labels import LastKLabeling
 from torchrl_crit.core.space import PerturbationSpace
 from torchrl_crit.domains.base import PerturbationDomain, sub_env_seed
 
-__all__ = ["OBJECTS", "ManiSkillConfig", "ManiSkillDomain", "ManiSkillForce", "ManiSkillTask"]
+__all__ = ["OBJECTS", "ManiSkillConfig", "ManiSkillDomain", "ManiSkillForce", "ManiSkillTask", "pad_observation"]
 
 #: The manipulated object of each task (the attribute of the ManiSkill env).
 OBJECTS = {"StackCube-v1": "cubeA", "PegInsertionSide-v1": "peg"}
@@ -90,6 +90,21 @@ class ManiSkillConfig:
                              f"that are not among tasks {self.tasks}")
         if self.sim_backend not in ("cpu", "gpu"):
             raise ValueError(f"sim_backend must be 'cpu' or 'gpu', got {self.sim_backend!r}")
+
+
+def pad_observation(state: torch.Tensor, task_index: int, num_tasks: int) -> torch.Tensor:
+    """``[..., D]`` ManiSkill state -> ``[..., 48 + num_tasks]``: zero-padded to 48-D, then the task one-hot.
+
+    Examples:
+        >>> pad_observation(torch.ones(2, 43), task_index=1, num_tasks=2)[0, 40:].tolist()
+        [1.0, 1.0, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0]
+    """
+    if state.shape[-1] > PADDED_OBS_DIM:
+        raise ValueError(f"a {state.shape[-1]}-D state does not fit the {PADDED_OBS_DIM}-D padded observation")
+    out = state.new_zeros((*state.shape[:-1], PADDED_OBS_DIM + num_tasks))
+    out[..., : state.shape[-1]] = state
+    out[..., PADDED_OBS_DIM + task_index] = 1.0
+    return out
 
 
 class ManiSkillForce:
@@ -178,12 +193,9 @@ def _task_wrapper_class():
             return self
 
         def _obs(self, obs: np.ndarray) -> dict[str, np.ndarray]:
-            padded = np.zeros(PADDED_OBS_DIM, dtype=np.float32)
-            obs = np.asarray(obs, dtype=np.float32).reshape(-1)
-            padded[: obs.size] = obs
-            one_hot = np.zeros(self.num_tasks, dtype=np.float32)
-            one_hot[self.task_index] = 1.0
-            return {"observation": np.concatenate([padded, one_hot]), "crit_state": padded}
+            state = torch.as_tensor(np.asarray(obs, dtype=np.float32).reshape(-1))
+            observation = pad_observation(state, self.task_index, self.num_tasks).numpy()
+            return {"observation": observation, "crit_state": observation[:PADDED_OBS_DIM].copy()}
 
         def reset(self, *, seed: int | None = None, options: dict | None = None):
             obs, info = self.env.reset(seed=seed, options=options)

@@ -22,24 +22,9 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
-from torchrl_crit.domains.maniskill import PADDED_OBS_DIM
+from torchrl_crit.domains.maniskill import PADDED_OBS_DIM, pad_observation
 
-__all__ = ["ManiSkillBatchedEnv", "pad_observation"]
-
-
-def pad_observation(state: torch.Tensor, task_index: int, num_tasks: int) -> torch.Tensor:
-    """``[..., D]`` ManiSkill state -> ``[..., 48 + num_tasks]``: zero-padded to 48-D, then the task one-hot.
-
-    Examples:
-        >>> pad_observation(torch.ones(2, 43), task_index=1, num_tasks=2)[0, 40:].tolist()
-        [1.0, 1.0, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0]
-    """
-    if state.shape[-1] > PADDED_OBS_DIM:
-        raise ValueError(f"a {state.shape[-1]}-D state does not fit the {PADDED_OBS_DIM}-D padded observation")
-    out = state.new_zeros((*state.shape[:-1], PADDED_OBS_DIM + num_tasks))
-    out[..., : state.shape[-1]] = state
-    out[..., PADDED_OBS_DIM + task_index] = 1.0
-    return out
+__all__ = ["ManiSkillBatchedEnv"]
 
 
 class ManiSkillBatchedEnv(EnvBase):
@@ -95,7 +80,8 @@ class ManiSkillBatchedEnv(EnvBase):
              for key in ("done", "terminated", "truncated")}, shape=(total,), device=self.device)
         self._observation = torch.zeros(total, obs_dim, device=self.device)
 
-    def _slice(self, index: int) -> slice:
+    def task_slice(self, index: int) -> slice:
+        """The batch positions of ``tasks[index]``'s sub-envs."""
         return slice(index * self.envs_per_task, (index + 1) * self.envs_per_task)
 
     def _pad(self, index: int, state: torch.Tensor) -> torch.Tensor:
@@ -108,7 +94,7 @@ class ManiSkillBatchedEnv(EnvBase):
             mask = torch.ones(self.batch_size, dtype=torch.bool, device=self.device)
         mask = mask.reshape(-1).to(self.device)
         for index, env in enumerate(self._envs):
-            part = self._slice(index)
+            part = self.task_slice(index)
             env_idx = mask[part].nonzero().reshape(-1)
             if env_idx.numel() == 0:
                 continue
@@ -127,7 +113,7 @@ class ManiSkillBatchedEnv(EnvBase):
         action = tensordict.get("action")
         rewards, successes = [], []
         for index, env in enumerate(self._envs):
-            part = self._slice(index)
+            part = self.task_slice(index)
             state, reward, _, _, info = env.step(action[part].to(env.device))
             self._observation[part] = self._pad(index, state)
             rewards.append(torch.as_tensor(reward, dtype=torch.float32).reshape(-1).to(self.device))
