@@ -10,7 +10,7 @@ rates with Clopper-Pearson 95% intervals (``scipy.stats.binomtest``); the failur
 recipe is one minus them.
 
 Usage: python benchmarks/maniskill_baselines.py [--tasks StackCube-v1] [--checkpoint recipes/maniskill/baseline.pt]
-       [--force-scales 0 0.3 0.6] [--episodes 100] [--seed 20000] [--policies expert clone]
+       [--force-scales 0 0.3 0.6] [--episodes 100] [--seed 20000] [--policies expert clone] [--label-noise 0.15]
        [--out benchmarks/results/maniskill_baselines.json]
 """
 
@@ -34,8 +34,12 @@ RECIPE = HERE.parent / "recipes" / "maniskill"
 HORIZONS = {str(task): int(steps) for task, steps in OmegaConf.load(RECIPE / "env" / "both.yaml").horizon.items()}
 
 
-def run_episodes(domain, task: str, policy, episodes: int, seed: int, desc: str) -> list[bool]:
-    """Success of each episode; ``policy`` is ``"expert"`` or an actor."""
+def run_episodes(domain, task: str, policy, episodes: int, seed: int, desc: str, label_noise: float = 0.0) -> list[bool]:
+    """Success of each episode; ``policy`` is ``"expert"`` or an actor.
+
+    ``label_noise``: the standard deviation of Gaussian noise added to the expert's 7 joint-delta
+    labels (then clipped to [-1, 1]), a proxy for a clone's action errors.
+    """
     from torchrl_crit.domains.maniskill_experts import JointDeltaLabeler
 
     labeler = JointDeltaLabeler(task) if policy == "expert" else None
@@ -46,12 +50,16 @@ def run_episodes(domain, task: str, policy, episodes: int, seed: int, desc: str)
     for episode in tqdm(range(episodes), desc=desc, leave=False):
         env.set_seed(seed + episode)
         forces = torch.Generator().manual_seed(seed + episode)
+        noise = torch.Generator().manual_seed(2**32 + seed + episode)  # its own stream: the forces stay those of the noise-free arm
         td = env.reset()
         success = False
         for _ in range(domain.horizon(task)):
             td.set("perturbation", candidates[torch.multinomial(natural, 1, generator=forces)].reshape(-1))
             if labeler is not None:
-                td.set("action", torch.as_tensor(labeler(base)))
+                action = torch.as_tensor(labeler(base))
+                if label_noise > 0:
+                    action[:7] = (action[:7] + label_noise * torch.randn(7, generator=noise)).clamp(-1, 1)
+                td.set("action", action)
             else:
                 with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
                     td = policy(td)
@@ -75,6 +83,8 @@ def main() -> None:
     parser.add_argument("--episodes", type=int, default=100)
     parser.add_argument("--seed", type=int, default=20_000, help="first held-out env seed")
     parser.add_argument("--policies", nargs="+", default=["expert", "clone"], choices=["expert", "clone"])
+    parser.add_argument("--label-noise", type=float, default=0.0,
+                        help="std of Gaussian noise on the expert's joint-delta labels (a proxy for a clone's errors)")
     parser.add_argument("--out", type=Path, default=None, help="JSON of the rates (default: print only)")
     args = parser.parse_args()
     torch.set_num_threads(1)
@@ -90,10 +100,11 @@ def main() -> None:
             for name in args.policies:
                 start = time.perf_counter()
                 outcomes = run_episodes(domain, task, "expert" if name == "expert" else actor, args.episodes,
-                                        args.seed, desc=f"{name} {task} {scale} N")
+                                        args.seed, desc=f"{name} {task} {scale} N", label_noise=args.label_noise)
                 successes = int(sum(outcomes))
                 ci = binomtest(successes, len(outcomes)).proportion_ci(method="exact")
                 rows.append({"task": task, "policy": name, "force_scale": scale, "episodes": len(outcomes),
+                             "label_noise": args.label_noise if name == "expert" else 0.0,
                              "successes": successes, "success_rate": successes / len(outcomes),
                              "low": float(ci.low), "high": float(ci.high),
                              "wall_s": round(time.perf_counter() - start, 1)})

@@ -334,3 +334,44 @@ def test_ppo_script_cpu_path_trains_evaluates_and_writes_a_checkpoint_the_recipe
                           "--envs-per-task", "4", "--device", "cpu", "--out", str(tmp_path / "bad.pt")],
                          cwd=root, capture_output=True, text=True, timeout=300)
     assert bad.returncode == 2 and "one env per process" in bad.stderr and not (tmp_path / "bad.pt").exists()
+
+
+def test_baseline_script_bc_and_dagger_write_a_checkpoint_the_recipe_loads(tmp_path):
+    """recipes/maniskill/train_baseline.py at tiny scale: one expert episode, BC, one DAgger round
+    (the clone's visited states labelled and added), evaluation, a checkpoint the recipe's actor loads."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    from torchrl_crit.domains.maniskill import ManiSkillDomain
+
+    pytest.importorskip("mani_skill")
+    root = Path(__file__).resolve().parents[1]
+    out = tmp_path / "clone.pt"
+    cmd = [sys.executable, "recipes/maniskill/train_baseline.py", "--tasks", "StackCube-v1", "--episodes", "1",
+           "--dagger-rounds", "1", "--epochs", "1", "--eval-episodes", "1", "--hidden", "16", "16", "--out", str(out)]
+    result = subprocess.run(cmd, cwd=root, capture_output=True, text=True, timeout=600)
+    assert result.returncode == 0, result.stderr[-3000:]
+    state = torch.load(out, weights_only=True)
+    history = state["train"]["history"]
+    assert [h["round"] for h in history] == [0, 1]
+    assert 0 < history[0]["transitions"] <= 80 and history[1]["transitions"] > history[0]["transitions"]  # DAgger added states
+    assert history[0]["rollout_success"]["StackCube-v1"] in (0.0, 1.0)
+    assert state["config"]["horizon"] == {"StackCube-v1": 80}  # env/both.yaml's
+    actor = ManiSkillDomain().make_actor(tuple(state["config"]["hidden"]))
+    actor.load_state_dict(state["actor"])  # what Evolve.baseline() does with env.baseline=<file>
+
+
+def test_insertion_standoff_presses_within_the_capture_band_and_backs_off_continuously():
+    """The peg expert's standoff: pressed 3 mm into the entrance within 4 mm of the axis (the hole's
+    clearance is 3 mm), then rising smoothly and monotonically with the lateral error; push through once in."""
+    from torchrl_crit.domains.maniskill_experts import insertion_standoff
+
+    half_length = 0.1
+    outside = -half_length - 0.01
+    lateral = np.linspace(0.0, 0.05, 501)
+    standoff = np.array([insertion_standoff(outside, e, half_length) for e in lateral])
+    assert np.allclose(standoff[lateral <= 0.004], half_length - 0.003)
+    assert np.all(np.diff(standoff) >= 0) and np.abs(np.diff(standoff)).max() < 1e-3  # no switch to chatter at
+    assert standoff[-1] == pytest.approx(half_length - 0.003 + 0.07)
+    assert insertion_standoff(-half_length + 0.003, 0.03, half_length) == -0.01  # head in: push through

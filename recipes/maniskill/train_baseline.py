@@ -11,7 +11,13 @@ multi-task TanhNormal MLP over the padded obs + task one-hot) is refitted on eve
 without forces, per task.
 
 Usage: python recipes/maniskill/train_baseline.py [--tasks StackCube-v1 PegInsertionSide-v1]
-       [--episodes 100] [--dagger-rounds 4] [--epochs 40] [--out recipes/maniskill/baseline_both.pt]
+       [--episodes 100] [--dagger-rounds 4] [--epochs 100] [--hidden 256 256] [--out recipes/maniskill/baseline_both.pt]
+
+The defaults train the shipped ``baseline_both.pt`` of ``env=both`` (3,447 s on one core beside
+another job; deterministic success without forces on 50 evaluation episodes per task: StackCube
+60%, PegInsertionSide 0%; the experts 96% / 100% in round 0). The one network shared by both
+tasks clones StackCube worse than a StackCube-only one (DAgger rollouts 0%, 54%, 76% in rounds
+2-4 against 63%, 86%, 81%): PegInsertionSide's failing 150-step episodes are most of its data.
 
 The StackCube-only ``baseline.pt`` of ``env=stackcube``: ``--tasks StackCube-v1 --hidden 256 256
 --dagger-rounds 4 --epochs 100 --eval-episodes 100 --out recipes/maniskill/baseline.pt`` (637 s; 89% of
@@ -29,6 +35,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from omegaconf import OmegaConf
 from tensordict import TensorDict
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 from tqdm.auto import tqdm
@@ -39,9 +46,11 @@ from torchrl_crit.domains.maniskill import ManiSkillConfig, ManiSkillDomain
 from torchrl_crit.domains.maniskill_experts import JointDeltaLabeler
 
 HERE = Path(__file__).parent
-#: Steps per episode (the recipe's env.horizon). DEVIATION: ManiSkill registers 50 / 100; the
-#: scripted experts need ~50 (StackCube) and 55-120 (PegInsertionSide, mean 85) steps.
-HORIZONS = {"StackCube-v1": 80, "PegInsertionSide-v1": 150}
+_BOTH = OmegaConf.load(HERE / "env" / "both.yaml")
+#: Steps per episode and the policy's one-hot tasks: the recipe's (env/both.yaml, where the
+#: deviation from ManiSkill's registered 50 / 100 steps is explained).
+HORIZONS = {str(task): int(steps) for task, steps in _BOTH.horizon.items()}
+ONE_HOT_TASKS = tuple(str(task) for task in _BOTH.one_hot_tasks)
 
 
 def rollouts(domain: ManiSkillDomain, task: str, labeler: JointDeltaLabeler, actor, episodes: int, seed: int,
@@ -115,16 +124,16 @@ def main() -> None:
     parser.add_argument("--tasks", nargs="+", default=list(HORIZONS), choices=list(HORIZONS))
     parser.add_argument("--episodes", type=int, default=100, help="expert episodes, then episodes per DAgger round, per task")
     parser.add_argument("--dagger-rounds", type=int, default=4)
-    parser.add_argument("--epochs", type=int, default=40, help="BC epochs per round (the actor is refitted, not re-initialised)")
+    parser.add_argument("--epochs", type=int, default=100, help="BC epochs per round (the actor is refitted, not re-initialised)")
     parser.add_argument("--eval-episodes", type=int, default=50, help="per task")
-    parser.add_argument("--hidden", type=int, nargs="+", default=[512, 512])
+    parser.add_argument("--hidden", type=int, nargs="+", default=[256, 256])
     parser.add_argument("--dagger-exploration", choices=["deterministic", "random"], default="deterministic",
                         help="act with the policy's mode (default) or sample in DAgger rollouts")
     args = parser.parse_args()
     start = time.perf_counter()
     torch.manual_seed(0)
     # the one-hot always spans both tasks, whichever are trained on
-    domain = ManiSkillDomain(ManiSkillConfig(force_scale=0.0, horizon=HORIZONS))
+    domain = ManiSkillDomain(ManiSkillConfig(tasks=ONE_HOT_TASKS, force_scale=0.0, horizon=HORIZONS))
     labelers = {task: JointDeltaLabeler(task) for task in args.tasks}
 
     exploration = ExplorationType[args.dagger_exploration.upper()]

@@ -22,7 +22,7 @@ from typing import Any
 import numpy as np
 import torch
 
-__all__ = ["EXPERTS", "JointDeltaLabeler", "peg_insertion_expert", "stack_cube_expert"]
+__all__ = ["EXPERTS", "JointDeltaLabeler", "insertion_standoff", "peg_insertion_expert", "stack_cube_expert"]
 
 #: ``pd_ee_delta_pose`` / ``pd_ee_delta_pos`` scale of a unit position action (metres).
 POSITION_SCALE = 0.1
@@ -154,6 +154,36 @@ def _top_down_grasp(peg_pose: Any, tcp_pose: Any, back: float) -> Any:
     return sapien.Pose(matrix)
 
 
+def insertion_standoff(head_depth: float, lateral: float, half_length: float, *, press: float = 0.003,
+                       capture: float = 0.004) -> float:
+    r"""How far back along the hole's axis the grasped peg is held from its inserted pose (metres).
+
+    .. math::  \text{standoff} = \begin{cases} -1\,\text{cm} & d > -L + 2\,\text{mm} \\
+               L - p + 2\,\text{cm}\; s\!\left(\tfrac{(e - c)^+}{6\,\text{mm}}\right)
+               + 5\,\text{cm}\; s\!\left(\tfrac{(e - c)^+}{2\,\text{cm}}\right) & \text{else} \end{cases}
+
+    with ``d`` the head's depth in the hole's frame (the entrance is at ``-L``), ``e`` the peg's
+    lateral error to the axis, ``s`` a smoothstep, ``p = press`` and ``c = capture``. Within
+    ``capture`` of the axis the head is pressed ``press`` into the entrance, so that the hole's
+    3-mm clearance captures it (a head on the rim slides in as the lateral servo brings it over
+    the hole); further off it backs off smoothly; once in, it is pushed 1 cm past the hole's
+    centre. The expert before waited 2 cm before the entrance until ``e`` fell to ~1 mm
+    (``(L + 2 cm) s(e / 3 mm)``), a precision its clones never reached (they stopped there with 3-7 mm).
+
+    Examples:
+        >>> round(insertion_standoff(-0.2, lateral=0.002, half_length=0.1), 4)  # near the axis: press in
+        0.097
+        >>> round(insertion_standoff(-0.2, lateral=0.05, half_length=0.1), 4)  # far off: wait 7 cm further back
+        0.167
+        >>> insertion_standoff(-0.05, lateral=0.002, half_length=0.1)  # head in the hole: push through
+        -0.01
+    """
+    if head_depth > -half_length + 0.002:
+        return -0.01
+    over = max(lateral - capture, 0.0)
+    return half_length - press + 0.02 * _smooth(over, 0.006) + 0.05 * _smooth(over, 0.02)
+
+
 def peg_insertion_expert(base: Any, *, max_step: float = 0.03, max_rotation: float = 0.06,
                          gain: float = 3.0) -> np.ndarray:
     """``pd_ee_delta_pose`` action (7) of the scripted PegInsertionSide expert, from the state alone.
@@ -163,12 +193,11 @@ def peg_insertion_expert(base: Any, *, max_step: float = 0.03, max_rotation: flo
     that falls with the distance across and along the peg and the angle, closed once within
     4 mm across (1.5 cm along, 0.1 rad); fingers closed on nothing open again and rise. Grasped:
     the tcp goes where it must be for the peg to sit at the goal pose shifted back along the hole's axis,
-    ``T_tcp = goal * shift(-standoff) * (peg^-1 * tcp)`` with the peg-in-hand transform read live,
-    the standoff a continuous function of the peg's lateral error ``e`` to the hole's axis (head and
-    centre): ``-1 cm + (L + 2 cm) s(e / 3 mm) + 5 cm s(e / 2 cm)`` with ``s`` a smoothstep, so the peg
-    waits 1 cm before the entrance while off the axis, slides in as ``e`` goes to 0 (no switch to
-    chatter at), and is pushed through once its head is in the hole. ``gain`` amplifies the pose
-    error: at gain 1 the arm sags ~2 mm under the peg, short of the 3 mm clearance.
+    ``T_tcp = goal * shift(-standoff) * (peg^-1 * tcp)`` with the peg-in-hand transform read live and
+    the standoff of :func:`insertion_standoff` (the peg's lateral error ``e`` is the larger of its head's
+    and its centre's distance to the axis, so that a tilt counts): pressed into the entrance within
+    4 mm of the axis, pushed through once the head is in. ``gain`` amplifies the pose error: at
+    gain 1 the arm sags ~2 mm under the peg, short of the 3 mm clearance.
     """
     import sapien
 
@@ -194,9 +223,7 @@ def peg_insertion_expert(base: Any, *, max_step: float = 0.03, max_rotation: flo
         head_in_hole = (hole.inv() * peg * sapien.Pose([half_length, 0, 0])).p
         centre_in_goal = (goal.inv() * peg).p
         lateral = max(float(np.linalg.norm(head_in_hole[1:])), float(np.linalg.norm(centre_in_goal[1:])))
-        standoff = -0.01  # the head 1 cm past the hole's centre: push through
-        if head_in_hole[0] < -half_length + 0.002:  # not in the hole yet: back off as the peg is off the axis
-            standoff += (half_length + 0.02) * _smooth(lateral, 0.003) + 0.05 * _smooth(lateral, 0.02)
+        standoff = insertion_standoff(float(head_in_hole[0]), lateral, half_length)
         target = goal * sapien.Pose([-standoff, 0, 0]) * (peg.inv() * tcp)
         target_position, target_rotation, grip = target.p, target.q, -1.0
     return _ee_action(gain * (np.asarray(target_position) - tcp.p), _rotation_vector(tcp.q, target_rotation), grip,

@@ -6,4 +6,4 @@ horizon:                    # DEVIATION: ManiSkill registers 50 / 100; the scrip
   PegInsertionSide-v1: 150
 sim_backend: cpu            # gpu: ManiSkill's GPU sim (many parallel envs) on a CUDA machine
 baseline: baseline_both.pt  # relative to this recipe folder (trained on both tasks by train_baseline.py)
-actor_hidden: [512, 512]
+actor_hidden: [256, 256]      # the shipped baseline_both.pt (train_baseline.py defaults)
