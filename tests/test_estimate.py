@@ -251,3 +251,15 @@ def test_rate_ratio_interval_concrete_values_and_edges():
                                                           {"rate": 0.0, "low": 0.0, "high": 0.01}))
     with pytest.raises(ValueError, match="low <= rate <= high"):
         rate_ratio_interval({"rate": 0.01, "low": 0.02, "high": 0.03}, {"rate": 0.02, "low": 0.01, "high": 0.04})
+
+
+def test_rate_ratio_interval_projects_an_is_estimate_above_one_onto_its_clipped_interval():
+    """An unnormalised IS estimate can exceed 1 while its interval stops at 1 (seen in the ManiSkill
+    recipe's tiny run): the estimate is projected onto [0, 1] instead of raising; other bad input still raises."""
+    from torchrl_crit.core.estimate import rate_ratio_interval
+
+    ratio, low, high = rate_ratio_interval({"rate": 0.43, "low": 0.04, "high": 0.82},
+                                           {"rate": 3.01, "low": 0.03, "high": 1.0})
+    assert ratio == pytest.approx(0.43) and 0 < low < ratio < high
+    with pytest.raises(ValueError, match="low <= rate <= high"):
+        rate_ratio_interval({"rate": 0.9, "low": 0.04, "high": 0.82}, {"rate": 0.5, "low": 0.3, "high": 0.7})

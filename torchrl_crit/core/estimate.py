@@ -449,6 +449,9 @@ def rate_ratio_interval(numerator: dict[str, float] | FailureRateEstimate,
         return float(est["rate"]), float(est["low"]), float(est["high"])
 
     def rounded_in(rate: float, low: float, high: float) -> tuple[float, float, float]:
+        # an unnormalised IS estimate can exceed 1 while its interval stops at the probability's edge 1:
+        # project the estimate onto [0, 1] as the interval already is (seen: rate 3.01, interval [0.03, 1.0])
+        rate = min(rate, 1.0) if high == 1.0 else rate
         # an interval's bound can sit a rounding error inside its rate (a bootstrap of equal values): clamp that much
         slack = 1e-9 * abs(rate)
         return rate, (min(low, rate) if low - rate <= slack else low), (max(high, rate) if rate - high <= slack else high)
