@@ -116,7 +116,9 @@ def main() -> None:
         print(f"| {row['task']} | {row['policy']} | {row['force_scale']:g} | {row['success_rate']:.0%} "
               f"[{row['low']:.0%}, {row['high']:.0%}] | {row['episodes'] - row['successes']} / {row['episodes']} |")
     if args.out is not None:
-        atomic_write_json(args.out, {"checkpoint": str(args.checkpoint), "seed": args.seed,
+        checkpoint = args.checkpoint.resolve()  # recorded relative to the repository, not this machine
+        checkpoint = checkpoint.relative_to(HERE.parent) if checkpoint.is_relative_to(HERE.parent) else checkpoint
+        atomic_write_json(args.out, {"checkpoint": str(checkpoint), "seed": args.seed,
                                      "horizons": {t: HORIZONS[t] for t in args.tasks}, "rows": rows})
 
 

@@ -29,7 +29,6 @@ import time
 from pathlib import Path
 
 import torch
-from omegaconf import OmegaConf
 from torchrl.collectors import Collector
 from torchrl.data import LazyTensorStorage, ReplayBuffer
 from torchrl.data.replay_buffers.samplers import SamplerWithoutReplacement
@@ -37,6 +36,10 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.objectives import ClipPPOLoss
 from torchrl.objectives.value import GAE
 from tqdm.auto import tqdm
+from train_baseline import (  # env/both.yaml's, read once beside this script (its folder is on sys.path)
+    HORIZONS,
+    ONE_HOT_TASKS,
+)
 
 from torchrl_crit.core.io import atomic_torch_save
 from torchrl_crit.domains.base import InputStandardizer
@@ -44,10 +47,6 @@ from torchrl_crit.domains.maniskill import ManiSkillConfig, ManiSkillDomain
 from torchrl_crit.domains.maniskill_batched import ManiSkillBatchedEnv
 
 HERE = Path(__file__).parent
-_BOTH = OmegaConf.load(HERE / "env" / "both.yaml")
-#: The recipe's horizons and the policy's one-hot tasks (env/both.yaml).
-HORIZONS = {str(task): int(steps) for task, steps in _BOTH.horizon.items()}
-ONE_HOT_TASKS = tuple(str(task) for task in _BOTH.one_hot_tasks)
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
