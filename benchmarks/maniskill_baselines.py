@@ -91,7 +91,8 @@ def main() -> None:
     from torchrl_crit.domains.maniskill import ManiSkillConfig, ManiSkillDomain
 
     state = torch.load(args.checkpoint, weights_only=True)
-    actor = ManiSkillDomain().make_actor(tuple(state["config"]["hidden"]))  # the actor does not depend on the force
+    heads = bool(state["config"].get("task_heads", False))  # one network per task (train_baseline.py --task-heads)
+    actor = ManiSkillDomain(ManiSkillConfig(task_heads=heads)).make_actor(tuple(state["config"]["hidden"]))
     actor.load_state_dict(state["actor"])
     rows = []
     for scale in args.force_scales:

@@ -375,3 +375,109 @@ def test_insertion_standoff_presses_within_the_capture_band_and_backs_off_contin
     assert np.all(np.diff(standoff) >= 0) and np.abs(np.diff(standoff)).max() < 1e-3  # no switch to chatter at
     assert standoff[-1] == pytest.approx(half_length - 0.003 + 0.07)
     assert insertion_standoff(-half_length + 0.003, 0.03, half_length) == -0.01  # head in: push through
+
+
+def test_task_heads_answer_each_row_with_its_tasks_head_and_train_only_that_head():
+    """TaskHeads: row i is head k(i)'s output, k the argmax of the trailing one-hot, for any batch shape;
+    a loss on one task's rows moves that head only; fewer than 2 heads is an error."""
+    from torchrl_crit.domains import TaskHeads
+
+    torch.manual_seed(0)
+    heads = TaskHeads([nn.Linear(5, 3), nn.Linear(5, 3), nn.Linear(5, 3)])
+    x = torch.randn(4, 6, 5)
+    task = torch.randint(0, 3, (4, 6))
+    x[..., 2:] = nn.functional.one_hot(task, 3).float()
+    out = heads(x)
+    assert out.shape == (4, 6, 3)
+    for k in range(3):
+        assert torch.allclose(out[task == k], heads.heads[k](x[task == k]))
+    assert torch.equal(heads.task_ids(x), task)
+    heads(x[task == 1]).sum().backward()
+    grads = [heads.heads[k].weight.grad for k in range(3)]
+    assert grads[0] is None or not grads[0].any()
+    assert grads[1].abs().sum() > 0 and (grads[2] is None or not grads[2].any())
+    with pytest.raises(ValueError, match="at least 2"):
+        TaskHeads([nn.Linear(5, 3)])
+
+
+def test_shipped_task_heads_baseline_acts_as_its_sources_on_their_tasks():
+    """baseline_heads.pt (train_baseline.py --compose): on StackCube rows it is baseline.pt, on
+    PegInsertionSide rows baseline_both.pt (mean and scale of the action distribution, to float precision)."""
+    from pathlib import Path
+
+    from tensordict import TensorDict
+
+    from torchrl_crit.domains.maniskill import PADDED_OBS_DIM, ManiSkillConfig, ManiSkillDomain
+
+    recipe = Path(__file__).resolve().parents[1] / "recipes" / "maniskill"
+    state = torch.load(recipe / "baseline_heads.pt", weights_only=True)
+    assert state["config"]["task_heads"] and set(state["config"]["composed_from"]) == {"StackCube-v1",
+                                                                                         "PegInsertionSide-v1"}
+    heads = ManiSkillDomain(ManiSkillConfig(task_heads=True)).make_actor(tuple(state["config"]["hidden"]))
+    heads.load_state_dict(state["actor"])
+    torch.manual_seed(1)
+    obs = torch.zeros(64, PADDED_OBS_DIM + 2)
+    obs[:, :PADDED_OBS_DIM] = torch.randn(64, PADDED_OBS_DIM)
+    task = torch.arange(64) % 2
+    obs[:, PADDED_OBS_DIM:] = nn.functional.one_hot(task, 2).float()
+    td = TensorDict({"observation": obs}, [64])
+    ours = heads.get_dist(td)
+    for k, source in enumerate(("baseline.pt", "baseline_both.pt")):
+        actor = ManiSkillDomain().make_actor(tuple(state["config"]["hidden"]))
+        actor.load_state_dict(torch.load(recipe / source, weights_only=True)["actor"])
+        theirs = actor.get_dist(td)
+        assert torch.allclose(ours.deterministic_sample[task == k], theirs.deterministic_sample[task == k], atol=1e-6)
+        assert torch.allclose(ours.scale[task == k], theirs.scale[task == k], atol=1e-6)
+    # a recipe whose env.task_heads does not match the checkpoint says what to set
+    from omegaconf import OmegaConf
+
+    from torchrl_crit.evolve.loop import Evolve
+
+    fake = Evolve.__new__(Evolve)
+    fake.cfg = OmegaConf.create({"env": {"baseline": "baseline_heads.pt", "actor_hidden": [256, 256],
+                                         "task_heads": False}})
+    fake.recipe_dir, fake.domain = recipe, ManiSkillDomain()
+    with pytest.raises(ValueError, match="set env.task_heads=true"):
+        fake.baseline()
+
+
+def test_baseline_script_composes_task_heads_and_fits_each_heads_standardizer_on_its_task(tmp_path):
+    """train_baseline.py --compose writes a task-heads checkpoint the heads actor loads (sources recorded with
+    their sha256; a missing task is refused before anything is written); --task-heads fits each head's input
+    standardizer on its own task's rows."""
+    import importlib.util
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    from torchrl_crit.domains import TaskHeads
+    from torchrl_crit.domains.base import InputStandardizer
+    from torchrl_crit.domains.maniskill import PADDED_OBS_DIM, ManiSkillConfig, ManiSkillDomain
+
+    root = Path(__file__).resolve().parents[1]
+    script = root / "recipes" / "maniskill" / "train_baseline.py"
+    out = tmp_path / "heads.pt"
+    cmd = [sys.executable, str(script), "--compose", "StackCube-v1=recipes/maniskill/baseline.pt",
+           "PegInsertionSide-v1=recipes/maniskill/baseline.pt", "--out", str(out)]
+    result = subprocess.run(cmd, cwd=root, capture_output=True, text=True, timeout=300)
+    assert result.returncode == 0, result.stderr[-3000:]
+    state = torch.load(out, weights_only=True)
+    assert state["config"]["task_heads"] and len(state["config"]["composed_from"]["StackCube-v1"]["sha256"]) == 64
+    actor = ManiSkillDomain(ManiSkillConfig(task_heads=True)).make_actor(tuple(state["config"]["hidden"]))
+    actor.load_state_dict(state["actor"])
+    bad = subprocess.run(cmd[:4] + ["--out", str(tmp_path / "bad.pt")], cwd=root, capture_output=True, text=True,
+                         timeout=300)
+    assert bad.returncode != 0 and "missing ['PegInsertionSide-v1']" in bad.stderr
+    assert not (tmp_path / "bad.pt").exists()
+
+    spec = importlib.util.spec_from_file_location("train_baseline", script)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    heads_actor = ManiSkillDomain(ManiSkillConfig(task_heads=True)).make_actor((8,))
+    obs = np.zeros((30, PADDED_OBS_DIM + 2), dtype=np.float32)
+    obs[:10, 0], obs[:10, PADDED_OBS_DIM] = 5.0, 1.0  # StackCube rows: feature 0 is 5
+    obs[10:, 0], obs[10:, PADDED_OBS_DIM + 1] = -1.0 + np.arange(20) % 2, 1.0  # peg rows: -1 / 0
+    module.fit_standardizers(heads_actor, obs)
+    heads = next(m for m in heads_actor.modules() if isinstance(m, TaskHeads))
+    locs = [next(m for m in h.modules() if isinstance(m, InputStandardizer)).loc[0].item() for h in heads.heads]
+    assert locs == [5.0, -0.5]

@@ -263,3 +263,50 @@ def test_rate_ratio_interval_projects_an_is_estimate_above_one_onto_its_clipped_
     assert ratio == pytest.approx(0.43) and 0 < low < ratio < high
     with pytest.raises(ValueError, match="low <= rate <= high"):
         rate_ratio_interval({"rate": 0.9, "low": 0.04, "high": 0.82}, {"rate": 0.5, "low": 0.3, "high": 0.7})
+
+
+def test_mean_weight_is_one_in_expectation_and_seldom_flagged_under_a_valid_proposal(replications):
+    """E_q[W] = 1: over 1,000 replications the mean weight averages 1 and |z| > 3 fires in few of them."""
+    _, _, estimates = replications
+    mean_weights = np.array([e.mean_weight for e in estimates])
+    sigma = mean_weights.std(ddof=1) / math.sqrt(len(mean_weights))
+    assert abs(mean_weights.mean() - 1.0) < 3 * sigma, (mean_weights.mean(), sigma)
+    flagged = np.mean([e.mean_weight_off_one() for e in estimates])
+    assert flagged <= 0.02, flagged  # a normal z at 3: 0.3% nominal; the weights here are skewed (measured 0.0%)
+
+
+def test_mean_weight_flags_most_of_the_misses_of_degenerate_per_step_weights():
+    """100 tilted per-step draws, a failure they do not cause (mu = 0.5): the product weights degenerate,
+    the estimate falls to mu * mean(W) and its CI misses mu; the mean-weight check flags most of those misses
+    and few of the covering runs.
+    """
+    rng = np.random.default_rng(3)
+    tilt, n, steps = 0.3, 50, 100  # log W = sum_t (-tilt x_t + tilt^2 / 2) with x_t ~ q = N(tilt, 1): var 9
+    flagged, missed = [], []
+    for r in range(200):
+        x = rng.normal(tilt, 1.0, (n, steps))
+        log_w = (-tilt * x + tilt**2 / 2).sum(1)
+        failed = rng.random(n) < 0.5
+        est = failure_rate(torch.tensor(failed), torch.tensor(log_w), n_boot=200, seed=r)
+        flagged.append(est.mean_weight_off_one())
+        missed.append(not est.low <= 0.5 <= est.high)
+    flagged, missed = np.array(flagged), np.array(missed)
+    assert missed.mean() > 0.5, missed.mean()  # the failure the check is for (measured 0.69)
+    assert flagged[missed].mean() >= 0.65, flagged[missed].mean()  # measured 0.76
+    assert flagged[~missed].mean() <= 0.2, flagged[~missed].mean()  # measured 0.10
+
+
+def test_mean_weight_concrete_values():
+    est = failure_rate(torch.tensor([1, 0, 0, 1]), torch.log(torch.tensor([0.5, 2.0, 1.0, 0.5], dtype=torch.float64)))
+    assert est.mean_weight == pytest.approx(1.0)
+    assert est.mean_weight_std_error == pytest.approx(np.std([0.5, 2.0, 1.0, 0.5], ddof=1) / 2)
+    assert est.mean_weight_z == pytest.approx(0.0) and not est.mean_weight_off_one()
+    mc = failure_rate(torch.tensor([1, 0, 0]))
+    assert (mc.mean_weight, mc.mean_weight_std_error, mc.mean_weight_z) == (1.0, 0.0, 0.0)
+    low = failure_rate(torch.tensor([0, 1]), torch.log(torch.tensor([0.25, 0.25])))  # all equal, not 1
+    assert low.mean_weight_z == -math.inf and low.mean_weight_off_one()
+    from torchrl_crit import SequentialFailureRate
+    seq = SequentialFailureRate(min_failures=1)
+    seq.update(torch.tensor([1, 0, 0, 1]), torch.log(torch.tensor([0.5, 2.0, 1.0, 0.5], dtype=torch.float64)))
+    assert (seq.estimate().mean_weight, seq.estimate().mean_weight_std_error) == (est.mean_weight,
+                                                                                  est.mean_weight_std_error)

@@ -70,6 +70,7 @@ def test_run_directory_report_and_plots_agree_with_metrics(tiny_run):
         est = metrics[unit]["is"]
         row = next(line for line in report.splitlines() if line.startswith(f"| {label} |"))
         assert f"{est['rate']:.3g} [{est['low']:.3g}, {est['high']:.3g}]" in row  # 3 significant digits: rare rates show
+        assert f"| {est['mean_weight']:.3g} +- {est['mean_weight_std_error']:.2g}" in row  # the weights' check
     tau = metrics["routing"]["tau"]
     assert re.search(rf"\| routed \(tau={tau:g}\) \|", report)
     # episodes used: round 0 plus the rounds collected so far

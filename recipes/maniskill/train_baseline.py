@@ -11,7 +11,19 @@ multi-task TanhNormal MLP over the padded obs + task one-hot) is refitted on eve
 without forces, per task.
 
 Usage: python recipes/maniskill/train_baseline.py [--tasks StackCube-v1 PegInsertionSide-v1]
-       [--episodes 100] [--dagger-rounds 4] [--epochs 100] [--hidden 256 256] [--out recipes/maniskill/baseline_both.pt]
+       [--episodes 100] [--dagger-rounds 4] [--epochs 100] [--hidden 256 256] [--task-heads]
+       [--out recipes/maniskill/baseline_both.pt]
+       python recipes/maniskill/train_baseline.py --compose StackCube-v1=recipes/maniskill/baseline.pt \
+           PegInsertionSide-v1=recipes/maniskill/baseline_both.pt --out recipes/maniskill/baseline_heads.pt
+
+``--task-heads`` trains one network per task (:class:`~torchrl_crit.domains.base.TaskHeads`, each
+fitted on its own task's states only, each behind its own input standardizer). ``--compose`` builds
+such an actor without training: each task's head is a trained checkpoint's whole network (one
+trained on that task alone, or a shared one, which answers that task's one-hot as it did). The
+shipped ``baseline_heads.pt`` of ``env=both`` is composed so: StackCube from the StackCube-only
+``baseline.pt`` (below), PegInsertionSide from ``baseline_both.pt``. Its heads act exactly as their
+sources did on their task (``tests/test_domain_maniskill.py``), which is what a ``--task-heads``
+training would reproduce up to its seeds at the two trainings' cost (637 s + ~2,800 s).
 
 The defaults train the shipped ``baseline_both.pt`` of ``env=both`` (3,447 s on one core beside
 another job; deterministic success without forces on 50 evaluation episodes per task: StackCube
@@ -41,7 +53,7 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 from tqdm.auto import tqdm
 
 from torchrl_crit.core.io import atomic_torch_save
-from torchrl_crit.domains.base import InputStandardizer
+from torchrl_crit.domains.base import InputStandardizer, TaskHeads
 from torchrl_crit.domains.maniskill import ManiSkillConfig, ManiSkillDomain
 from torchrl_crit.domains.maniskill_experts import JointDeltaLabeler
 
@@ -82,6 +94,55 @@ def rollouts(domain: ManiSkillDomain, task: str, labeler: JointDeltaLabeler, act
             td = td["next"]
     env.close()
     return np.stack(obs), np.stack(labels), successes / episodes
+
+
+def fit_standardizers(actor, obs: np.ndarray) -> None:
+    """Fit the actor's input standardizer on ``obs``; with task heads, each head's on its own task's rows."""
+    x = torch.as_tensor(obs)
+    heads = next((m for m in actor.modules() if isinstance(m, TaskHeads)), None)
+    if heads is None:
+        next(m for m in actor.modules() if isinstance(m, InputStandardizer)).fit(x)
+        return
+    task = heads.task_ids(x)
+    for k, head in enumerate(heads.heads):
+        if bool((task == k).any()):  # a head with no task data (not trained on) keeps the identity
+            next(m for m in head.modules() if isinstance(m, InputStandardizer)).fit(x[task == k])
+
+
+def compose(checkpoints: dict[str, Path]) -> tuple[object, dict]:
+    """A task-heads actor whose head of each task is the whole network of that task's checkpoint.
+
+    Args:
+        checkpoints: a trained checkpoint of this script per task of the one-hot (all of them).
+
+    Returns:
+        The actor and the checkpoint's ``config`` / ``train`` records.
+    """
+    import hashlib
+
+    missing = [t for t in ONE_HOT_TASKS if t not in checkpoints]
+    if missing or set(checkpoints) - set(ONE_HOT_TASKS):
+        raise SystemExit(f"--compose needs TASK=CHECKPOINT for exactly the one-hot tasks {list(ONE_HOT_TASKS)}; "
+                         f"missing {missing}, unknown {sorted(set(checkpoints) - set(ONE_HOT_TASKS))}")
+    states = {t: torch.load(path, weights_only=True) for t, path in checkpoints.items()}
+    hidden = {t: tuple(state["config"]["hidden"]) for t, state in states.items()}
+    if len(set(hidden.values())) != 1 or any(state["config"].get("task_heads") for state in states.values()):
+        raise SystemExit(f"--compose takes single-network checkpoints of one width; got hidden {hidden} "
+                         f"(task heads: {[t for t, s in states.items() if s['config'].get('task_heads')]})")
+    width = next(iter(hidden.values()))
+    single = ManiSkillDomain(ManiSkillConfig(tasks=ONE_HOT_TASKS))
+    actor = ManiSkillDomain(ManiSkillConfig(tasks=ONE_HOT_TASKS, task_heads=True)).make_actor(width)
+    heads = next(m for m in actor.modules() if isinstance(m, TaskHeads))
+    for k, task in enumerate(ONE_HOT_TASKS):
+        source = single.make_actor(width)
+        source.load_state_dict(states[task]["actor"])
+        heads.heads[k].load_state_dict(source.module[0].module[:-1].state_dict())  # all but the NormalParamExtractor
+    sources = {t: {"path": str(path), "sha256": hashlib.sha256(Path(path).read_bytes()).hexdigest(),
+                   "trained_on": states[t]["config"].get("trained_on"), "train": states[t].get("train")}
+               for t, path in checkpoints.items()}
+    config = {"hidden": list(width), "domain": "maniskill", "tasks": list(ONE_HOT_TASKS), "task_heads": True,
+              "trained_on": list(ONE_HOT_TASKS), "horizon": HORIZONS, "composed_from": sources}
+    return actor, config
 
 
 def fit(actor, obs: np.ndarray, labels: np.ndarray, epochs: int, nll_weight: float = 1e-2) -> float:
@@ -129,11 +190,24 @@ def main() -> None:
     parser.add_argument("--hidden", type=int, nargs="+", default=[256, 256])
     parser.add_argument("--dagger-exploration", choices=["deterministic", "random"], default="deterministic",
                         help="act with the policy's mode (default) or sample in DAgger rollouts")
+    parser.add_argument("--task-heads", action="store_true", help="one network per task (TaskHeads)")
+    parser.add_argument("--compose", nargs="+", metavar="TASK=CHECKPOINT", default=None,
+                        help="no training: a task-heads actor from one trained checkpoint per one-hot task")
     args = parser.parse_args()
     start = time.perf_counter()
+    if args.compose is not None:
+        pairs = [item.split("=", 1) for item in args.compose]
+        if any(len(pair) != 2 for pair in pairs):
+            raise SystemExit(f"--compose takes TASK=CHECKPOINT items, got {args.compose}")
+        actor, config = compose({task: Path(path) for task, path in pairs})
+        atomic_torch_save({"actor": actor.state_dict(), "config": config,
+                           "train": {"composed": True, "wall_s": time.perf_counter() - start}}, args.out)
+        print(f"task-heads baseline written to {args.out}: " + ", ".join(f"{t} <- {p}" for t, p in pairs))
+        return
     torch.manual_seed(0)
     # the one-hot always spans both tasks, whichever are trained on
-    domain = ManiSkillDomain(ManiSkillConfig(tasks=ONE_HOT_TASKS, force_scale=0.0, horizon=HORIZONS))
+    domain = ManiSkillDomain(ManiSkillConfig(tasks=ONE_HOT_TASKS, force_scale=0.0, horizon=HORIZONS,
+                                             task_heads=args.task_heads))
     labelers = {task: JointDeltaLabeler(task) for task in args.tasks}
 
     exploration = ExplorationType[args.dagger_exploration.upper()]
@@ -147,7 +221,7 @@ def main() -> None:
     obs_parts, label_parts, expert_success = collect(None, 0, "expert")
     obs, labels = np.concatenate(obs_parts), np.concatenate(label_parts)
     actor = domain.make_actor(tuple(args.hidden))
-    next(m for m in actor.modules() if isinstance(m, InputStandardizer)).fit(torch.as_tensor(obs))
+    fit_standardizers(actor, obs)
     history = [{"round": 0, "transitions": len(obs), "rollout_success": expert_success,
                 "loss": fit(actor, obs, labels, args.epochs)}]
     print(history[-1], flush=True)
@@ -162,7 +236,8 @@ def main() -> None:
     atomic_torch_save({
         "actor": actor.state_dict(),
         "config": {"hidden": list(args.hidden), "domain": "maniskill", "tasks": list(domain.config.tasks),
-                   "trained_on": list(args.tasks), "horizon": {t: HORIZONS[t] for t in args.tasks}},
+                   "task_heads": args.task_heads, "trained_on": list(args.tasks),
+                   "horizon": {t: HORIZONS[t] for t in args.tasks}},
         "train": {"history": history, "wall_s": wall, "eval_success_no_force": success,
                   "eval_episodes": args.eval_episodes},
     }, args.out)

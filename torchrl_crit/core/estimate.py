@@ -43,6 +43,9 @@ class FailureRateEstimate:
         std_error: standard error of ``rate``.
         confidence: confidence level of ``[low, high]``.
         method: ``"importance_sampling"`` or ``"monte_carlo"``.
+        mean_weight: ``mean(W_i)`` over all episodes, failed or not (1 for Monte Carlo). Under
+            ``q`` its expectation is 1; see :attr:`mean_weight_z`.
+        mean_weight_std_error: the standard error of ``mean_weight`` (0 for Monte Carlo).
     """
 
     rate: float
@@ -54,6 +57,39 @@ class FailureRateEstimate:
     std_error: float
     confidence: float
     method: Literal["importance_sampling", "monte_carlo"]
+    mean_weight: float = 1.0
+    mean_weight_std_error: float = 0.0
+
+    @property
+    def mean_weight_z(self) -> float:
+        r"""How many standard errors the mean weight sits from 1, its expectation under any valid proposal.
+
+        .. math::
+
+            E_q[W] = \textstyle\sum_\tau q(\tau) \tfrac{P(\tau)}{q(\tau)} = 1, \qquad
+            z = (\bar W - 1) / \widehat{\mathrm{se}}(\bar W)
+
+        A large negative ``z`` is the signature of degenerate weights: the sample has not reached
+        the (rare, heavy-weight) episodes that hold the rest of ``P``'s mass, so the estimate is
+        low by about the same factor as ``mean_weight`` and its CI does not show it (Owen, *Monte
+        Carlo theory, methods and examples*, 2013, ch. 9.3). A positive ``z`` means a proposal or
+        log-weight bug (heavy tails make it rare by chance). ``0`` for Monte Carlo; ``-inf``/``inf`` when the weights are all equal
+        but not 1.
+        """
+        if self.mean_weight_std_error > 0:
+            return (self.mean_weight - 1.0) / self.mean_weight_std_error
+        return 0.0 if math.isclose(self.mean_weight, 1.0, rel_tol=1e-9) else math.copysign(math.inf,
+                                                                                          self.mean_weight - 1.0)
+
+    def mean_weight_off_one(self, z: float = 3.0) -> bool:
+        """Whether the mean weight is more than ``z`` standard errors from 1 (see :attr:`mean_weight_z`).
+
+        Examples:
+            >>> est = failure_rate(torch.tensor([1, 0, 0, 0]), torch.log(torch.tensor([0.1, 0.1, 0.12, 0.09])))
+            >>> round(est.mean_weight, 4), est.mean_weight_off_one()  # W averages 0.1, not 1: mass is missing
+            (0.1025, True)
+        """
+        return abs(self.mean_weight_z) > z
 
     @property
     def half_width(self) -> float:
@@ -239,8 +275,15 @@ def failure_rate(
     return FailureRateEstimate(
         rate=rate, low=low, high=high, n=n, ess=effective_sample_size(torch.from_numpy(log_w)),
         n_failures=n_failures, std_error=std_error, confidence=confidence,
-        method="importance_sampling",
+        method="importance_sampling", **_mean_weight(weights),
     )
+
+
+def _mean_weight(weights: np.ndarray) -> dict[str, float]:
+    """``mean_weight`` and its standard error (``inf`` from one episode: nothing to judge it by)."""
+    n = weights.size
+    std_error = float(weights.std(ddof=1) / math.sqrt(n)) if n > 1 else math.inf  # se(W-bar) = s_W / sqrt(n)
+    return {"mean_weight": float(weights.mean()), "mean_weight_std_error": std_error}
 
 
 class SequentialFailureRate:
@@ -347,7 +390,7 @@ class SequentialFailureRate:
             rate=rate, low=low, high=high, n=self.n,
             ess=effective_sample_size(torch.from_numpy(log_w)), n_failures=self.n_failures,
             std_error=half / self._z, confidence=self.confidence,
-            method="importance_sampling",
+            method="importance_sampling", **_mean_weight(np.exp(log_w)),
         )
 
     def max_weight_share(self) -> float:

@@ -6,7 +6,8 @@ Domains import their simulator inside the functions that need it and never impor
 from torchrl_crit.core.lazy import lazy_exports
 
 lazy_exports(globals(), {
-    "torchrl_crit.domains.base": ["PerturbationDomain", "SUB_ENV_SEED_STRIDE", "criticality_inputs", "sub_env_seed"],
+    "torchrl_crit.domains.base": ["PerturbationDomain", "SUB_ENV_SEED_STRIDE", "TaskHeads", "criticality_inputs",
+                                  "sub_env_seed"],
     "torchrl_crit.domains.gym_force": ["GymForceConfig", "GymForceDomain"],
     "torchrl_crit.domains.go2": ["Go2Config", "Go2Domain", "go2_natural"],
     "torchrl_crit.domains.maniskill": ["ManiSkillConfig", "ManiSkillDomain"],

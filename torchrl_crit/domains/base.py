@@ -24,7 +24,8 @@ from torchrl_crit.core.proposal import ProposalConfig
 from torchrl_crit.core.space import PerturbationSpace
 from torchrl_crit.core.two_stage import CellPartition
 
-__all__ = ["SUB_ENV_SEED_STRIDE", "InputStandardizer", "PerturbationDomain", "criticality_inputs", "sub_env_seed"]
+__all__ = ["SUB_ENV_SEED_STRIDE", "InputStandardizer", "PerturbationDomain", "TaskHeads", "criticality_inputs",
+           "sub_env_seed"]
 
 #: Sub-env ``i`` of a batched env seeded ``s`` is seeded ``s + SUB_ENV_SEED_STRIDE * i`` (sub-env 0: ``s``),
 #: so that its resets draw their own initial states (a prime, apart from the run's seed offsets).
@@ -66,6 +67,47 @@ class InputStandardizer(nn.Module):
 
     def forward(self, inputs: torch.Tensor) -> torch.Tensor:
         return (inputs - self.loc) / self.scale
+
+
+class TaskHeads(nn.Module):
+    r"""One network per task, each row answered by the head of its task (the input's trailing one-hot).
+
+    .. math::
+
+        f(x) = f_{k(x)}(x), \qquad k(x) = \arg\max_k x_{D-K+k}
+
+    A multi-task policy whose tasks share no parameters: each head is fitted (and finetuned) on its
+    own task's rows only, so a task with long failing episodes cannot crowd another out of a shared
+    network. Every head runs on the whole batch; the rows are then gathered (``K`` small).
+
+    Args:
+        heads: ``K`` modules ``[..., D] -> [..., M]``, in the one-hot's order.
+
+    Examples:
+        >>> heads = TaskHeads([nn.Linear(3, 1), nn.Linear(3, 1)])
+        >>> x = torch.tensor([[5.0, 1.0, 0.0], [5.0, 0.0, 1.0]])
+        >>> torch.equal(heads(x)[1], heads.heads[1](x[1]))
+        True
+    """
+
+    def __init__(self, heads: Sequence[nn.Module]) -> None:
+        super().__init__()
+        if len(heads) < 2:
+            raise ValueError(f"TaskHeads needs one head per task, at least 2 (got {len(heads)}): use the head itself")
+        self.heads = nn.ModuleList(heads)
+
+    @property
+    def num_tasks(self) -> int:
+        return len(self.heads)
+
+    def task_ids(self, inputs: torch.Tensor) -> torch.Tensor:
+        """The task of each row, ``[..., D] -> [...]``: the argmax of its trailing ``K`` entries."""
+        return inputs[..., -self.num_tasks:].argmax(-1)
+
+    def forward(self, inputs: torch.Tensor) -> torch.Tensor:
+        outputs = torch.stack([head(inputs) for head in self.heads], dim=-2)  # [..., K, M]
+        index = self.task_ids(inputs)[..., None, None].expand(*outputs.shape[:-2], 1, outputs.shape[-1])
+        return outputs.gather(-2, index).squeeze(-2)
 
 
 class PerturbationDomain(abc.ABC):
@@ -120,7 +162,22 @@ class PerturbationDomain(abc.ABC):
         ``return_log_prob=True`` writes ``"action_log_prob"`` too (for PPO's importance ratio).
         """
         from tensordict.nn import NormalParamExtractor, TensorDictModule
-        from torchrl.modules import MLP, ProbabilisticActor, TanhNormal
+        from torchrl.modules import ProbabilisticActor, TanhNormal
+
+        net = nn.Sequential(*self.actor_layers(hidden), NormalParamExtractor(scale_mapping=self.actor_scale_mapping))
+        module = TensorDictModule(net, in_keys=["observation"], out_keys=["loc", "scale"])
+        return ProbabilisticActor(
+            module, in_keys=["loc", "scale"], distribution_class=TanhNormal,
+            distribution_kwargs={"low": self.action_low, "high": self.action_high},
+            return_log_prob=return_log_prob,
+        )
+
+    def actor_layers(self, hidden: tuple[int, ...] = (64, 64)) -> list[nn.Module]:
+        """The actor's layers ``observation -> [loc, scale]`` before its ``NormalParamExtractor``: an MLP
+        behind an :class:`InputStandardizer` where :attr:`actor_input_standardizer` (a list, so that the
+        actor's state-dict keys stay those of its shipped checkpoints).
+        """
+        from torchrl.modules import MLP
 
         mlp = MLP(in_features=self.observation_dim, out_features=2 * self.action_dim, num_cells=list(hidden),
                   activation_class=nn.Tanh)
@@ -128,14 +185,7 @@ class PerturbationDomain(abc.ABC):
             with torch.no_grad():
                 mlp[-1].weight.mul_(self.actor_init_gain)
                 mlp[-1].bias.zero_()
-        layers = [InputStandardizer(self.observation_dim)] if self.actor_input_standardizer else []
-        net = nn.Sequential(*layers, mlp, NormalParamExtractor(scale_mapping=self.actor_scale_mapping))
-        module = TensorDictModule(net, in_keys=["observation"], out_keys=["loc", "scale"])
-        return ProbabilisticActor(
-            module, in_keys=["loc", "scale"], distribution_class=TanhNormal,
-            distribution_kwargs={"low": self.action_low, "high": self.action_high},
-            return_log_prob=return_log_prob,
-        )
+        return [InputStandardizer(self.observation_dim), mlp] if self.actor_input_standardizer else [mlp]
 
     def make_value(self, hidden: tuple[int, ...] = (64, 64)) -> Any:
         """A state-value network ``V(s)`` writing ``"state_value"``."""

@@ -30,7 +30,7 @@ from torch import nn
 
 from torchrl_crit.core.labels import LastKLabeling
 from torchrl_crit.core.space import PerturbationSpace
-from torchrl_crit.domains.base import PerturbationDomain, sub_env_seed
+from torchrl_crit.domains.base import PerturbationDomain, TaskHeads, sub_env_seed
 
 __all__ = ["OBJECTS", "ManiSkillConfig", "ManiSkillDomain", "ManiSkillForce", "ManiSkillTask", "pad_observation"]
 
@@ -56,6 +56,9 @@ class ManiSkillConfig:
         sim_backend: ``"cpu"`` here; ``"gpu"`` for many parallel envs on a CUDA machine.
         last_k: failed episodes label their last ``k`` steps positive.
         negative_keep: share of negative steps kept.
+        task_heads: the actor has one network per task of ``tasks`` (:class:`~torchrl_crit.domains.base.TaskHeads`,
+            selected by the one-hot) instead of one shared MLP (the paper's; a deviation: the shared network
+            clones StackCube worse beside PegInsertionSide's long failing episodes).
     """
 
     tasks: tuple[str, ...] = ("StackCube-v1", "PegInsertionSide-v1")
@@ -68,6 +71,7 @@ class ManiSkillConfig:
     sim_backend: str = "cpu"
     last_k: int = 5
     negative_keep: float = 0.2
+    task_heads: bool = False
 
     def __post_init__(self) -> None:
         self.tasks = tuple(self.tasks)
@@ -259,6 +263,18 @@ class ManiSkillDomain(PerturbationDomain):
     def task_ids(self, observation: torch.Tensor) -> torch.Tensor:
         """The task of each observation: the argmax of its trailing one-hot."""
         return observation[..., -self.num_tasks:].argmax(-1)
+
+    def actor_layers(self, hidden: tuple[int, ...] = (64, 64)) -> list[nn.Module]:
+        """One MLP (behind its own input standardizer), or with ``config.task_heads`` one per task in
+        :class:`~torchrl_crit.domains.base.TaskHeads`.
+        """
+        if not self.config.task_heads:
+            return super().actor_layers(hidden)
+        if self.num_tasks < 2:
+            raise ValueError(f"task_heads needs at least 2 tasks in the one-hot, got {list(self.config.tasks)}: "
+                             "set task_heads=false")
+        return [TaskHeads([nn.Sequential(*super(ManiSkillDomain, self).actor_layers(hidden))
+                           for _ in range(self.num_tasks)])]
 
     def make_criticality_model(self, hidden: tuple[int, ...] | None = None) -> nn.Module:
         """The ``maniskill`` preset (5-layer residual MLP, 512 wide, 51-D, 2-class)."""

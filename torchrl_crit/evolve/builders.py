@@ -111,7 +111,7 @@ def _maniskill(env: DictConfig, perturbation: DictConfig, criticality: DictConfi
         force_scale=_plain(scale) if isinstance(scale, DictConfig) else float(scale),
         target=perturbation.get("target", "object"), points_per_dim=perturbation.points_per_dim,
         sim_backend=env.get("sim_backend", "cpu"), last_k=criticality.last_k,
-        negative_keep=criticality.negative_keep,
+        negative_keep=criticality.negative_keep, task_heads=bool(env.get("task_heads", False)),
     ))
 
 

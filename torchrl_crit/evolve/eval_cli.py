@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 import time
 from pathlib import Path
 from typing import Any
@@ -144,6 +145,11 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     print(f"failure rate {est.rate:.4g} [{est.low:.4g}, {est.high:.4g}] ({est.confidence:.0%} CI) from "
           f"{result.episodes} episodes + {fit_info['episodes']} fitting; {result.failures} failures, "
           f"ESS {result.ess:.1f}, stopped by {result.stopped_by}")
+    if est.mean_weight_off_one():
+        print(f"warning: the IS weights average {est.mean_weight:.3g} +- {est.mean_weight_std_error:.2g} "
+              f"(z {est.mean_weight_z:.1f}), not 1: the episodes have not reached part of P's mass, so the estimate "
+              "and its CI are not to be trusted; use a proposal with bounded weights (evaluation=one_deviation) or "
+              "--mc", file=sys.stderr)
     if args.out is None:
         print(json.dumps({k: v for k, v in out.items() if k != "fit"}, indent=1))
     return out

@@ -286,7 +286,8 @@ def evaluate_failure_rate(
             episodes = run_episodes(env, policy, max_steps=max_steps)
             sequential.update(episodes.failed, episodes.log_weight)
             est = sequential.estimate()
-            batches.append({"episodes": est.n, "rate": est.rate, "low": est.low, "high": est.high, "ess": est.ess})
+            batches.append({"episodes": est.n, "rate": est.rate, "low": est.low, "high": est.high, "ess": est.ess,
+                            "mean_weight": est.mean_weight})
             bar.update(int(episodes.failed.numel()))
             bar.set_postfix(rate=f"{est.rate:.3g}", ci=f"[{est.low:.3g}, {est.high:.3g}]", ess=f"{est.ess:.0f}")
     finally:

@@ -157,6 +157,11 @@ class Evolve:
                 f"python {self.recipe_dir / 'train_baseline.py'} (or point env.baseline at one)"
             )
         state = torch.load(path, weights_only=True)
+        heads = bool(state.get("config", {}).get("task_heads", False))
+        if heads != bool(self.cfg.env.get("task_heads", False)):
+            raise ValueError(f"the baseline {path} has {'one network per task' if heads else 'one shared network'} "
+                             f"but env.task_heads={bool(self.cfg.env.get('task_heads', False))}: "
+                             f"set env.task_heads={str(heads).lower()} (or point env.baseline at another checkpoint)")
         actor.load_state_dict(state["actor"])
         return actor
 

@@ -14,7 +14,7 @@ from typing import Any
 
 import numpy as np
 
-from torchrl_crit.core.estimate import rate_ratio_interval
+from torchrl_crit.core.estimate import FailureRateEstimate, rate_ratio_interval
 from torchrl_crit.core.io import atomic_path, atomic_write_text
 from torchrl_crit.evolve.rundir import RunDir
 
@@ -50,6 +50,27 @@ def _fmt(est: dict[str, Any]) -> str:
     return f"{est['rate']:.3g} [{est['low']:.3g}, {est['high']:.3g}]"
 
 
+def _mean_weight(est: dict[str, Any]) -> str:
+    """``mean W +- se`` of an IS estimate, marked where it sits > 3 se from 1 (``-``: a record from before the check)."""
+    if "mean_weight" not in est:
+        return "-"
+    check = FailureRateEstimate(**est)
+    flag = f" **off 1 (z {check.mean_weight_z:.1f})**" if check.mean_weight_off_one() else ""
+    return f"{check.mean_weight:.3g} +- {check.mean_weight_std_error:.2g}{flag}"
+
+
+def _weight_warning(named: list[tuple[str, dict[str, Any]]]) -> list[str]:
+    """A paragraph naming the IS estimates whose weights do not average 1 (none: no lines)."""
+    off = [name for name, est in named if "mean_weight" in est and FailureRateEstimate(**est).mean_weight_off_one()]
+    if not off:
+        return []
+    return ["", f"**The IS weights of {', '.join(off)} do not average 1** (E_q[W] = 1 under any valid proposal; "
+            "more than 3 standard errors off): the guided episodes have not reached the part of P that holds the "
+            "rest of its mass, so those IS estimates and their CIs are not to be trusted (too low where the "
+            "missing mass fails). Read the Monte Carlo column, or evaluate with a proposal whose weights stay "
+            "bounded (one deviation per episode, evaluation=one_deviation where the recipe has it)."]
+
+
 def _save(fig, path: Path) -> None:
     with atomic_path(path) as tmp:
         fig.savefig(tmp, dpi=100, bbox_inches="tight", format="png")
@@ -70,8 +91,8 @@ def _evaluator_lines(rows: list[dict[str, Any]], done: dict[str, Any]) -> list[s
         return []
     lines = ["", "## Value-criticality evaluator (crit-eval: IS with V, sequential stopping)", "",
              "| policy | IS failure rate [95% CI] | change vs baseline [95% CI] | episodes (+ fitting V) | stopped by | "
-             "failures | ESS | MC on shared seeds | exact MC | CI covers exact |",
-             "|---|---|---|---|---|---|---|---|---|---|"]
+             "failures | ESS | mean IS weight (1 if sound) | MC on shared seeds | exact MC | CI covers exact |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
     base = done.get("baseline_evaluator")
     for row in measured:
         ev, record = done[unit(row)], done[row["unit"]]
@@ -83,9 +104,11 @@ def _evaluator_lines(rows: list[dict[str, Any]], done: dict[str, Any]) -> list[s
             change = "-" if math.isnan(ratio) else f"{ratio - 1:+.0%} [{low - 1:+.0%}, {high - 1:+.0%}]"
         lines.append(
             f"| {row['name']} | {_fmt(ev['estimate'])} | {change} | {ev['episodes']} (+ {ev['fit_episodes']}) | "
-            f"{ev['stopped_by']} | {ev['failures']} | {ev['ess']:.1f} | {_fmt(record['mc'])} | "
+            f"{ev['stopped_by']} | {ev['failures']} | {ev['ess']:.1f} | {_mean_weight(ev['estimate'])} | "
+            f"{_fmt(record['mc'])} | "
             f"{_fmt(exact) if exact else '-'} | {('yes' if ev['covers_exact'] else 'no') if 'covers_exact' in ev else '-'} |")
     value = {done[unit(row)]["value"] for row in measured}
+    lines += _weight_warning([(row["name"], done[unit(row)]["estimate"]) for row in measured])
     lines.append("")
     lines.append(f"V: {', '.join(sorted(value))} (a policy evaluated with another policy's V is still unbiased; "
                  "its fit is charged to the policy it was fitted for). The routed policy is not evaluated this way.")
@@ -145,17 +168,20 @@ def write_report(run: RunDir) -> Path:
         "Failure rates with 95% CIs: importance-sampled (guided proposal, bootstrap CI) and plain Monte "
         "Carlo on shared uniform evaluation seeds (exact binomial CI). Paired counts are against the "
         "baseline on the same seeds.", "",
-        "| policy | IS failure rate [95% CI] | MC failure rate [95% CI] | change vs baseline | episodes used | F->S | S->F |",
-        "|---|---|---|---|---|---|---|",
+        "| policy | IS failure rate [95% CI] | mean IS weight (1 if sound) | MC failure rate [95% CI] | "
+        "change vs baseline | episodes used | F->S | S->F |",
+        "|---|---|---|---|---|---|---|---|",
     ]
     for row in rows:
         paired = row["paired"] or {}
         change = "-" if row["name"] == "baseline" else f"{100 * row['relative_change']:+.0f}%"
         lines.append(
-            f"| {row['name']} | {_fmt(row['is'])} | {_fmt(row['mc'])} | {change} | {row['episodes']} | "
+            f"| {row['name']} | {_fmt(row['is'])} | {_mean_weight(row['is'])} | {_fmt(row['mc'])} | {change} | "
+            f"{row['episodes']} | "
             f"{paired.get('fail_to_success', '-') if row['name'] != 'baseline' else '-'} | "
             f"{paired.get('success_to_fail', '-') if row['name'] != 'baseline' else '-'} |"
         )
+    lines += _weight_warning([(row["name"], row["is"]) for row in rows])
     tasks = list(done["baseline_eval"].get("mc_per_task", {}))
     if tasks:  # multi-task runs: the shared-seed Monte Carlo rate of each task
         lines += ["", "## Per task (Monte Carlo, shared uniform seeds)", "",
