@@ -389,3 +389,27 @@ def test_one_class_round0_tops_up_on_resume_and_keeps_what_was_collected(tmp_pat
     assert "round0_criticality" in metrics and "report" in metrics
     assert "round0_episodes: 40" in (run_dir / "config.yaml").read_text()  # the run records its new size
     assert (run_dir / "rollouts" / "round0").exists() and (run_dir / "rollouts" / "round0_topup0").exists()
+
+
+def test_report_marks_is_estimates_whose_weights_do_not_average_one_or_rest_on_few_episodes():
+    """The report's weight column and warning: mean W off 1 by > 3 se, or a Kish ESS below 10, is named;
+    a sound estimate and a record from before the check are not."""
+    import math
+
+    import torch
+
+    from torchrl_crit import failure_rate
+    from torchrl_crit.evolve.report import _mean_weight, _weight_warning
+
+    torch.manual_seed(0)
+    failed = torch.tensor([1, 0] * 25)
+    sound = failure_rate(failed, torch.zeros(50)).as_dict()  # unit weights: mean 1, ESS 50
+    degenerate = failure_rate(failed, torch.full((50,), math.log(0.1)) + 0.01 * torch.randn(50)).as_dict()
+    heavy = failure_rate(failed, torch.cat([torch.tensor([5.0]), torch.full((49,), -3.0)])).as_dict()
+    assert _mean_weight(sound) == "1 +- 0 (ESS 50.0 of 50)" and _weight_warning([("a", sound)]) == []
+    assert "**off 1 (z" in _mean_weight(degenerate)
+    assert "**ESS 1." in _mean_weight(heavy) and "off 1" not in _mean_weight(heavy)
+    text = "\n".join(_weight_warning([("a", sound), ("b", degenerate), ("c", heavy)]))
+    assert "The IS weights of b do not average 1" in text and "IS estimates of c rest on fewer than 10" in text
+    old = {k: v for k, v in sound.items() if k not in ("mean_weight", "mean_weight_std_error")}
+    assert _mean_weight(old) == "-" and _weight_warning([("old", old)]) == []

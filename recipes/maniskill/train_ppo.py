@@ -9,7 +9,9 @@ terminates), collected by TorchRL's ``Collector``, advantages by ``GAE``, update
 (``--init``), so the run finetunes rather than learns from scratch. Training stops at
 ``--total-frames`` or after ``--max-minutes``, whichever comes first; the policy is then
 evaluated deterministically per task on ``--eval-episodes`` fresh episodes of the same simulation
-and written, atomically, as a checkpoint the recipe loads (``env.baseline=<file>``).
+and written, atomically, as a checkpoint the recipe loads (``env.baseline=<file>``; it is the
+shared network of ``baseline_both.pt``, so ``env=both``, whose default actor has one network per
+task, takes it with ``env.task_heads=false``).
 
 Hyperparameters follow ManiSkill's own PPO baseline for state observations (gamma 0.8, lambda
 0.9, 50 steps per env per batch, lr 3e-4, clip 0.2, target KL 0.1 stops an update early); the

@@ -70,11 +70,14 @@ class FailureRateEstimate:
             z = (\bar W - 1) / \widehat{\mathrm{se}}(\bar W)
 
         A large negative ``z`` is the signature of degenerate weights: the sample has not reached
-        the (rare, heavy-weight) episodes that hold the rest of ``P``'s mass, so the estimate is
-        low by about the same factor as ``mean_weight`` and its CI does not show it (Owen, *Monte
-        Carlo theory, methods and examples*, 2013, ch. 9.3). A positive ``z`` means a proposal or
-        log-weight bug (heavy tails make it rare by chance). ``0`` for Monte Carlo; ``-inf``/``inf`` when the weights are all equal
-        but not 1.
+        the (rare, heavy-weight) episodes that hold the rest of ``P``'s mass, ``1 - mean_weight``,
+        so the estimate can be off by as much as that mass and its CI does not show it (where
+        failing does not depend on what the proposal tilts, it is low by the factor
+        ``mean_weight``). A large positive ``z`` is rare by chance and more often a proposal or
+        log-weight bug. ``0`` for Monte Carlo; ``-inf`` / ``inf`` when the weights are all equal
+        but not 1. The check has limited power: it cannot see a missing mass below its own
+        standard error (a rare regime's missing failures). See Owen, *Monte Carlo theory,
+        methods and examples* (2013), ch. 9, on importance-sampling diagnostics.
         """
         if self.mean_weight_std_error > 0:
             return (self.mean_weight - 1.0) / self.mean_weight_std_error

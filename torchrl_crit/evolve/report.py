@@ -18,7 +18,7 @@ from torchrl_crit.core.estimate import FailureRateEstimate, rate_ratio_interval
 from torchrl_crit.core.io import atomic_path, atomic_write_text
 from torchrl_crit.evolve.rundir import RunDir
 
-__all__ = ["PLOTS", "report_rows", "write_report"]
+__all__ = ["MIN_ESS", "PLOTS", "report_rows", "write_report"]
 
 PLOTS = ("failure_rate_per_round.png", "criticality_pr_reliability.png", "routing_tau.png", "is_vs_mc.png")
 
@@ -50,25 +50,43 @@ def _fmt(est: dict[str, Any]) -> str:
     return f"{est['rate']:.3g} [{est['low']:.3g}, {est['high']:.3g}]"
 
 
+#: Below this Kish effective sample size an IS estimate rests on a handful of episodes (the report says so).
+MIN_ESS = 10.0
+
+
 def _mean_weight(est: dict[str, Any]) -> str:
-    """``mean W +- se`` of an IS estimate, marked where it sits > 3 se from 1 (``-``: a record from before the check)."""
+    """``mean W +- se (ESS e of n)`` of an IS estimate, marked where the mean sits > 3 se from 1 or the ESS is
+    below :data:`MIN_ESS` (``-``: a record from before the check).
+    """
     if "mean_weight" not in est:
         return "-"
     check = FailureRateEstimate(**est)
     flag = f" **off 1 (z {check.mean_weight_z:.1f})**" if check.mean_weight_off_one() else ""
-    return f"{check.mean_weight:.3g} +- {check.mean_weight_std_error:.2g}{flag}"
+    ess = f"ESS {check.ess:.1f} of {check.n}"
+    return f"{check.mean_weight:.3g} +- {check.mean_weight_std_error:.2g}{flag} ({f'**{ess}**' if check.ess < MIN_ESS else ess})"
 
 
 def _weight_warning(named: list[tuple[str, dict[str, Any]]]) -> list[str]:
-    """A paragraph naming the IS estimates whose weights do not average 1 (none: no lines)."""
-    off = [name for name, est in named if "mean_weight" in est and FailureRateEstimate(**est).mean_weight_off_one()]
-    if not off:
-        return []
-    return ["", f"**The IS weights of {', '.join(off)} do not average 1** (E_q[W] = 1 under any valid proposal; "
-            "more than 3 standard errors off): the guided episodes have not reached the part of P that holds the "
-            "rest of its mass, so those IS estimates and their CIs are not to be trusted (too low where the "
-            "missing mass fails). Read the Monte Carlo column, or evaluate with a proposal whose weights stay "
-            "bounded (one deviation per episode, evaluation=one_deviation where the recipe has it)."]
+    """A paragraph naming the IS estimates whose weights do not average 1 or whose ESS is below
+    :data:`MIN_ESS` (none: no lines).
+    """
+    checked = [(name, FailureRateEstimate(**est)) for name, est in named if "mean_weight" in est]
+    off = [name for name, est in checked if est.mean_weight_off_one()]
+    few = [name for name, est in checked if est.ess < MIN_ESS and name not in off]
+    lines = []
+    if off:
+        lines += ["", f"**The IS weights of {', '.join(off)} do not average 1** (E_q[W] = 1 under any valid proposal; "
+                  "more than 3 standard errors off): the guided episodes have not reached the part of P that holds "
+                  "the rest of its mass, so those IS estimates and their CIs are not to be trusted (too low where "
+                  "the missing mass fails)."]
+    if few:
+        lines += ["", f"**The IS estimates of {', '.join(few)} rest on fewer than {MIN_ESS:g} effective episodes** "
+                  "(Kish ESS of the weights): one or a few heavy weights carry them, and their CIs cannot show what "
+                  "a sample without those episodes would say."]
+    if lines:
+        lines += ["", "Read the Monte Carlo column there, or evaluate with a proposal whose weights stay bounded "
+                  "(one deviation per episode, evaluation=one_deviation where the recipe has it)."]
+    return lines
 
 
 def _save(fig, path: Path) -> None:
@@ -91,7 +109,7 @@ def _evaluator_lines(rows: list[dict[str, Any]], done: dict[str, Any]) -> list[s
         return []
     lines = ["", "## Value-criticality evaluator (crit-eval: IS with V, sequential stopping)", "",
              "| policy | IS failure rate [95% CI] | change vs baseline [95% CI] | episodes (+ fitting V) | stopped by | "
-             "failures | ESS | mean IS weight (1 if sound) | MC on shared seeds | exact MC | CI covers exact |",
+             "failures | ESS | mean IS weight (1 if sound; ESS) | MC on shared seeds | exact MC | CI covers exact |",
              "|---|---|---|---|---|---|---|---|---|---|---|"]
     base = done.get("baseline_evaluator")
     for row in measured:
@@ -168,7 +186,7 @@ def write_report(run: RunDir) -> Path:
         "Failure rates with 95% CIs: importance-sampled (guided proposal, bootstrap CI) and plain Monte "
         "Carlo on shared uniform evaluation seeds (exact binomial CI). Paired counts are against the "
         "baseline on the same seeds.", "",
-        "| policy | IS failure rate [95% CI] | mean IS weight (1 if sound) | MC failure rate [95% CI] | "
+        "| policy | IS failure rate [95% CI] | mean IS weight (1 if sound; ESS) | MC failure rate [95% CI] | "
         "change vs baseline | episodes used | F->S | S->F |",
         "|---|---|---|---|---|---|---|---|",
     ]
