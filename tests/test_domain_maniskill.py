@@ -465,14 +465,12 @@ def test_baseline_script_composes_task_heads_and_fits_each_heads_standardizer_on
     assert state["config"]["task_heads"] and len(state["config"]["composed_from"]["StackCube-v1"]["sha256"]) == 64
     actor = ManiSkillDomain(ManiSkillConfig(task_heads=True)).make_actor(tuple(state["config"]["hidden"]))
     actor.load_state_dict(state["actor"])
-    bad = subprocess.run(cmd[:4] + ["--out", str(tmp_path / "bad.pt")], cwd=root, capture_output=True, text=True,
-                         timeout=300)
-    assert bad.returncode != 0 and "missing ['PegInsertionSide-v1']" in bad.stderr
-    assert not (tmp_path / "bad.pt").exists()
 
     spec = importlib.util.spec_from_file_location("train_baseline", script)
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
+    with pytest.raises(SystemExit, match=r"missing \['PegInsertionSide-v1'\]"):  # before anything is written
+        module.compose({"StackCube-v1": root / "recipes" / "maniskill" / "baseline.pt"})
     heads_actor = ManiSkillDomain(ManiSkillConfig(task_heads=True)).make_actor((8,))
     obs = np.zeros((30, PADDED_OBS_DIM + 2), dtype=np.float32)
     obs[:10, 0], obs[:10, PADDED_OBS_DIM] = 5.0, 1.0  # StackCube rows: feature 0 is 5

@@ -399,17 +399,53 @@ def test_report_marks_is_estimates_whose_weights_do_not_average_one_or_rest_on_f
     import torch
 
     from torchrl_crit import failure_rate
-    from torchrl_crit.evolve.report import _mean_weight, _weight_warning
+    from torchrl_crit.evolve.report import _weight_cell, _weight_warning
 
     torch.manual_seed(0)
     failed = torch.tensor([1, 0] * 25)
     sound = failure_rate(failed, torch.zeros(50)).as_dict()  # unit weights: mean 1, ESS 50
     degenerate = failure_rate(failed, torch.full((50,), math.log(0.1)) + 0.01 * torch.randn(50)).as_dict()
     heavy = failure_rate(failed, torch.cat([torch.tensor([5.0]), torch.full((49,), -3.0)])).as_dict()
-    assert _mean_weight(sound) == "1 +- 0 (ESS 50.0 of 50)" and _weight_warning([("a", sound)]) == []
-    assert "**off 1 (z" in _mean_weight(degenerate)
-    assert "**ESS 1." in _mean_weight(heavy) and "off 1" not in _mean_weight(heavy)
+    assert _weight_cell(sound) == "1 +- 0 (ESS 50.0 of 50)" and _weight_warning([("a", sound)]) == []
+    assert "**off 1 (z" in _weight_cell(degenerate)
+    assert "**ESS 1." in _weight_cell(heavy) and "off 1" not in _weight_cell(heavy)
     text = "\n".join(_weight_warning([("a", sound), ("b", degenerate), ("c", heavy)]))
     assert "The IS weights of b do not average 1" in text and "IS estimates of c rest on fewer than 10" in text
     old = {k: v for k, v in sound.items() if k not in ("mean_weight", "mean_weight_std_error")}
-    assert _mean_weight(old) == "-" and _weight_warning([("old", old)]) == []
+    assert _weight_cell(old) == "-" and _weight_warning([("old", old)]) == []
+
+
+def test_is_proposal_replaces_the_collection_proposal_for_the_is_evaluation_only(tmp_path):
+    """eval.is_proposal: the IS evaluation's guided episodes draw from the perturbation group's proposal with
+    those settings replaced (here one deviation per episode); collection keeps the group's; a combination
+    ProposalConfig refuses is a RecipeConfigError naming eval.is_proposal before anything runs."""
+    from hydra import compose, initialize_config_dir
+
+    from torchrl_crit.evolve.loop import Evolve
+    from torchrl_crit.evolve.schema import RecipeConfigError, validate_recipe_config
+
+    recipe = Path(__file__).resolve().parents[1] / "recipes" / "gym_force"
+    with initialize_config_dir(config_dir=str(recipe), version_base=None):
+        cfg = compose(config_name="config", overrides=["+eval.is_proposal={deviation_steps:20,guard_threshold:null}"])
+        bad = compose(config_name="config", overrides=["+eval.is_proposal={deviation_steps:20}"])  # guard still set
+    validate_recipe_config(cfg, recipe)
+    with pytest.raises(RecipeConfigError, match="eval.is_proposal.*guard_threshold"):
+        validate_recipe_config(bad, recipe)
+    evolve = Evolve(cfg, tmp_path / "run", recipe_dir=recipe, progress=False)
+    assert evolve.is_proposal.deviation_steps == 20 and evolve.is_proposal.guard_threshold is None
+    assert evolve.is_proposal.kappa == evolve.proposal.kappa == "exp"  # the rest is the group's
+    assert evolve.proposal.deviation_steps is None and evolve.proposal.guard_threshold == 0.01
+
+    calls = []
+
+    class Drawn(Exception):
+        pass
+
+    def episodes(policy, criticality, *, mode, proposal=None, **kwargs):
+        calls.append((mode, proposal))
+        raise Drawn
+
+    evolve.episodes = episodes
+    with pytest.raises(Drawn):
+        evolve._evaluate("baseline_eval", evolve.baseline(), evolve._placeholder(), seed=0)
+    assert calls == [("guided", evolve.is_proposal)]

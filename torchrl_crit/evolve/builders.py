@@ -258,9 +258,16 @@ def _failure_critic_setup(loss: DictConfig, actor: nn.Module, domain: Perturbati
     return LossSetup(loss_fn, data, {}, str(loss.get("sampling", "uniform")), updater)
 
 
-def make_proposal(perturbation: DictConfig) -> ProposalConfig:
-    """The guided proposal of the ``perturbation`` group."""
-    return ProposalConfig(**OmegaConf.to_container(perturbation.proposal))
+def make_proposal(perturbation: DictConfig, overrides: Any = None) -> ProposalConfig:
+    """The guided proposal of the ``perturbation`` group, with ``overrides`` (``ProposalConfig`` fields, e.g.
+    ``eval.is_proposal``) replacing its settings.
+    """
+    settings = OmegaConf.to_container(perturbation.proposal)
+    if overrides:
+        extra = OmegaConf.to_container(overrides) if isinstance(overrides, DictConfig) else dict(overrides)
+        settings.update(extra)
+    return _dataclass_from(ProposalConfig, settings, "perturbation.proposal with eval.is_proposal" if overrides
+                           else "perturbation.proposal")
 
 
 def _dataclass_from(cls: type, settings: Any, where: str) -> Any:

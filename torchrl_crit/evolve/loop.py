@@ -46,6 +46,7 @@ from torchrl_crit.core.estimate import failure_rate, paired_outcomes, rate_ratio
 from torchrl_crit.core.fit import fit_criticality, load_criticality, save_criticality
 from torchrl_crit.core.io import atomic_torch_save, atomic_write_json
 from torchrl_crit.core.labels import episode_failed
+from torchrl_crit.core.proposal import ProposalConfig
 from torchrl_crit.core.routing import best_threshold
 from torchrl_crit.data.rollouts import EpisodeRecords, collect_episodes
 from torchrl_crit.evolve.builders import (
@@ -131,6 +132,8 @@ class Evolve:
         self.progress = progress
         self.domain = make_domain(cfg.env, cfg.perturbation, cfg.criticality)
         self.proposal = make_proposal(cfg.perturbation)
+        # the IS evaluation's proposal: the collection's unless eval.is_proposal replaces some of its settings
+        self.is_proposal = make_proposal(cfg.perturbation, cfg.eval.get("is_proposal"))
         self.logger = make_logger(cfg.logger, self.run.path)
         config_path = self.run.path / "config.yaml"
         if not config_path.exists():
@@ -177,9 +180,12 @@ class Evolve:
 
     # -- rollouts ---------------------------------------------------------------------------
     def episodes(self, policy: nn.Module, criticality: nn.Module, *, mode: str, n: int, seed: int,
-                 desc: str, keep_steps: bool = False, explore: bool = False) -> EpisodeRecords:
-        """``n`` complete episodes; evaluation acts deterministically, collection (``explore``) samples."""
-        domain, proposal = self.domain, self.proposal
+                 desc: str, keep_steps: bool = False, explore: bool = False,
+                 proposal: ProposalConfig | None = None) -> EpisodeRecords:
+        """``n`` complete episodes; evaluation acts deterministically, collection (``explore``) samples.
+        ``proposal``: the guided mode's (default: the collection proposal of the ``perturbation`` group).
+        """
+        domain, proposal = self.domain, proposal if proposal is not None else self.proposal
         # score in uniform mode only for a policy that reads the scores (a routed one)
         reads_scores = any(key in getattr(policy, "in_keys", ()) for key in (keys.MAX_CRITICALITY, keys.CRITICALITY))
 
@@ -289,7 +295,7 @@ class Evolve:
         """IS estimate plus uniform episodes on the shared evaluation seeds (saved per episode)."""
         ev = self.cfg.eval
         guided = self.episodes(policy, criticality, mode="guided", n=ev.is_episodes, seed=seed, desc=f"{unit} IS",
-                               keep_steps=True)
+                               keep_steps=True, proposal=self.is_proposal)
         paired = self.episodes(policy, criticality, mode="uniform", n=ev.paired_episodes,
                                seed=self._seed("eval_paired"), desc=f"{unit} MC", keep_steps=True)
         self.run.save_tensors(unit, {"is_failed": guided.failed, "is_log_weight": guided.log_weight,

@@ -54,13 +54,18 @@ def _fmt(est: dict[str, Any]) -> str:
 MIN_ESS = 10.0
 
 
-def _mean_weight(est: dict[str, Any]) -> str:
+def _estimate(record: dict[str, Any]) -> FailureRateEstimate:
+    """A metrics record's estimate (its fields; other keys a record may carry are left)."""
+    return FailureRateEstimate(**{k: record[k] for k in FailureRateEstimate.__dataclass_fields__ if k in record})
+
+
+def _weight_cell(est: dict[str, Any]) -> str:
     """``mean W +- se (ESS e of n)`` of an IS estimate, marked where the mean sits > 3 se from 1 or the ESS is
     below :data:`MIN_ESS` (``-``: a record from before the check).
     """
     if "mean_weight" not in est:
         return "-"
-    check = FailureRateEstimate(**est)
+    check = _estimate(est)
     flag = f" **off 1 (z {check.mean_weight_z:.1f})**" if check.mean_weight_off_one() else ""
     ess = f"ESS {check.ess:.1f} of {check.n}"
     return f"{check.mean_weight:.3g} +- {check.mean_weight_std_error:.2g}{flag} ({f'**{ess}**' if check.ess < MIN_ESS else ess})"
@@ -70,7 +75,7 @@ def _weight_warning(named: list[tuple[str, dict[str, Any]]]) -> list[str]:
     """A paragraph naming the IS estimates whose weights do not average 1 or whose ESS is below
     :data:`MIN_ESS` (none: no lines).
     """
-    checked = [(name, FailureRateEstimate(**est)) for name, est in named if "mean_weight" in est]
+    checked = [(name, _estimate(est)) for name, est in named if "mean_weight" in est]
     off = [name for name, est in checked if est.mean_weight_off_one()]
     few = [name for name, est in checked if est.ess < MIN_ESS and name not in off]
     lines = []
@@ -84,8 +89,9 @@ def _weight_warning(named: list[tuple[str, dict[str, Any]]]) -> list[str]:
                   "(Kish ESS of the weights): one or a few heavy weights carry them, and their CIs cannot show what "
                   "a sample without those episodes would say."]
     if lines:
-        lines += ["", "Read the Monte Carlo column there, or evaluate with a proposal whose weights stay bounded "
-                  "(one deviation per episode, evaluation=one_deviation where the recipe has it)."]
+        lines += ["", "Read the Monte Carlo column there, or evaluate with a proposal whose weights stay bounded: one "
+                  "deviation per episode (eval.is_proposal={deviation_steps: <horizon>, guard_threshold: null} for "
+                  "these IS episodes, evaluation=one_deviation for the value evaluator where the recipe has it)."]
     return lines
 
 
@@ -122,7 +128,7 @@ def _evaluator_lines(rows: list[dict[str, Any]], done: dict[str, Any]) -> list[s
             change = "-" if math.isnan(ratio) else f"{ratio - 1:+.0%} [{low - 1:+.0%}, {high - 1:+.0%}]"
         lines.append(
             f"| {row['name']} | {_fmt(ev['estimate'])} | {change} | {ev['episodes']} (+ {ev['fit_episodes']}) | "
-            f"{ev['stopped_by']} | {ev['failures']} | {ev['ess']:.1f} | {_mean_weight(ev['estimate'])} | "
+            f"{ev['stopped_by']} | {ev['failures']} | {ev['ess']:.1f} | {_weight_cell(ev['estimate'])} | "
             f"{_fmt(record['mc'])} | "
             f"{_fmt(exact) if exact else '-'} | {('yes' if ev['covers_exact'] else 'no') if 'covers_exact' in ev else '-'} |")
     value = {done[unit(row)]["value"] for row in measured}
@@ -194,7 +200,7 @@ def write_report(run: RunDir) -> Path:
         paired = row["paired"] or {}
         change = "-" if row["name"] == "baseline" else f"{100 * row['relative_change']:+.0f}%"
         lines.append(
-            f"| {row['name']} | {_fmt(row['is'])} | {_mean_weight(row['is'])} | {_fmt(row['mc'])} | {change} | "
+            f"| {row['name']} | {_fmt(row['is'])} | {_weight_cell(row['is'])} | {_fmt(row['mc'])} | {change} | "
             f"{row['episodes']} | "
             f"{paired.get('fail_to_success', '-') if row['name'] != 'baseline' else '-'} | "
             f"{paired.get('success_to_fail', '-') if row['name'] != 'baseline' else '-'} |"

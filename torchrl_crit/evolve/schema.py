@@ -70,6 +70,9 @@ class EvalSchema:
     evaluator_max_episodes: int | None = None  # the evaluator's episode cap per policy (None: evaluation.max_episodes)
     reference: str | None = None    # a stored MC reference JSON of the baseline, or a folder of them (the one of the
                                     # run's regime, if any), relative to the recipe folder
+    is_proposal: dict[str, Any] | None = None  # ProposalConfig fields replacing perturbation.proposal's for the IS
+                                    # evaluation episodes only (e.g. {deviation_steps: 150, guard_threshold: null}: one
+                                    # deviation per episode, bounded weights); None: the collection proposal (the paper)
 
     def __post_init__(self) -> None:
         if self.evaluator_refit and not self.evaluator:
@@ -318,6 +321,8 @@ def validate_recipe_config(cfg: Any, recipe_dir: str | Path, *, build_domain: bo
             make_domain(cfg.env, cfg.perturbation, cfg.criticality)
             if "proposal" in cfg.perturbation:
                 make_proposal(cfg.perturbation)
+                if "eval" in cfg and cfg.eval.get("is_proposal"):
+                    make_proposal(cfg.perturbation, cfg.eval.is_proposal)
             if "fit" in cfg.criticality:
                 make_fit_config(cfg.criticality, 0)
         except (ValueError, TypeError, KeyError, AttributeError, OmegaConfBaseException) as err:
