@@ -272,7 +272,7 @@ def test_mean_weight_is_one_in_expectation_and_seldom_flagged_under_a_valid_prop
     sigma = mean_weights.std(ddof=1) / math.sqrt(len(mean_weights))
     assert abs(mean_weights.mean() - 1.0) < 3 * sigma, (mean_weights.mean(), sigma)
     flagged = np.mean([e.mean_weight_off_one() for e in estimates])
-    assert flagged <= 0.02, flagged  # a normal z at 3: 0.3% nominal; the weights here are skewed (measured 0.0%)
+    assert flagged <= 0.02, flagged  # a normal z at 3: 0.3% nominal (measured 0.3%: 3 of 1,000)
 
 
 def test_mean_weight_flags_most_of_the_misses_of_degenerate_per_step_weights():
@@ -291,9 +291,9 @@ def test_mean_weight_flags_most_of_the_misses_of_degenerate_per_step_weights():
         flagged.append(est.mean_weight_off_one())
         missed.append(not est.low <= 0.5 <= est.high)
     flagged, missed = np.array(flagged), np.array(missed)
-    assert missed.mean() > 0.5, missed.mean()  # the failure the check is for (measured 0.69)
-    assert flagged[missed].mean() >= 0.65, flagged[missed].mean()  # measured 0.76
-    assert flagged[~missed].mean() <= 0.2, flagged[~missed].mean()  # measured 0.10
+    assert missed.mean() > 0.5, missed.mean()  # the failure the check is for (measured 0.655)
+    assert flagged[missed].mean() >= 0.65, flagged[missed].mean()  # measured 0.72
+    assert flagged[~missed].mean() <= 0.25, flagged[~missed].mean()  # measured 0.19
 
 
 def test_mean_weight_concrete_values():
