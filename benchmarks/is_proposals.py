@@ -25,8 +25,6 @@ from tqdm.auto import tqdm
 
 from torchrl_crit.core.io import atomic_write_json
 
-HERE = Path(__file__).parent
-
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -57,6 +55,7 @@ def main() -> None:
     proposals = {"per_step (perturbation.proposal)": {},
                  f"one_deviation (H={args.deviation_steps})": {"deviation_steps": args.deviation_steps,
                                                               "guard_threshold": None}}
+    criticality = load_criticality(args.criticality)[0]  # scores every proposal's episodes
     rows = []
     with tempfile.TemporaryDirectory() as scratch:  # Evolve wants a run folder; nothing of it is kept
         for name, replaced in tqdm(proposals.items(), desc="proposals"):
@@ -66,7 +65,6 @@ def main() -> None:
                 OmegaConf.update(cfg, "eval.is_proposal", replaced, force_add=True)
             validate_recipe_config(cfg, recipe)
             evolve = Evolve(cfg, Path(scratch) / name.split()[0], recipe_dir=recipe, progress=True)
-            criticality = load_criticality(args.criticality)[0]
             start = time.perf_counter()
             records = evolve.episodes(evolve.baseline(), criticality, mode="guided", n=args.episodes, seed=args.seed,
                                       desc=name, proposal=evolve.is_proposal)

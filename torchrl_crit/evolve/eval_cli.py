@@ -40,7 +40,8 @@ def _policy(domain: Any, cfg: Any, recipe_dir: Path, path: Path | None) -> Any:
         actor.load_state_dict(state)
     except RuntimeError as err:
         raise SystemExit(f"crit-eval: {path} is not an actor of this recipe (env.actor_hidden="
-                         f"{list(cfg.env.actor_hidden)}): {err}") from err
+                         f"{list(cfg.env.actor_hidden)}, env.task_heads={bool(cfg.env.get('task_heads', False))}): "
+                         f"{err}") from err
     return actor
 
 
