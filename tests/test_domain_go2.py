@@ -337,3 +337,34 @@ def test_the_sub_envs_of_a_batched_go2_env_reset_to_different_states():
             assert float((observation[1:] - observation[:1]).abs().amax()) > 1e-4
     finally:
         env.close()
+
+
+def test_height_levels_add_a_flat_level_that_leaves_the_ground_flat():
+    from omegaconf import OmegaConf
+
+    from torchrl_crit.domains.go2 import go2_natural
+    from torchrl_crit.evolve.builders import make_domain
+
+    group = OmegaConf.load(Path(__file__).resolve().parents[1] / "recipes/go2/perturbation/flat_obstacles.yaml")
+    domain = make_domain(OmegaConf.create({"domain": "go2"}), group,
+                         OmegaConf.create({"last_k": 4, "negative_keep": 0.01}))
+    assert domain.space.grid_shape == (10, 10, 10, 11) and domain.partition is not None
+    height = domain.space.natural_probs().reshape(domain.space.grid_shape).sum((0, 1, 2))
+    assert float(height[5]) == pytest.approx(0.9988, abs=1e-6)  # flat on 99.88% of steps
+    torch.testing.assert_close(height[[0, 1, 2, 8, 9, 10]], torch.full((6,), 2e-4, dtype=torch.float64),
+                               rtol=1e-5, atol=0)
+    flat = domain.space.candidates[:, 3].abs() < 1e-6
+    assert int(flat.sum()) == 1000
+    # a flat candidate is a bump of 0 m: after a tall bump (replace mode) the ground is flat again
+    env = domain.make_gym_env()
+    env.reset(seed=0)
+    env.add_bump(np.array([1.0, 0.0, -1.0, 1.0]))  # 0.8 m ahead (clear of the feet), radius 0.1 m, +0.2 m
+    assert env.terrain.max() == pytest.approx(0.2, abs=5e-3)
+    env.add_bump(domain.space.candidates[flat][0].double().numpy())
+    assert np.abs(env.terrain).max() < 1e-6
+    with pytest.raises(ValueError, match="one weight per height level"):
+        go2_natural(10, height_weights=[1.0] * 10, height_levels=11)
+    with pytest.raises(ValueError, match="divide the grid's points per axis"):
+        Go2Config(height_levels=11, cells_per_dim=[5, 5, 2, 2])
+    with pytest.raises(ValueError, match="height_levels must be >= 2"):
+        Go2Config(height_levels=1)

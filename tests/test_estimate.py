@@ -310,3 +310,65 @@ def test_mean_weight_concrete_values():
     seq.update(torch.tensor([1, 0, 0, 1]), torch.log(torch.tensor([0.5, 2.0, 1.0, 0.5], dtype=torch.float64)))
     assert (seq.estimate().mean_weight, seq.estimate().mean_weight_std_error) == (est.mean_weight,
                                                                                   est.mean_weight_std_error)
+
+
+def _obstacle_strata(horizon=40, p=1.2e-3, flat_hazard=2e-5, obstacle_hazard=0.09):
+    """Episodes of ``horizon`` steps, each an obstacle w.p. ``p``: fail w.p. 1 - (1-a)^(H-K) (1-b)^K.
+
+    Returns the exact rate and the strata K = 0..3 with their probabilities and hazards.
+    """
+    from scipy import stats
+
+    mu = 1.0 - ((1 - p) * (1 - flat_hazard) + p * (1 - obstacle_hazard)) ** horizon  # exact, K ~ Binom(H, p)
+    strata = np.arange(4)
+    hazards = 1.0 - (1 - flat_hazard) ** (horizon - strata) * (1 - obstacle_hazard) ** strata
+    probs = stats.binom.pmf(strata, horizon, p)
+    return mu, probs, hazards, 1.0 - probs.sum()
+
+
+def test_stratified_rate_is_unbiased_and_its_interval_covers_at_the_nominal_level():
+    from torchrl_crit.core.estimate import stratified_failure_rate
+
+    mu, probs, hazards, tail = _obstacle_strata()
+    episodes = np.array([2000, 600, 100, 20])  # the flat stratum holds almost no failures
+    rng = np.random.default_rng(11)
+    estimates, covered = [], 0
+    reps = 600
+    for rep in range(reps):
+        failures = rng.binomial(episodes, hazards)
+        est = stratified_failure_rate(failures, episodes, probs, tail_prob=tail, draws=20_000, seed=rep)
+        estimates.append(est.rate)
+        covered += est.low <= mu <= est.high
+    estimates = np.asarray(estimates)
+    # unbiased (the tail's ~1e-8 is left out of the point estimate): within 3 se of the truth
+    assert abs(estimates.mean() - mu) < 3 * estimates.std(ddof=1) / math.sqrt(reps)
+    # the se formula matches the spread across replications
+    est = stratified_failure_rate(rng.binomial(episodes, hazards), episodes, probs, tail_prob=tail)
+    assert est.std_error == pytest.approx(estimates.std(ddof=1), rel=0.2)
+    assert 0.93 <= covered / reps <= 0.975, covered / reps  # binomial sd of the share at 0.95: 0.009
+
+
+def test_stratified_rate_concrete_values_and_bad_input():
+    from torchrl_crit.core.estimate import stratified_failure_rate
+
+    est = stratified_failure_rate([0, 9], [5000, 100], [0.95, 0.05])
+    assert est.rate == pytest.approx(0.05 * 0.09) and est.method == "stratified_monte_carlo"
+    assert est.std_error == pytest.approx(0.05 * math.sqrt(0.09 * 0.91 / 100))
+    assert est.n == 5100 and est.n_failures == 9 and est.low < est.rate < est.high
+    # a stratum without failures still widens the interval: its Jeffreys posterior has mass above 0
+    without = stratified_failure_rate([9], [100], [1.0])
+    assert est.high > 0.05 * without.high
+    # unsampled strata add their mass to the upper end only
+    tailed = stratified_failure_rate([0, 9], [5000, 100], [0.94, 0.05], tail_prob=0.01)
+    posterior = np.random.default_rng(0).beta([0.5, 9.5], [5000.5, 91.5], size=(200_000, 2)) @ [0.94, 0.05]
+    assert tailed.low == pytest.approx(np.quantile(posterior, 0.025))
+    assert tailed.high == pytest.approx(np.quantile(posterior, 0.975) + 0.01)
+    assert tailed.rate == pytest.approx(0.05 * 0.09)
+    with pytest.raises(ValueError, match="must be 1"):
+        stratified_failure_rate([0, 9], [5000, 100], [0.94, 0.05])
+    with pytest.raises(ValueError, match="one entry per stratum"):
+        stratified_failure_rate([0], [5000, 100], [0.95, 0.05])
+    with pytest.raises(ValueError, match="0 <= failures <= episodes"):
+        stratified_failure_rate([0, 101], [5000, 100], [0.95, 0.05])
+    with pytest.raises(ValueError, match="confidence"):
+        stratified_failure_rate([0], [10], [1.0], confidence=1.0)

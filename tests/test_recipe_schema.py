@@ -100,7 +100,7 @@ def test_help_lists_recipes_groups_options_and_no_progress():
     assert result.returncode == 0
     for recipe in shipped_recipes():
         assert f"  {recipe}:" in result.stdout, recipe
-    assert "perturbation: bump_grid, obstacles, paper, rare" in result.stdout  # go2's options
+    assert "perturbation: bump_grid, flat_obstacles, obstacles, paper, rare" in result.stdout  # go2's options
     assert "--no-progress" in result.stdout and "no tqdm bars" in result.stdout
 
 
@@ -113,7 +113,7 @@ def _go2_config(overrides=()):
 
 def test_a_reference_is_found_for_its_own_regime_only():
     """The quick recipe's default folder finds the bump_grid reference for the default regime, the obstacles one
-    for perturbation=obstacles, and none for a regime no reference was measured in (the report says so)."""
+    for perturbation=obstacles (the stratified flat_obstacles one for its regime), and none for a regime no reference was measured in (the report says so)."""
     from torchrl_crit.evolve.reference import load_reference
 
     cfg, folder = _go2_config()
@@ -121,6 +121,9 @@ def test_a_reference_is_found_for_its_own_regime_only():
     assert found["path"].endswith("go2_bump_grid.json") and found["episodes"] >= 5000
     cfg, _ = _go2_config(["perturbation=obstacles", "eval.reference=../../benchmarks/reference"])
     assert load_reference("../../benchmarks/reference", cfg, folder)["path"].endswith("go2_obstacles.json")
+    cfg, _ = _go2_config(["perturbation=flat_obstacles"])  # the stratified reference reads the same way
+    found = load_reference("../../benchmarks/reference", cfg, folder)
+    assert found["path"].endswith("go2_flat_obstacles.json") and found["low"] < found["rate"] < found["high"]
     cfg, _ = _go2_config(["perturbation.height_range=[-0.1,0.1]"])
     assert load_reference("../../benchmarks/reference", cfg, folder) is None
     validate_recipe_config(cfg, folder)  # a folder without this regime's reference is not an error

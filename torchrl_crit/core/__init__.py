@@ -37,6 +37,7 @@ from torchrl_crit.core.estimate import (
     gamma_midp_interval,
     paired_outcomes,
     rate_ratio_interval,
+    stratified_failure_rate,
 )
 from torchrl_crit.core.fit import (
     FitConfig,
@@ -138,6 +139,7 @@ __all__ = [
     "normalized_weights",
     "one_deviation_log_weight",
     "paired_outcomes",
+    "stratified_failure_rate",
     "rate_ratio_interval",
     "predict_proba",
     "right_pad",

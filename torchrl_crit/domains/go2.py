@@ -27,20 +27,24 @@ __all__ = ["Go2Config", "Go2Domain", "go2_natural"]
 
 
 def go2_natural(points_per_dim: int = 10, height_tail: float = 0.0,
-                height_weights: Sequence[float] | None = None) -> PerturbationSpace:
-    r"""The ``points_per_dim^4`` bumps on ``[-1, 1]^4`` with ``P`` shaped along the height axis.
+                height_weights: Sequence[float] | None = None,
+                height_levels: int | None = None) -> PerturbationSpace:
+    r"""The ``points_per_dim^3 x height_levels`` bumps on ``[-1, 1]^4`` with ``P`` shaped along the height axis.
 
     .. math:: P(x) \propto \exp(-\lambda |x_{height}|) \quad\text{or}\quad P(x) \propto w_{k(x)}
 
     uniform over forward, lateral and radius; ``lambda = 0`` without weights is the paper's uniform
     ``P``. ``height_weights`` gives the height marginal directly: one relative weight per height level
-    (level ``k`` of ``points_per_dim``, lowest first), e.g. flat ground with rare tall obstacles.
+    (level ``k`` of ``height_levels``, lowest first), e.g. flat ground with rare tall obstacles. An
+    odd ``height_levels`` puts a level at 0 m on a symmetric height range: a flat step (no bump).
 
     Args:
-        points_per_dim: grid points per axis.
+        points_per_dim: grid points per axis (forward, lateral, radius; and height unless
+            ``height_levels`` is given).
         height_tail: ``lambda >= 0``.
-        height_weights: ``points_per_dim`` relative weights ``> 0`` of the height levels (exclusive
+        height_weights: ``height_levels`` relative weights ``> 0`` of the height levels (exclusive
             with ``height_tail``).
+        height_levels: points on the height axis (None: ``points_per_dim``, the paper's grid).
 
     Returns:
         The :class:`~torchrl_crit.core.space.PerturbationSpace` (``natural`` is None when uniform).
@@ -50,10 +54,15 @@ def go2_natural(points_per_dim: int = 10, height_tail: float = 0.0,
         >>> height = space.natural_probs().reshape(space.grid_shape).sum((0, 1, 2))  # P's height marginal
         >>> round(float(height[4] / height[0]), 2)  # innermost vs outermost level: e^{4 (1 - 1/9)}
         35.01
+        >>> go2_natural(10, height_levels=11).grid_shape  # 11,000 bumps, level 5 of 11 is 0 m
+        (10, 10, 10, 11)
     """
-    space = PerturbationSpace.grid(points_per_dim, dims=4)
+    height_levels = points_per_dim if height_levels is None else int(height_levels)
+    if height_levels < 2:
+        raise ValueError(f"height_levels must be >= 2 (or None: points_per_dim), got {height_levels}")
+    space = PerturbationSpace.grid([points_per_dim] * 3 + [height_levels])
     if height_weights is not None:
-        weights = _check_height_weights(height_weights, points_per_dim, height_tail)
+        weights = _check_height_weights(height_weights, height_levels, height_tail)
         # height is the grid's last (fastest) axis: P(x) = w_k / (sum_j w_j * points^3)
         natural = (weights / weights.sum()).expand(space.grid_shape).reshape(-1) / points_per_dim**3
         return PerturbationSpace(space.candidates, natural=natural, grid_shape=space.grid_shape)
@@ -64,11 +73,12 @@ def go2_natural(points_per_dim: int = 10, height_tail: float = 0.0,
                              grid_shape=space.grid_shape)
 
 
-def _check_height_weights(height_weights: Sequence[float], points_per_dim: int, height_tail: float) -> torch.Tensor:
+def _check_height_weights(height_weights: Sequence[float], height_levels: int, height_tail: float) -> torch.Tensor:
     """``height_weights`` as a float64 tensor, or a ValueError saying what is wrong with it."""
     weights = torch.as_tensor([float(w) for w in height_weights], dtype=torch.float64)
-    if weights.numel() != points_per_dim:
-        raise ValueError(f"height_weights needs one weight per height level ({points_per_dim}), got {weights.numel()}")
+    if weights.numel() != height_levels:
+        raise ValueError(f"height_weights needs one weight per height level ({height_levels}: height_levels, "
+                         f"or points_per_dim when unset), got {weights.numel()}")
     if not bool(torch.isfinite(weights).all() and (weights > 0).all()):
         raise ValueError(f"height_weights must be finite and > 0 (every bump keeps P > 0), got {list(height_weights)}")
     if height_tail != 0.0:
@@ -95,6 +105,8 @@ class Go2Config:
             large bumps rare, as on naturalistic terrain, so that failures come from rare bumps.
         height_weights: the height marginal of ``P`` as one relative weight per height level (lowest
             first; None: ``height_tail``'s shape), see :func:`go2_natural`.
+        height_levels: points on the bump's height axis (None: ``points_per_dim``, the paper's 10^4
+            grid). 11 on a symmetric range adds a 0 m level: flat ground as one of ``P``'s bumps.
     """
 
     env: dict[str, Any] = field(default_factory=dict)
@@ -105,20 +117,25 @@ class Go2Config:
     parallel: bool = False
     height_tail: float = 0.0
     height_weights: list[float] | None = None
+    height_levels: int | None = None
 
     def __post_init__(self) -> None:
         if not self.height_tail >= 0.0:
             raise ValueError(f"height_tail must be >= 0 (0: uniform P), got {self.height_tail}")
-        if self.height_weights is not None:
-            _check_height_weights(self.height_weights, self.points_per_dim, self.height_tail)
-            self.height_weights = [float(w) for w in self.height_weights]
         if self.points_per_dim < 2:
             raise ValueError("points_per_dim must be >= 2")
+        if self.height_levels is not None and self.height_levels < 2:
+            raise ValueError(f"height_levels must be >= 2 (or None: points_per_dim), got {self.height_levels}")
+        levels = self.points_per_dim if self.height_levels is None else self.height_levels
+        if self.height_weights is not None:
+            _check_height_weights(self.height_weights, levels, self.height_tail)
+            self.height_weights = [float(w) for w in self.height_weights]
         if self.cells_per_dim is not None:
             cells = [self.cells_per_dim] * 4 if isinstance(self.cells_per_dim, int) else list(self.cells_per_dim)
-            if len(cells) != 4 or any(self.points_per_dim % c for c in cells):
-                raise ValueError(f"cells_per_dim={self.cells_per_dim} must be one int or 4 ints that divide "
-                                 f"points_per_dim={self.points_per_dim}")
+            points = [self.points_per_dim] * 3 + [levels]
+            if len(cells) != 4 or any(p % c for p, c in zip(points, cells, strict=True)):
+                raise ValueError(f"cells_per_dim={self.cells_per_dim} must be one int or 4 ints that divide the "
+                                 f"grid's points per axis {points} (points_per_dim, and height_levels last)")
             self.cells_per_dim = cells
 
 
@@ -144,7 +161,8 @@ class Go2Domain(PerturbationDomain):
         self.config = config or Go2Config()
         self.env_config = Go2TerrainConfig(**{k: tuple(v) if isinstance(v, list) else v
                                               for k, v in dict(self.config.env).items()})
-        self.space = go2_natural(self.config.points_per_dim, self.config.height_tail, self.config.height_weights)
+        self.space = go2_natural(self.config.points_per_dim, self.config.height_tail, self.config.height_weights,
+                                 self.config.height_levels)
         self.partition = (
             CellPartition.from_grid(self.space, self.config.cells_per_dim)
             if self.config.cells_per_dim is not None else None

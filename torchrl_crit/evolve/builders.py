@@ -96,6 +96,7 @@ def _go2(env: DictConfig, perturbation: DictConfig, criticality: DictConfig) -> 
         negative_keep=criticality.negative_keep, parallel=bool(env.get("parallel", False)),
         cells_per_dim=_plain(perturbation.cells_per_dim), height_tail=float(perturbation.get("height_tail", 0.0)),
         height_weights=_plain(perturbation.get("height_weights", None)),
+        height_levels=perturbation.get("height_levels", None),
     ))
 
 

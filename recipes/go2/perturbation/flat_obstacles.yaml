@@ -1,0 +1,27 @@
+# Flat ground with rare tall obstacles (crit-eval --recipe go2 perturbation=flat_obstacles): the obstacle
+# regime (obstacles.yaml) with its +-0.022 m ground replaced by flat steps, so that nearly all of the
+# failure rate follows a rare, decisive bump that a proposal can steer. In obstacles.yaml the ground's
+# own ~8e-4 was a fifth of the rate and no proposal reached it; on flat ground the baseline fails 0 of
+# 5,000 episodes (benchmarks/results/go2_flat_mc.json). Not in the paper.
+# Reference: benchmarks/go2_stratified_reference.py (exact stratification by the number of obstacles):
+# 4.52e-3 [4.10e-3, 5.17e-3] from 9,550 episodes (benchmarks/reference/go2_flat_obstacles.json). The
+# one-deviation IS (evaluation.proposal.excess_ratio=3) stops at 20% after 1,120-1,540 episodes with its
+# fit, but 3 of its 5 CIs cover (benchmarks/README.md, "Flat ground with rare obstacles").
+points_per_dim: 10          # forward, lateral, radius: 10 points each, as the paper
+height_levels: 11           # DEVIATION: 11 height levels (the paper: 10), -0.2 .. 0.2 m by 0.04; level 5 is 0 m
+forward_range: [0.1, 0.8]   # metres ahead of the base (the paper's ranges)
+lateral_range: [-0.30, 0.30]
+radius_range: [0.1, 0.5]
+height_range: [-0.2, 0.2]   # DEVIATION: twice the paper's range (symmetric, so level 5 is flat)
+height_tail: 0.0
+# DEVIATION: P's height marginal, one relative weight per level (lowest first; uniform over the other
+# three axes): flat on 99.88% of steps; each tall level (+-0.12, 0.16, 0.2 m) 0.02% (0.12% of steps,
+# ~4.7% of episodes meet one); +-0.04 / 0.08 m 1e-9 each (P > 0 everywhere, practically absent)
+height_weights: [2.0e-4, 2.0e-4, 2.0e-4, 1.0e-9, 1.0e-9, 0.998799996, 1.0e-9, 1.0e-9, 2.0e-4, 2.0e-4, 2.0e-4]
+cells_per_dim: [5, 5, 2, 1] # two-stage cells for crit-evolve (11 height levels: one height cell)
+proposal:                   # per-step value proposal (evaluation=one_deviation replaces it in crit-eval)
+  epsilon: 0.05
+  kappa: value
+  beta: 1.0
+  gate_threshold: null
+  guard_threshold: null
