@@ -76,6 +76,7 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--rhos", type=float, nargs="+", default=[1.0, 1.5, 2.0, 3.0])
     parser.add_argument("--half-width", type=float, default=0.2)
     parser.add_argument("--out", type=Path, required=True)
+    parser.add_argument("--no-progress", action="store_true")
     args = parser.parse_args(argv)
     from scipy import stats
     from torchrl.envs import TransformedEnv
@@ -93,7 +94,7 @@ def main(argv: list[str] | None = None) -> dict:
     scorer = CandidateScorer(load_criticality(args.criticality)[0], domain.space.candidates)
     natural = domain.space.natural_probs().double()
     episodes = []
-    bar = tqdm(total=args.blocks * args.block, desc="K = 1 episodes")
+    bar = tqdm(total=args.blocks * args.block, desc="K = 1 episodes", disable=args.no_progress)
     with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
         for block in range(args.blocks):
             seed = ref.block_seed(args.seed, 1, block)  # the reference's stratum-1 seeds

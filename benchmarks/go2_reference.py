@@ -139,6 +139,18 @@ def code_version() -> str:
         return "unknown"
 
 
+def resumed_blocks(out: Path, identity: dict[str, Any], fresh: bool) -> list[dict[str, Any]]:
+    """The blocks already in ``out`` (none with ``fresh`` or no file); a SystemExit if they were run with
+    another ``identity`` (settings, seed, baseline)."""
+    if not out.exists() or fresh:
+        return []
+    previous = json.loads(out.read_text())
+    if previous.get("identity") != identity:
+        raise SystemExit(f"{out} holds a reference with other settings (or another baseline): "
+                         "pass --fresh to start over, or another --out")
+    return previous["blocks"]
+
+
 def summary(blocks: list[dict[str, Any]]) -> dict[str, Any]:
     import torch
 
@@ -192,13 +204,7 @@ def main() -> None:
         if args.out.resolve().parent == reference.resolve().parent:
             raise SystemExit("--proxy-*-tilt draws from a stressed P', not P: give an --out outside benchmarks/reference")
         identity["proxy"] = proxy
-    blocks: list[dict[str, Any]] = []
-    if args.out.exists() and not args.fresh:
-        previous = json.loads(args.out.read_text())
-        if previous.get("identity") != identity:
-            raise SystemExit(f"{args.out} holds a reference with other settings (or another baseline): "
-                             "pass --fresh to start over, or another --out")
-        blocks = previous["blocks"]
+    blocks = resumed_blocks(args.out, identity, args.fresh)
     n_blocks = -(-args.episodes // args.block)
     todo = [b for b in range(n_blocks) if b not in {x["block"] for x in blocks}]
     args.out.parent.mkdir(parents=True, exist_ok=True)

@@ -56,6 +56,7 @@ from go2_reference import (  # noqa: E402
     make_domain_and_baseline,
     make_go2_domain,
     recipe_settings,
+    resumed_blocks,
 )
 
 STRATUM_SEED_STRIDE = 100_000  # block b of stratum k: seed + STRATUM_SEED_STRIDE * k + b
@@ -219,13 +220,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     baseline = RECIPE / settings["env"]["baseline"]
     identity = {"perturbation_group": args.perturbation, "settings": settings, "seed": args.seed,
                 "block": args.block, "baseline_sha256": hashlib.sha256(baseline.read_bytes()).hexdigest()}
-    blocks: list[dict[str, Any]] = []
-    if args.out.exists() and not args.fresh:
-        previous = json.loads(args.out.read_text())
-        if previous.get("identity") != identity:
-            raise SystemExit(f"{args.out} holds a reference with other settings (or another baseline): pass --fresh "
-                             "to start over, or another --out")
-        blocks = previous["blocks"]
+    blocks = resumed_blocks(args.out, identity, args.fresh)
     done = {(b["stratum"], b["block"]) for b in blocks}
     todo = [(k, b, min(args.block, n - b * args.block)) for k, n in strata.items()
             for b in range(-(-n // args.block)) if (k, b) not in done]
