@@ -79,12 +79,10 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--no-progress", action="store_true")
     args = parser.parse_args(argv)
     from scipy import stats
-    from torchrl.envs import TransformedEnv
     from torchrl.envs.utils import ExplorationType, set_exploration_type
 
     from torchrl_crit.core.criticality.scoring import CandidateScorer
     from torchrl_crit.core.fit import load_criticality
-    from torchrl_crit.envs.transforms import CriticalPerturbation
 
     torch.set_num_threads(1)
     settings = ref.recipe_settings(args.perturbation, [])
@@ -99,8 +97,7 @@ def main(argv: list[str] | None = None) -> dict:
         for block in range(args.blocks):
             seed = ref.block_seed(args.seed, 1, block)  # the reference's stratum-1 seeds
             torch.manual_seed(seed)
-            env = TransformedEnv(domain.make_base_env(seed), CriticalPerturbation(
-                domain.space, None, mode="uniform", seed=seed, in_keys=list(domain.crit_state_keys)))
+            env = ref.uniform_env(domain, seed)
             rng = np.random.default_rng(seed)
             for _ in range(args.block):
                 schedule = ref.draw_schedule(rng, split, horizon, 1)
@@ -127,12 +124,12 @@ def main(argv: list[str] | None = None) -> dict:
     h_1 = float(failed.mean())
     mu_1 = pi_1 * h_1
     z = float(stats.norm.ppf(0.975))
+    f = np.array([e["failed"] for e in reached], dtype=np.float64)
     table = []
     for eps in args.epsilons:
         for rho in args.rhos:
-            m = np.array([(e["ratios"][f"{eps}/{rho}"][0] + (horizon - 1) * e["ratios"][f"{eps}/{rho}"][1]) / horizon
-                          for e in reached])
-            f = np.array([e["failed"] for e in reached], dtype=np.float64)
+            at_obstacle, flat = np.array([e["ratios"][f"{eps}/{rho}"] for e in reached]).T
+            m = (at_obstacle + (horizon - 1) * flat) / horizon  # q / P of the whole episode
             second = pi_1 * float((f / m).sum()) / len(episodes)  # E_q[(W F)^2] = E_P[W F], W = 1 / m
             relative_variance = second / mu_1**2 - 1.0
             table.append({"epsilon": eps, "excess_ratio": rho, "relative_variance": relative_variance,

@@ -91,6 +91,16 @@ def make_domain_and_baseline(settings: dict[str, Any]):
     return domain, actor.eval()
 
 
+def uniform_env(domain, seed: int, space=None):
+    """One env of ``domain`` whose bumps are drawn from ``space``'s ``P`` (default the domain's), unscored."""
+    from torchrl.envs import TransformedEnv
+
+    from torchrl_crit.envs.transforms import CriticalPerturbation
+
+    return TransformedEnv(domain.make_base_env(seed), CriticalPerturbation(
+        domain.space if space is None else space, None, mode="uniform", seed=seed, in_keys=list(domain.crit_state_keys)))
+
+
 def run_block(settings: dict[str, Any], block: int, seed: int, episodes: int,
               proxy: dict[str, Any] | None = None) -> dict[str, Any]:
     """``episodes`` Monte Carlo episodes of the baseline with seed ``seed`` (one env, first episodes).
@@ -101,21 +111,15 @@ def run_block(settings: dict[str, Any], block: int, seed: int, episodes: int,
     import torch
     from torchrl.envs.utils import ExplorationType, set_exploration_type
 
-    from torchrl_crit.envs.transforms import CriticalPerturbation
-
     torch.set_num_threads(1)
     torch.manual_seed(seed)
     domain, actor = make_domain_and_baseline(settings)
-    env = domain.make_base_env(seed)
-    from torchrl.envs import TransformedEnv
-
     space = domain.space
     if proxy:
         from torchrl_crit.evolve.evaluate import _stressed
 
         space = _stressed(space, 1.0, 0.0, proxy.get("linear_tilt"), proxy.get("abs_tilt"))
-    env = TransformedEnv(env, CriticalPerturbation(space, None, mode="uniform", seed=seed,
-                                                   in_keys=list(domain.crit_state_keys)))
+    env = uniform_env(domain, seed, space)
     max_steps = domain.env_config.max_steps
     failures = steps = 0
     start = time.perf_counter()

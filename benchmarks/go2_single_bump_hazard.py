@@ -24,7 +24,7 @@ import torch
 from tqdm.auto import tqdm
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from go2_reference import code_version, make_domain_and_baseline, recipe_settings  # noqa: E402
+from go2_reference import code_version, make_domain_and_baseline, recipe_settings, uniform_env  # noqa: E402
 
 from torchrl_crit.core import keys  # noqa: E402
 from torchrl_crit.core.estimate import failure_rate  # noqa: E402
@@ -56,10 +56,7 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--out", type=Path, required=True)
     args = parser.parse_args(argv)
 
-    from torchrl.envs import TransformedEnv
     from torchrl.envs.utils import ExplorationType, set_exploration_type
-
-    from torchrl_crit.envs.transforms import CriticalPerturbation
 
     torch.set_num_threads(1)
     settings = recipe_settings(args.perturbation, args.set)
@@ -75,8 +72,7 @@ def main(argv: list[str] | None = None) -> dict:
             raise SystemExit(f"height {height} m lies outside the group's height_range [{low}, {high}]: widen it "
                              f"with --set height_range=[...]")
         seed = args.seed + offset  # every height: its own reset noise and draws
-        env = TransformedEnv(domain.make_base_env(seed), CriticalPerturbation(
-            domain.space, None, mode="uniform", seed=seed, in_keys=list(domain.crit_state_keys)))
+        env = uniform_env(domain, seed)
         coordinate = None if height is None else 2.0 * (height - low) / (high - low) - 1.0  # metres -> [-1, 1]
 
         def bump(coordinate=coordinate):

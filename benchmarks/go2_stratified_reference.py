@@ -12,9 +12,9 @@ flat with probability ``1 - p`` (a 0 m bump from ``P(. | flat)``) or an obstacle
 and each ``h_k`` is estimated by Monte Carlo with exactly ``k`` obstacles (every other step flat).
 The flat steps must draw from ``P(. | flat)``, not one fixed flat bump: a 0 m bump is not a no-op
 in ``bump_mode="replace"``, it zeroes its own disc, which clears what an obstacle left under a
-standing foot (never edited while the foot stands there); a fixed small flat disc leaves those
-remnants in place and raised the measured hazards by ~40% (4.6e-2 predicted at ``p = 0.012`` against
-plain Monte Carlo's 3.2e-2 [2.5e-2, 4.1e-2]).
+standing foot (never edited while the foot stands there), so one fixed small flat disc is not
+``P``'s law (on the same seeds it moved the strata little: benchmarks/README.md, "Flat ground with
+rare obstacles", where a gap to plain Monte Carlo at 10x the obstacles is recorded, unexplained).
 At ``p ~ 1e-3`` the flat stratum holds ~95% of ``P`` and almost no failures, and the obstacle strata are
 sampled as often as their precision needs: a reference to a ~15% half-width costs a few thousand
 episodes instead of plain Monte Carlo's ~30,000 (``benchmarks/go2_reference.py``).
@@ -57,6 +57,7 @@ from go2_reference import (  # noqa: E402
     make_go2_domain,
     recipe_settings,
     resumed_blocks,
+    uniform_env,
 )
 
 STRATUM_SEED_STRIDE = 100_000  # block b of stratum k: seed + STRATUM_SEED_STRIDE * k + b
@@ -115,18 +116,14 @@ def run_block(settings: dict[str, Any], stratum: int, block: int, seed: int, epi
     """``episodes`` episodes of the baseline with exactly ``stratum`` obstacles each (seed ``seed``)."""
     import numpy as np
     import torch
-    from torchrl.envs import TransformedEnv
     from torchrl.envs.utils import ExplorationType, set_exploration_type
-
-    from torchrl_crit.envs.transforms import CriticalPerturbation
 
     torch.set_num_threads(1)
     torch.manual_seed(seed)
     domain, actor = make_domain_and_baseline(settings)
     split = flat_split(domain.space)
     horizon = domain.env_config.max_steps
-    env = TransformedEnv(domain.make_base_env(seed), CriticalPerturbation(
-        domain.space, None, mode="uniform", seed=seed, in_keys=list(domain.crit_state_keys)))
+    env = uniform_env(domain, seed)  # P's draws, each step's replaced by the schedule's
     rng = np.random.default_rng(seed)
     failures = steps = 0
     start = time.perf_counter()
@@ -162,10 +159,11 @@ def summarise(blocks: list[dict[str, Any]], horizon: int, p_obstacle: float, pre
 
     def at(p: float) -> dict[str, Any]:
         probs = stratum_probs(horizon, p, strata)
+        tail_prob = max(0.0, 1.0 - sum(probs.values()))  # the strata not run
         est = stratified_failure_rate([counts[k][1] for k in strata], [counts[k][0] for k in strata],
-                                      [probs[k] for k in strata], tail_prob=max(0.0, 1.0 - sum(probs.values())))
+                                      [probs[k] for k in strata], tail_prob=tail_prob)
         return {"p_obstacle": p, "stratum_probs": {str(k): v for k, v in probs.items()},
-                "tail_prob": max(0.0, 1.0 - sum(probs.values())), **est.as_dict(),
+                "tail_prob": tail_prob, **est.as_dict(),
                 "rel_half_width": (est.high - est.low) / 2 / est.rate if est.rate > 0 else None}
 
     seconds = sum(b["seconds"] for b in blocks)

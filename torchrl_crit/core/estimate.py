@@ -359,8 +359,8 @@ def stratified_failure_rate(
     low, high = np.quantile(posterior @ pi, [alpha / 2, 1 - alpha / 2])
     if f.sum() == 0:
         low = 0.0  # no failure anywhere: the interval starts at 0 (Brown, Cai & DasGupta's x = 0 rule)
-    per_episode = np.repeat(pi / n, n.astype(np.int64))  # each episode stands for pi_k / n_k of P's mass
-    ess = float(per_episode.sum() ** 2 / (per_episode**2).sum())
+    # Kish ESS of the per-episode weights pi_k / n_k (n_k episodes each): (sum pi_k)^2 / sum pi_k^2 / n_k
+    ess = float(pi.sum() ** 2 / (pi**2 / n).sum())
     return FailureRateEstimate(
         rate=rate, low=float(low), high=min(1.0, float(high) + tail_prob), n=int(n.sum()), ess=ess,
         n_failures=int(f.sum()), std_error=std_error, confidence=confidence, method="stratified_monte_carlo",
