@@ -6,8 +6,9 @@ is too narrow. On flat ground with rare obstacles (``perturbation=flat_obstacles
 worth the weights can be audited directly: replay the stratified reference's ``K = 1`` episodes (one
 obstacle from ``P(. | not flat)`` at a uniform slot, same seeds as
 ``benchmarks/go2_stratified_reference.py``), score the obstacle's state with the value model ``V``
-and compute, for each ``(eps, rho)``, the ratio ``r = q(obstacle) / P(obstacle)`` of the evaluation's
-proposal ``q = eps P + (1 - eps) P (V - rho U)_+ / Z`` at the slot and the mean ratio ``r_flat`` of
+and compute, for each ``(eps, rho, delta, tau)``, the ratio ``r = q(obstacle) / P(obstacle)`` of the
+evaluation's proposal ``q = eps P + delta P_tau + (1 - eps - delta) P (V - rho U)_+ / Z`` at the slot
+(``P_tau ~ P^tau``, the defensive component) and the mean ratio ``r_flat`` of
 the flat bumps. Under the one-deviation mixture such an episode is drawn ``m = (r + (H - 1) r_flat) /
 H`` times as often as under ``P`` and weighs ``W = 1 / m``, so the ``K = 1`` part of the estimator has
 
@@ -38,6 +39,7 @@ import go2_stratified_reference as ref  # noqa: E402
 
 from torchrl_crit.core import keys  # noqa: E402
 from torchrl_crit.core.io import atomic_write_json  # noqa: E402
+from torchrl_crit.core.proposal import mixture_proposal  # noqa: E402
 
 
 class ProbedPolicy(ref.ScheduledBumpPolicy):
@@ -55,14 +57,12 @@ class ProbedPolicy(ref.ScheduledBumpPolicy):
 
 
 def ratios(values: torch.Tensor, natural: torch.Tensor, obstacle: int, flats: torch.Tensor, *, eps: float,
-           rho: float) -> tuple[float, float]:
-    """``q / P`` at the obstacle and ``q``'s mean ratio over the flat bumps, ``q = eps P + (1 - eps) P (V - rho U)_+ / Z``."""
-    excess = (values - rho * float((natural * values).sum())).clamp_min(0.0)  # (V - rho U)_+
-    total = float((natural * excess).sum())  # Z
-    if total <= 0:  # no excess anywhere: q = P
-        return 1.0, 1.0
-    flat_share = float((natural[flats] * excess[flats]).sum() / natural[flats].sum())
-    return eps + (1 - eps) * float(excess[obstacle]) / total, eps + (1 - eps) * flat_share / total
+           rho: float, delta: float = 0.0, tau: float = 1.0) -> tuple[float, float]:
+    """``q / P`` at the obstacle and ``q``'s mean ratio over the flat bumps, for the evaluation's proposal
+    ``q = eps P + delta P_tau + (1 - eps - delta) P (V - rho U)_+ / Z`` (:func:`tc.mixture_proposal`)."""
+    q = mixture_proposal(values[None], epsilon=eps, kappa="value_excess", natural=natural, excess_ratio=rho,
+                         defensive_weight=delta, defensive_temperature=tau)[0]
+    return float(q[obstacle] / natural[obstacle]), float(q[flats].sum() / natural[flats].sum())
 
 
 def main(argv: list[str] | None = None) -> dict:
@@ -74,6 +74,10 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--seed", type=int, default=0, help="the reference's --seed")
     parser.add_argument("--epsilons", type=float, nargs="+", default=[0.05, 0.1, 0.2, 0.3, 0.5])
     parser.add_argument("--rhos", type=float, nargs="+", default=[1.0, 1.5, 2.0, 3.0])
+    parser.add_argument("--defensive-weights", type=float, nargs="+", default=[0.0],
+                        help="delta: q's share drawn from P^tau (evaluation.proposal.defensive_weight)")
+    parser.add_argument("--defensive-temperatures", type=float, nargs="+", default=[0.1],
+                        help="tau of P^tau (evaluation.proposal.defensive_temperature)")
     parser.add_argument("--half-width", type=float, default=0.2)
     parser.add_argument("--out", type=Path, required=True)
     parser.add_argument("--no-progress", action="store_true")
@@ -90,6 +94,12 @@ def main(argv: list[str] | None = None) -> dict:
     split = ref.flat_split(domain.space)
     horizon = domain.env_config.max_steps
     scorer = CandidateScorer(load_criticality(args.criticality)[0], domain.space.candidates)
+    settings_grid = {}  # one row per (eps, rho, delta, tau); tau only matters where delta > 0
+    for delta in args.defensive_weights:
+        for tau in (args.defensive_temperatures if delta > 0 else [1.0]):
+            for eps in args.epsilons:
+                for rho in args.rhos:
+                    settings_grid[f"{eps}/{rho}/{delta}/{tau}"] = (eps, rho, delta, tau)
     natural = domain.space.natural_probs().double()
     episodes = []
     bar = tqdm(total=args.blocks * args.block, desc="K = 1 episodes", disable=args.no_progress)
@@ -107,9 +117,9 @@ def main(argv: list[str] | None = None) -> dict:
                 row = {"slot": slot, "obstacle": schedule[slot], "failed": int(data["next", "terminated"][-1].item()),
                        "steps": int(data.numel())}
                 if policy.values is not None:  # the episode reached its obstacle
-                    row["ratios"] = {f"{eps}/{rho}": ratios(policy.values, natural, schedule[slot], split["flats"],
-                                                            eps=eps, rho=rho)
-                                     for eps in args.epsilons for rho in args.rhos}
+                    row["ratios"] = {key: ratios(policy.values, natural, schedule[slot], split["flats"], eps=eps,
+                                                 rho=rho, delta=delta, tau=tau) for key, (eps, rho, delta, tau)
+                                     in settings_grid.items()}
                 episodes.append(row)
                 bar.update()
             env.close()
@@ -126,16 +136,16 @@ def main(argv: list[str] | None = None) -> dict:
     z = float(stats.norm.ppf(0.975))
     f = np.array([e["failed"] for e in reached], dtype=np.float64)
     table = []
-    for eps in args.epsilons:
-        for rho in args.rhos:
-            at_obstacle, flat = np.array([e["ratios"][f"{eps}/{rho}"] for e in reached]).T
-            m = (at_obstacle + (horizon - 1) * flat) / horizon  # q / P of the whole episode
-            second = pi_1 * float((f / m).sum()) / len(episodes)  # E_q[(W F)^2] = E_P[W F], W = 1 / m
-            relative_variance = second / mu_1**2 - 1.0
-            table.append({"epsilon": eps, "excess_ratio": rho, "relative_variance": relative_variance,
-                          "episodes_to_half_width": (z / args.half_width) ** 2 * relative_variance,
-                          "failure_share_undersampled": float((f * (m < 1)).sum() / max(f.sum(), 1)),
-                          "failure_share_m_below_10": float((f * (m < 10)).sum() / max(f.sum(), 1))})
+    for key, (eps, rho, delta, tau) in settings_grid.items():
+        at_obstacle, flat = np.array([e["ratios"][key] for e in reached]).T
+        m = (at_obstacle + (horizon - 1) * flat) / horizon  # q / P of the whole episode
+        second = pi_1 * float((f / m).sum()) / len(episodes)  # E_q[(W F)^2] = E_P[W F], W = 1 / m
+        relative_variance = second / mu_1**2 - 1.0
+        table.append({"epsilon": eps, "excess_ratio": rho, "defensive_weight": delta,
+                      "defensive_temperature": tau, "relative_variance": relative_variance,
+                      "episodes_to_half_width": (z / args.half_width) ** 2 * relative_variance,
+                      "failure_share_undersampled": float((f * (m < 1)).sum() / max(f.sum(), 1)),
+                      "failure_share_m_below_10": float((f * (m < 10)).sum() / max(f.sum(), 1))})
     out = {"command": "benchmarks/go2_is_variance_audit.py " + " ".join(argv or sys.argv[1:]),
            "code_version": ref.code_version(), "criticality": str(args.criticality), "episodes": len(episodes),
            "failures": int(failed.sum()), "h_1": h_1, "pi_1": pi_1, "mu_1": mu_1,
@@ -144,7 +154,8 @@ def main(argv: list[str] | None = None) -> dict:
            "table": table}
     atomic_write_json(args.out, out)
     for row in table:
-        print(f"eps {row['epsilon']:<5} rho {row['excess_ratio']:<4} relative variance {row['relative_variance']:7.1f} "
+        print(f"eps {row['epsilon']:<5} rho {row['excess_ratio']:<4} delta {row['defensive_weight']:<4} "
+              f"tau {row['defensive_temperature']:<4} relative variance {row['relative_variance']:7.1f} "
               f"(Monte Carlo {out['monte_carlo_relative_variance']:.0f}); episodes to +-{args.half_width:.0%} "
               f"{row['episodes_to_half_width']:7.0f}; failures drawn less often than under P "
               f"{row['failure_share_undersampled']:.1%}")

@@ -174,6 +174,65 @@ def test_excess_ratio_counts_only_candidates_above_rho_times_the_mean():
     with pytest.raises(ValueError, match="only applies to kappa='value_excess'"):
         ProposalConfig(epsilon=0.1, kappa="value", excess_ratio=2.0)
 
+def test_defensive_component_concrete_values_and_checks():
+    natural = torch.tensor([0.97, 0.01, 0.01, 0.01], dtype=torch.float64)
+    scores = torch.tensor([[0.01, 0.5, 0.01, 0.3]])
+    q = mixture_proposal(scores, epsilon=0.1, kappa="value_excess", natural=natural, excess_ratio=2.0,
+                         defensive_weight=0.3, defensive_temperature=0.5)
+    # U = 0.0178, P (V - 2 U)_+ = (0, 0.004644, 0, 0.002644) -> shaped (0, 0.637, 0, 0.363);
+    # P^0.5 = (0.985, 0.1, 0.1, 0.1) / 1.285; q = 0.6 shaped + 0.1 P + 0.3 P^0.5 / 1.285
+    shaped = torch.tensor([0.0, 0.004644, 0.0, 0.002644], dtype=torch.float64) / 0.007288
+    tempered = natural.sqrt() / natural.sqrt().sum()
+    torch.testing.assert_close(q, (0.6 * shaped + 0.1 * natural + 0.3 * tempered)[None], atol=1e-6, rtol=0)
+    torch.testing.assert_close(q, torch.tensor([[0.3270, 0.4067, 0.0243, 0.2420]], dtype=torch.float64),
+                               atol=1e-4, rtol=0)
+    assert bool((q >= 0.1 * natural + 0.3 * tempered - 1e-12).all())  # both floors hold
+    # tau = 1: P_tau = P, so delta joins eps
+    torch.testing.assert_close(
+        mixture_proposal(scores, epsilon=0.1, kappa="value_excess", natural=natural, defensive_weight=0.3),
+        mixture_proposal(scores, epsilon=0.4, kappa="value_excess", natural=natural))
+    config = ProposalConfig.one_deviation(5, excess_ratio=1.5, defensive_weight=0.3, defensive_temperature=0.2)
+    many = torch.rand(6, 9, generator=torch.Generator().manual_seed(0))
+    fused = draw_uniform_natural(many, config, episode_log_weight=torch.zeros(6),
+                                 generator=torch.Generator().manual_seed(3))  # uniform P: P_tau = P, same q
+    q_rows = config.proposal(many)
+    torch.testing.assert_close(fused.log_step_weight,
+                               -math.log(9) - q_rows.gather(-1, fused.index[:, None]).squeeze(-1).log())
+    for bad in (-0.1, 0.96, float("nan")):
+        with pytest.raises(ValueError, match="defensive_weight must lie in"):
+            ProposalConfig(epsilon=0.05, kappa="value_excess", defensive_weight=bad)
+    for bad in (0.0, 1.5):
+        with pytest.raises(ValueError, match="defensive_temperature must lie in"):
+            ProposalConfig(epsilon=0.05, kappa="value_excess", defensive_weight=0.2, defensive_temperature=bad)
+    space = PerturbationSpace.grid(3, dims=1)
+    with pytest.raises(ValueError, match="defensive_weight"):
+        TwoStageProposal(space, CellPartition.from_grid(space, (1,)), ProposalConfig(epsilon=0.1,
+                                                                                     defensive_weight=0.2))
+
+
+def test_defensive_component_keeps_failures_the_value_underrates_weighed_low():
+    """With ``V`` blind to the rare 6-jump on odd levels, those failures weigh ``~1 / eps`` without the
+    defensive ``P_tau`` and ``~H P / (delta P_tau)`` with it; both stay unbiased (60 seeded replications)."""
+    value, fail_at = shock_chain_value()
+    mu = float(fail_at[0, START])
+    blind = value.clone()
+    odd = torch.arange(LEVEL + 1) % 2 == 1
+    blind[:, odd, 3] = blind[:, odd, 1]  # on odd levels V takes the 6-jump for a harmless 0-step
+    relative_variance = {}
+    for delta in (0.0, 0.4):
+        proposal = ProposalConfig.one_deviation(HORIZON, epsilon=0.05, defensive_weight=delta,
+                                                defensive_temperature=0.1)
+        replications = np.array([float((lambda f, w: (w.exp() * f).mean())(*run_shock_chain(400, proposal, blind,
+                                                                                             seed=seed)))
+                                 for seed in range(60)])
+        z = (replications.mean() - mu) / (replications.std(ddof=1) / math.sqrt(len(replications)))
+        assert abs(z) < 4, (delta, replications.mean(), mu)
+        failed, log_w = run_shock_chain(20000, proposal, blind, seed=2000)
+        relative_variance[delta] = float((log_w.exp() * failed).double().var()) / mu**2
+    # measured at seed 2000: 87 without, 34 with (Monte Carlo ~186)
+    assert relative_variance[0.4] < relative_variance[0.0] / 2, relative_variance
+
+
 def test_one_deviation_config_and_sampler_checks():
     for bad in (0, 2.5, True, -3):
         with pytest.raises(ValueError, match="deviation_steps"):
@@ -268,7 +327,11 @@ class _ShockChainEnv(EnvBase):
         pass
 
 
-def test_one_deviation_through_the_transform_is_unbiased_on_the_exact_shock_chain():
+@pytest.mark.parametrize("proposal", [ProposalConfig.one_deviation(HORIZON),
+                                      ProposalConfig.one_deviation(HORIZON, excess_ratio=1.5, defensive_weight=0.3,
+                                                                   defensive_temperature=0.2)],
+                         ids=["plain", "defensive"])
+def test_one_deviation_through_the_transform_is_unbiased_on_the_exact_shock_chain(proposal):
     """CriticalPerturbation + ApplyPerturbation + partial resets + run_episodes, against the exact rate."""
     from torchrl.envs import TransformedEnv
 
@@ -280,8 +343,7 @@ def test_one_deviation_through_the_transform_is_unbiased_on_the_exact_shock_chai
     estimates = []
     for rep in range(120):  # 60,000 episodes: measured -0.45% (z = -0.75) at 350,000, +0.4% at 150,000
         env = TransformedEnv(TransformedEnv(_ShockChainEnv(500), ApplyPerturbation(_JumpApplier(), space)),
-                             CriticalPerturbation(space, _ExactShockValue(), proposal=ProposalConfig.one_deviation(
-                                 HORIZON), seed=rep))
+                             CriticalPerturbation(space, _ExactShockValue(), proposal=proposal, seed=rep))
         episodes = run_episodes(env, lambda td: td.set("action", torch.zeros(*td.batch_size, 1)),
                                 max_steps=HORIZON + 5)
         estimates.append(float((episodes.log_weight.exp() * episodes.failed).mean()))

@@ -112,14 +112,17 @@ def test_tiny_reference_run_writes_resumable_json(tmp_path):
 def test_variance_audit_ratios_are_the_mixture_proposal_over_p():
     import go2_is_variance_audit as audit
 
-    from torchrl_crit.core.proposal import mixture_proposal
-
     natural = torch.tensor([0.5, 0.3, 0.1, 0.1], dtype=torch.float64)  # two flat bumps, two obstacles
     values = torch.tensor([0.01, 0.01, 0.5, 0.02], dtype=torch.float64)
     flats = torch.tensor([0, 1])
-    q = mixture_proposal(values, epsilon=0.1, kappa="value_excess", natural=natural, excess_ratio=2.0)
+    # U = 0.06, (V - 2 U)_+ only at the obstacle 2 -> shaped (0, 0, 1, 0); q = 0.9 shaped + 0.1 P
     at_obstacle, flat = audit.ratios(values, natural, 2, flats, eps=0.1, rho=2.0)
-    assert at_obstacle == pytest.approx(float(q[2] / natural[2]))
-    assert flat == pytest.approx(float(q[:2].sum() / natural[:2].sum()))
+    assert (at_obstacle, flat) == pytest.approx(((0.9 + 0.01) / 0.1, 0.1))
+    # delta 0.3 of P^0.5 / sum: q = 0.6 shaped + 0.1 P + 0.3 sqrt(P) / 1.8873
+    tempered = natural.sqrt() / natural.sqrt().sum()
+    at_obstacle, flat = audit.ratios(values, natural, 2, flats, eps=0.1, rho=2.0, delta=0.3, tau=0.5)
+    assert at_obstacle == pytest.approx((0.6 + 0.01 + 0.3 * float(tempered[2])) / 0.1)
+    assert flat == pytest.approx((0.1 * 0.8 + 0.3 * float(tempered[:2].sum())) / 0.8)
+    assert (at_obstacle, flat) == pytest.approx((6.6026, 0.34933), abs=1e-4)
     # V flat everywhere: no excess, q = P
     assert audit.ratios(torch.full((4,), 0.1, dtype=torch.float64), natural, 2, flats, eps=0.1, rho=1.0) == (1.0, 1.0)

@@ -61,6 +61,8 @@ def test_bad_settings_stop_before_anything_runs(tmp_path, capsys, override, mess
     ("+evaluation.typo=1", "evaluation.typo: Key 'typo' not in 'EvaluationSchema'"),
     ("evaluation.batch=0", "evaluation.batch=0: must be a whole number >= 1"),
     ("evaluation.rel_half_width=0", "evaluation.rel_half_width=0.0: must be > 0"),
+    ("evaluation.min_episodes=200000", "evaluation.min_episodes=200000 exceeds evaluation.max_episodes"),
+    ("+evaluation.proposal.defensive_weight=0.99", "defensive_weight must lie in [0, 1 - epsilon]"),
     ("evaluation.proposal.kappa=nope", "evaluation.proposal: kappa must be one of"),
     ("+evaluation.fit.typo=1", "evaluation.fit has unknown keys ['typo']"),
     ("eval.reference=no_such.json", "eval.reference='no_such.json': no file"),

@@ -230,6 +230,36 @@ def test_sequential_failure_rate_stops_and_covers():
         SequentialFailureRate(rel_half_width=-0.1)
 
 
+def test_min_episodes_keeps_the_rule_from_stopping_before_the_rare_heavy_failures():
+    """W F = 0.016 in half the episodes (0.008 of mu = 0.01) and 1 in 0.2% (the other 0.002: rare failures a
+    proposal underrates): the rule stops at ~100 episodes, mostly before any heavy one, and its CIs miss;
+    a pilot of 2,000 episodes (relative variance 20.3 -> ~1,950 for 20%) restores the coverage."""
+    rng = np.random.default_rng(0)
+    mu = 0.5 * 0.016 + 0.002 * 1.0
+    coverage, sizes = {}, {}
+    for min_episodes in (0, 2000):
+        covered, n = 0, []
+        for _ in range(300):
+            seq = SequentialFailureRate(rel_half_width=0.2, min_failures=10, min_episodes=min_episodes)
+            while not seq.done:
+                u = rng.random(100)
+                weight = np.where(u < 0.002, 1.0, 0.016)
+                failed = (u < 0.002) | (u > 0.5)
+                seq.update(torch.from_numpy(failed), torch.from_numpy(np.log(weight)))
+            est = seq.estimate()
+            covered += est.low <= mu <= est.high
+            n.append(est.n)
+        coverage[min_episodes], sizes[min_episodes] = covered / 300, np.median(n)
+    assert sizes[0] < 300 and sizes[2000] >= 2000, sizes
+    # measured at seed 0: 0.50 without (median stop 100-200 episodes), 0.90 with the pilot (skewness keeps it
+    # below 0.95 at 2,000 episodes)
+    assert coverage[0] <= 0.6 and coverage[2000] >= 0.85, coverage
+    with pytest.raises(ValueError, match="min_episodes must be an int >= 0"):
+        SequentialFailureRate(min_episodes=-1)
+    with pytest.raises(ValueError, match="exceeds max_episodes"):
+        SequentialFailureRate(min_episodes=500, max_episodes=100)
+
+
 # -- the pendulum domain and the evaluator (TorchRL) ------------------------------------------
 @pytest.fixture(scope="module")
 def domain():

@@ -381,12 +381,15 @@ class SequentialFailureRate:
 
         \hat\mu_n = \tfrac1n \textstyle\sum_i W_i F_i, \qquad
         \hat\mu_n \pm z\, s_n / \sqrt{n}, \qquad
-        \text{stop once } z\, s_n / \sqrt{n} \le d\, \hat\mu_n \text{ and } \textstyle\sum F_i \ge f_{\min}
+        \text{stop once } z\, s_n / \sqrt{n} \le d\, \hat\mu_n,\ \textstyle\sum F_i \ge f_{\min}
+        \text{ and } n \ge n_{\min}
 
     (``s_n`` the sample standard deviation of ``W F``; the interval is clipped to ``[0, 1]``).
     Stopping on the estimate's own half-width biases coverage a little low when few failures
-    carry most of the weight; ``min_failures`` guards against stopping on a lucky early batch.
-    No correction is applied: ``benchmarks/is_efficiency.py`` measures the coverage it gets.
+    carry most of the weight; ``min_failures`` guards against stopping on a lucky early batch, and
+    ``min_episodes`` against stopping before the rare heavy-weight failures had a chance to appear
+    (a pilot budget set beforehand; Go2 flat_obstacles: stopping at 380-800 episodes averaged 6% low,
+    1,200 fixed episodes 1% low, benchmarks/README.md). No correction is applied: ``benchmarks/is_efficiency.py`` measures the coverage it gets.
     Below ``min_failures`` failures (a run the episode cap stopped) the normal interval is not
     trusted: :meth:`estimate` gives the mid-p gamma interval (:func:`gamma_midp_interval`) instead
     (one failure in 160 unit-weight episodes: normal ``[0, 1.85%]``, gamma ``[0.03%, 3.08%]``).
@@ -396,6 +399,7 @@ class SequentialFailureRate:
         confidence: confidence level of the normal interval.
         min_failures: failures required before the rule may stop.
         max_episodes: stop after this many episodes whatever the half-width.
+        min_episodes: episodes required before the rule may stop (0: none; ``max_episodes`` still stops).
 
     Examples:
         >>> seq = SequentialFailureRate(rel_half_width=0.5, min_failures=2)
@@ -405,7 +409,7 @@ class SequentialFailureRate:
     """
 
     def __init__(self, *, rel_half_width: float = 0.2, confidence: float = 0.95, min_failures: int = 10,
-                 max_episodes: int | None = None) -> None:
+                 max_episodes: int | None = None, min_episodes: int = 0) -> None:
         if not (isinstance(rel_half_width, int | float) and math.isfinite(rel_half_width) and rel_half_width > 0):
             raise ValueError(f"rel_half_width must be a positive number (e.g. 0.2 for +-20%), got {rel_half_width!r}")
         if not 0.0 < confidence < 1.0:
@@ -414,6 +418,12 @@ class SequentialFailureRate:
             raise ValueError(f"min_failures must be >= 1, got {min_failures}")
         if max_episodes is not None and max_episodes < 1:
             raise ValueError(f"max_episodes must be >= 1 or None, got {max_episodes}")
+        if isinstance(min_episodes, bool) or not isinstance(min_episodes, int) or min_episodes < 0:
+            raise ValueError(f"min_episodes must be an int >= 0 (episodes before the rule may stop), got {min_episodes!r}")
+        if max_episodes is not None and min_episodes > max_episodes:
+            raise ValueError(f"min_episodes ({min_episodes}) exceeds max_episodes ({max_episodes}): the cap would "
+                             "stop every run first; lower min_episodes or raise max_episodes")
+        self.min_episodes = int(min_episodes)
         self.rel_half_width = float(rel_half_width)
         self.confidence = float(confidence)
         self.min_failures = int(min_failures)
@@ -455,8 +465,9 @@ class SequentialFailureRate:
 
     @property
     def target_reached(self) -> bool:
-        """Whether the relative half-width target is met with at least ``min_failures`` failures."""
-        return self.n_failures >= self.min_failures and self.half_width <= self.rel_half_width * self.rate
+        """Whether the relative half-width target is met with ``min_failures`` failures and ``min_episodes`` episodes."""
+        return (self.n >= self.min_episodes and self.n_failures >= self.min_failures
+                and self.half_width <= self.rel_half_width * self.rate)
 
     @property
     def done(self) -> bool:

@@ -8,6 +8,14 @@ natural distribution ``P`` so that every candidate keeps probability at least ``
     q(s) = (1 - \epsilon) \frac{\kappa(C(s))}{\sum_{s'} \kappa(C(s'))} + \epsilon P(s),
     \qquad \kappa(C) \in \{C, \exp(\beta C)\}.
 
+An optional defensive component (not in the paper) moves a share ``delta`` of the shaped mass to the
+tempered natural distribution :math:`P_\tau \propto P^\tau` (``tau < 1`` flattens ``P``, so rare
+candidates the criticality underrates are still drawn often; Hesterberg 1995, Owen & Zhou 2000):
+
+.. math::
+
+    q = (1 - \epsilon - \delta)\,\frac{\kappa(C)}{\sum \kappa(C)} + \epsilon P + \delta P_\tau .
+
 A draw returns the chosen index beside its log step weight ``log P(s) - log q(s)``; the
 episode weight ``W = prod_t w_t`` is carried as ``log W`` (products over hundreds of steps
 underflow) and the cumulative-weight guard switches the rest of an episode to ``P`` once
@@ -74,6 +82,18 @@ def _check_excess_ratio(excess_ratio: Any, kappa: str) -> float:
     if excess_ratio != 1.0 and kappa != "value_excess":
         raise ValueError(f"excess_ratio only applies to kappa='value_excess'; leave it 1.0 with {kappa!r}")
     return excess_ratio
+
+
+def _check_defensive(defensive_weight: Any, defensive_temperature: Any, epsilon: float) -> tuple[float, float]:
+    defensive_weight = _real_scalar("defensive_weight", defensive_weight)
+    defensive_temperature = _real_scalar("defensive_temperature", defensive_temperature)
+    if not 0.0 <= defensive_weight <= 1.0 - epsilon:
+        raise ValueError(f"defensive_weight must lie in [0, 1 - epsilon] = [0, {1.0 - epsilon:.6g}] (the share of q "
+                         f"given to P^tau; epsilon + defensive_weight <= 1), got {defensive_weight}")
+    if not 0.0 < defensive_temperature <= 1.0:
+        raise ValueError(f"defensive_temperature must lie in (0, 1] (P^tau: 1 is P itself, smaller flattens it; 0 "
+                         f"would draw candidates outside P's support), got {defensive_temperature}")
+    return defensive_weight, defensive_temperature
 
 
 def _check_beta(beta: Any) -> float:
@@ -146,12 +166,15 @@ def mixture_proposal(
     gate_threshold: float | None = None,
     gate_ratio: float | None = None,
     excess_ratio: float = 1.0,
+    defensive_weight: float = 0.0,
+    defensive_temperature: float = 1.0,
 ) -> torch.Tensor:
     r"""Epsilon-mixture proposal ``q`` over the last dim of ``scores``.
 
     .. math::
 
-        q = (1-\epsilon)\,\kappa(C)/\textstyle\sum_K \kappa(C) + \epsilon P
+        q = (1-\epsilon-\delta)\,\kappa(C)/\textstyle\sum_K \kappa(C) + \epsilon P + \delta P_\tau,
+        \qquad P_\tau = P^\tau / \textstyle\sum_K P^\tau
 
     With ``gate_threshold`` set (ManiSkill: 0.5), rows whose ``max C <= gate_threshold`` get
     ``q = P`` (the paper's wrapper samples uniformly unless some candidate is critical). With
@@ -172,6 +195,11 @@ def mixture_proposal(
             candidates that raise the failure value to ``rho`` times the state's mean draw ``q``'s
             mass (``rho > 1`` keeps a learned ``V``'s noise on the common harmless candidates, each
             ``P``-weighted, from outweighing rare decisive ones).
+        defensive_weight: ``delta``, the share of ``q`` given to the tempered ``P_tau`` (default 0:
+            none). It keeps rare candidates that the criticality underrates drawn at ``delta P_tau``;
+            ``epsilon + delta <= 1``.
+        defensive_temperature: ``tau`` in ``(0, 1]`` of ``P_tau ~ P^tau`` (1: ``P`` itself; under a
+            uniform ``P``, ``P_tau = P`` for every ``tau``).
 
     Returns:
         ``q`` as a float64 tensor of the shape of ``scores``; every entry is ``>= eps * P``.
@@ -188,6 +216,7 @@ def mixture_proposal(
     epsilon = _check_epsilon(epsilon)
     beta = _check_beta(beta)
     excess_ratio = _check_excess_ratio(excess_ratio, kappa)
+    defensive_weight, defensive_temperature = _check_defensive(defensive_weight, defensive_temperature, epsilon)
     _check_scores(scores)
     if kappa not in KAPPAS:
         raise ValueError(f"kappa must be one of {KAPPAS}, got {kappa!r}")
@@ -219,7 +248,10 @@ def mixture_proposal(
         expected = (scores64 * natural_q).sum(-1)  # U(s) = sum_a P(a) V(s, a)
         gated = scores64.amax(-1) <= gate_ratio * expected
         use_natural = gated if use_natural is None else use_natural | gated
-    q = (1.0 - epsilon) * shaped + epsilon * natural_q
+    q = (1.0 - epsilon - defensive_weight) * shaped + epsilon * natural_q
+    if defensive_weight > 0:
+        tempered = natural_q ** defensive_temperature  # P^tau (0 where P = 0: tau > 0)
+        q = q + defensive_weight * tempered / tempered.sum(-1, keepdim=True)
     if use_natural is None:
         return q
     return torch.where(use_natural.unsqueeze(-1), natural_q, q)
@@ -337,10 +369,14 @@ class ProposalConfig:
             the module's note).
         excess_ratio: ``rho >= 1`` of ``kappa="value_excess"`` (``P (V - rho U)_+``; not in the
             paper): 1 is the plain excess.
+        defensive_weight: ``delta``, the share of ``q`` drawn from the tempered ``P_tau ~ P^tau``
+            (not in the paper; 0: none): rare candidates the criticality underrates keep
+            ``q >= delta P_tau``, so a failure behind one of them is not weighed ``1 / eps``.
+        defensive_temperature: ``tau`` in ``(0, 1]`` of ``P_tau``.
 
     Examples:
         >>> ProposalConfig.maniskill()
-        ProposalConfig(epsilon=0.01, kappa='exp', beta=3.0, gate_threshold=0.5, guard_threshold=0.01, gate_ratio=None, deviation_steps=None, excess_ratio=1.0)
+        ProposalConfig(epsilon=0.01, kappa='exp', beta=3.0, gate_threshold=0.5, guard_threshold=0.01, gate_ratio=None, deviation_steps=None, excess_ratio=1.0, defensive_weight=0.0, defensive_temperature=1.0)
     """
 
     epsilon: float = 0.01
@@ -351,9 +387,13 @@ class ProposalConfig:
     gate_ratio: float | None = None
     deviation_steps: int | None = None
     excess_ratio: float = 1.0
+    defensive_weight: float = 0.0
+    defensive_temperature: float = 1.0
 
     def __post_init__(self) -> None:
         self.epsilon = _check_epsilon(self.epsilon)
+        self.defensive_weight, self.defensive_temperature = _check_defensive(
+            self.defensive_weight, self.defensive_temperature, self.epsilon)
         self.beta = _check_beta(self.beta)
         if self.kappa not in KAPPAS:
             raise ValueError(f"kappa must be one of {KAPPAS}, got {self.kappa!r}")
@@ -396,10 +436,12 @@ class ProposalConfig:
 
     @classmethod
     def one_deviation(cls, steps: int, *, epsilon: float = 0.05, gate_ratio: float | None = None,
-                      excess_ratio: float = 1.0) -> ProposalConfig:
+                      excess_ratio: float = 1.0, defensive_weight: float = 0.0,
+                      defensive_temperature: float = 1.0) -> ProposalConfig:
         """One deviation per episode among its first ``steps`` draws, shaped ``P (V - rho U)_+`` (eps 0.05, no gate)."""
         return cls(epsilon=epsilon, kappa="value_excess", gate_ratio=gate_ratio, deviation_steps=steps,
-                   excess_ratio=excess_ratio)
+                   excess_ratio=excess_ratio, defensive_weight=defensive_weight,
+                   defensive_temperature=defensive_temperature)
 
     @classmethod
     def uniform(cls) -> ProposalConfig:
@@ -432,6 +474,8 @@ class ProposalConfig:
             gate_threshold=self.gate_threshold,
             gate_ratio=self.gate_ratio,
             excess_ratio=self.excess_ratio,
+            defensive_weight=self.defensive_weight,
+            defensive_temperature=self.defensive_temperature,
         )
         if episode_log_weight is None or self.guard_threshold is None:
             return q
@@ -527,7 +571,9 @@ def draw_uniform_natural(
         to_natural = to_natural | (scores64.amax(-1) <= config.gate_ratio * scores64.mean(-1))  # E_P[C], P uniform
     if config.guard_threshold is not None:
         to_natural = to_natural | guard_active(episode_log_weight.reshape(-1).to(torch.float64), config.guard_threshold)
-    eps = torch.full((rows,), config.epsilon, dtype=torch.float64).masked_fill(to_natural, 1.0).unsqueeze(-1)
+    # uniform P: P_tau = P for every tau, so q = (1 - eps - delta) shaped + (eps + delta) P
+    eps = torch.full((rows,), config.epsilon + config.defensive_weight,
+                     dtype=torch.float64).masked_fill(to_natural, 1.0).unsqueeze(-1)
     ramp = torch.arange(1, num_candidates + 1, dtype=torch.float64) / num_candidates  # cumulative P
     cdf = (1.0 - eps) * shaped.cumsum(-1) + eps * ramp
     index = inverse_cdf_sample(cdf, generator=generator).squeeze(-1)

@@ -155,10 +155,10 @@ class TwoStageProposal:
         self.partition = partition
         self.config = config if config is not None else ProposalConfig()
         if self.config.kappa in ("value", "value_excess") or self.config.gate_ratio is not None \
-                or self.config.deviation_steps is not None:
+                or self.config.deviation_steps is not None or self.config.defensive_weight > 0:
             raise ValueError(
-                "the two-stage proposal takes kappa 'identity' or 'exp' without gate_ratio or deviation_steps; "
-                "draw value and one-deviation proposals single-stage (partition=None)"
+                "the two-stage proposal takes kappa 'identity' or 'exp' without gate_ratio, deviation_steps or "
+                "defensive_weight; draw value, one-deviation and defensive proposals single-stage (partition=None)"
             )
         self.cell_config = (
             self.config if cell_epsilon is None else ProposalConfig(

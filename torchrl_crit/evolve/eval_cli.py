@@ -134,7 +134,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         result = evaluate_failure_rate(
             make_env, policy, criticality, proposal, rel_half_width=float(evaluation.rel_half_width),
             confidence=float(evaluation.confidence), min_failures=int(evaluation.min_failures),
-            max_episodes=int(evaluation.max_episodes), seed=args.seed + 1000, **common)
+            max_episodes=int(evaluation.max_episodes), min_episodes=int(evaluation.get("min_episodes", 0)),
+            seed=args.seed + 1000, **common)
     out = {"recipe": _shown(recipe_dir), "overrides": list(args.overrides),
            "policy": _shown(args.policy or recipe_dir / cfg.env.baseline), "method": "mc" if args.mc else "is",
            **result.as_dict(), "fit": fit_info, "total_episodes": result.episodes + fit_info["episodes"],

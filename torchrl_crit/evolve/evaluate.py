@@ -231,6 +231,7 @@ def evaluate_failure_rate(
     confidence: float = 0.95,
     min_failures: int = 10,
     max_episodes: int = 100_000,
+    min_episodes: int = 0,
     max_steps: int = 1000,
     seed: int = 0,
     progress: bool = True,
@@ -239,7 +240,7 @@ def evaluate_failure_rate(
 
     Episodes are drawn from the value proposal of ``criticality`` (or from ``P`` when it is None)
     in batches of the env's batch size, until :math:`z s_n / \sqrt n \le d \hat\mu_n` with at
-    least ``min_failures`` failures, or ``max_episodes``.
+    least ``min_failures`` failures and ``min_episodes`` episodes, or ``max_episodes``.
 
     Args:
         make_env: ``seed -> env`` with an :class:`~torchrl_crit.envs.transforms.ApplyPerturbation` (and a
@@ -254,6 +255,7 @@ def evaluate_failure_rate(
         confidence: CI level.
         min_failures: failures needed before stopping.
         max_episodes: episode cap.
+        min_episodes: episodes before the rule may stop (a pilot budget; 0: none).
         max_steps: steps per rollout (at least the horizon).
         seed: seed of the env and of the draws.
         progress: a tqdm bar with the estimate, CI and ESS.
@@ -274,7 +276,8 @@ def evaluate_failure_rate(
         (200, 'half_width', True)
     """
     sequential = SequentialFailureRate(rel_half_width=rel_half_width, confidence=confidence,
-                                       min_failures=min_failures, max_episodes=max_episodes)
+                                       min_failures=min_failures, max_episodes=max_episodes,
+                                       min_episodes=min_episodes)
     proposal = proposal if proposal is not None else ProposalConfig.value()
     env, transform = _wrap(make_env(seed), space, criticality, proposal, in_keys=in_keys, seed=seed)
     bar = tqdm(total=max_episodes, desc="IS evaluation" if criticality is not None else "MC evaluation",

@@ -373,6 +373,7 @@ class Evolve:
                 self._evaluation_env, policy, value, self.evaluation_proposal,
                 rel_half_width=float(evaluation.rel_half_width), confidence=float(evaluation.confidence),
                 min_failures=int(evaluation.min_failures), max_episodes=int(max_episodes),
+                min_episodes=min(int(evaluation.get("min_episodes", 0)), int(max_episodes)),  # a smaller cap wins
                 in_keys=self.domain.crit_state_keys, space=self.domain.space, seed=seed, progress=self.progress)
         out = result.as_dict()
         out.pop("batches")

@@ -104,6 +104,7 @@ class EvaluationSchema:
     confidence: float = 0.95
     min_failures: int = 10
     max_episodes: int = 100_000
+    min_episodes: int = 0  # episodes before the rule may stop (a pilot budget set beforehand; 0: none)
     batch: int = 100
     hidden: list[int] | None = None
     proposal: dict[str, Any] = field(default_factory=dict)
@@ -116,6 +117,10 @@ class EvaluationSchema:
             raise RecipeConfigError(f"evaluation.confidence={self.confidence}: must lie in (0, 1)")
         _whole("evaluation.min_failures", self.min_failures, 0)
         _whole("evaluation.max_episodes", self.max_episodes, 1)
+        _whole("evaluation.min_episodes", self.min_episodes, 0)
+        if self.min_episodes > self.max_episodes:
+            raise RecipeConfigError(f"evaluation.min_episodes={self.min_episodes} exceeds evaluation.max_episodes="
+                                    f"{self.max_episodes}: the cap would stop every run first")
         _whole("evaluation.batch", self.batch, 1)
 
 

@@ -12,6 +12,7 @@ rel_half_width: 0.2         # stop at a 20% relative CI half-width
 confidence: 0.95
 min_failures: 10
 max_episodes: 20000
+min_episodes: 0             # episodes before the rule may stop (0: none; flat_obstacles: 1200, benchmarks/README.md)
 hidden: [64, 64]            # the value model (56 -> 64 -> 64 -> 2), as value.yaml
 batch: 20                   # episodes per batch: a SerialEnv of 20 Go2 envs, scored in one call
 proposal:                   # the evaluation's draws (every step is scored: r_t enters W at every step)
@@ -20,6 +21,8 @@ proposal:                   # the evaluation's draws (every step is scored: r_t 
   gate_ratio: null          # the one deviation is spent wherever its slot falls
   deviation_steps: 40       # the horizon (env.max_steps)
   excess_ratio: 1.0         # P (V - rho U)_+ with rho = 1: the plain excess
+  defensive_weight: 0.0     # delta: q's share drawn from P^tau / sum P^tau, for the rare perturbations V underrates
+  defensive_temperature: 1.0  # tau (1: P itself); perturbation=flat_obstacles: 0.4 and 0.1 (its yaml; benchmarks/README.md)
 fit:                        # as value.yaml at the tail regime's settings (benchmarks/README.md, Go2)
   proxy_episodes: 300
   proxy_temperature: 0.3    # P' ~ P^0.3: large bumps common (the tail regime's proxy)

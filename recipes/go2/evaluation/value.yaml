@@ -7,6 +7,7 @@ rel_half_width: 0.2         # stop at a 20% relative CI half-width
 confidence: 0.95
 min_failures: 10
 max_episodes: 20000
+min_episodes: 0             # episodes before the rule may stop (0: none)
 hidden: [64, 64]            # the value model (56 -> 64 -> 64 -> 2)
 batch: 20                   # episodes per batch: a SerialEnv of 20 Go2 envs, scored in one call
 proposal:                   # single-stage (the value kappa scores all 10^4 bumps: ~10 ms per step)

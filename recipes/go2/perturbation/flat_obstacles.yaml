@@ -4,9 +4,16 @@
 # own ~8e-4 was a fifth of the rate and no proposal reached it; on flat ground the baseline fails 0 of
 # 5,000 episodes (benchmarks/results/go2_flat_mc.json). Not in the paper.
 # Reference: benchmarks/go2_stratified_reference.py (exact stratification by the number of obstacles):
-# 4.52e-3 [4.10e-3, 5.17e-3] from 9,550 episodes (benchmarks/reference/go2_flat_obstacles.json). The
-# one-deviation IS (evaluation.proposal.excess_ratio=3) stops at 20% after 1,120-1,540 episodes with its
-# fit, but 3 of its 5 CIs cover (benchmarks/README.md, "Flat ground with rare obstacles").
+# 4.31e-3 [4.03e-3, 4.84e-3] from 12,550 episodes (benchmarks/reference/go2_flat_obstacles.json).
+# Evaluate with the one-deviation proposal and its defensive share (~5% of the obstacle failures
+# follow obstacles V scores no worse than flat ground; without it they weigh 1 / eps = 20):
+#   crit-eval --recipe go2 perturbation=flat_obstacles evaluation=one_deviation \
+#       evaluation.proposal.excess_ratio=2.0 evaluation.proposal.defensive_weight=0.4 \
+#       evaluation.proposal.defensive_temperature=0.1 [evaluation.min_episodes=1200]
+# It stops at 20% after 1,280-1,700 episodes with its 900-episode fit (13-17x fewer than Monte Carlo's
+# ~22,200) and 4 of 5 CIs cover; with min_episodes=1200 (2,100 with the fit, 10.6x) 5 of 5 cover.
+# Without the defensive share (excess_ratio=3) 3 of 5 covered (benchmarks/README.md, "Flat ground
+# with rare obstacles").
 points_per_dim: 10          # forward, lateral, radius: 10 points each, as the paper
 height_levels: 11           # DEVIATION: 11 height levels (the paper: 10), -0.2 .. 0.2 m by 0.04; level 5 is 0 m
 forward_range: [0.1, 0.8]   # metres ahead of the base (the paper's ranges)

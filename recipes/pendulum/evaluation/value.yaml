@@ -4,6 +4,7 @@ rel_half_width: 0.2         # stop at a 20% relative CI half-width
 confidence: 0.95
 min_failures: 10
 max_episodes: 100000
+min_episodes: 0             # episodes before the rule may stop (0: none)
 batch: 100                  # episodes per batch (stopping checks)
 proposal:
   epsilon: 0.05
