@@ -303,7 +303,8 @@ def demonstration_proposal(
     Args:
         scores: ``C(s0)`` per demo, ``[N]``.
         tasks: task of each demo.
-        proposal: the mixture's ``epsilon`` (uniform floor), ``kappa`` and ``beta``.
+        proposal: the mixture's ``epsilon`` (uniform floor), ``kappa``, ``beta`` and ``defensive_weight``
+            (over demos ``P`` is uniform, so ``P_tau = P``: the defensive share adds to the floor).
         stratify: per-task stratification.
 
     Returns:
@@ -312,7 +313,8 @@ def demonstration_proposal(
     scores = torch.as_tensor(scores, dtype=torch.float64).reshape(-1)
     if len(tasks) != scores.numel():
         raise ValueError(f"{len(tasks)} tasks for {scores.numel()} scores: one task per demonstration")
-    mixture = {"epsilon": proposal.epsilon, "kappa": proposal.kappa, "beta": proposal.beta}
+    mixture = {"epsilon": proposal.epsilon, "kappa": proposal.kappa, "beta": proposal.beta,
+               "defensive_weight": proposal.defensive_weight}
     if not stratify:
         return mixture_proposal(scores, **mixture)
     q = torch.zeros_like(scores)

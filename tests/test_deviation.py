@@ -72,6 +72,15 @@ def run_shock_chain(episodes: int, proposal: ProposalConfig, value: torch.Tensor
     return failed, log_w
 
 
+def replication_z(proposal: ProposalConfig, value: torch.Tensor, mu: float, *, replications: int = 60,
+                  episodes: int = 400) -> tuple[float, float]:
+    """``(z, mean)`` of ``replications`` seeded shock-chain estimates against the exact ``mu``."""
+    estimates = np.array([float((lambda f, w: (w.exp() * f).mean())(*run_shock_chain(episodes, proposal, value,
+                                                                                      seed=seed)))
+                          for seed in range(replications)])
+    return (estimates.mean() - mu) / (estimates.std(ddof=1) / math.sqrt(replications)), float(estimates.mean())
+
+
 def test_one_deviation_of_the_exact_value_is_unbiased_and_beats_monte_carlo():
     value, fail_at = shock_chain_value()
     mu = float(fail_at[0, START])
@@ -79,11 +88,8 @@ def test_one_deviation_of_the_exact_value_is_unbiased_and_beats_monte_carlo():
     estimates = {}
     for kappa in ("value", "value_excess"):
         proposal = ProposalConfig(epsilon=0.05, kappa=kappa, deviation_steps=HORIZON)
-        replications = np.array([float((lambda f, w: (w.exp() * f).mean())(*run_shock_chain(400, proposal, value,
-                                                                                             seed=seed)))
-                                 for seed in range(60)])
-        z = (replications.mean() - mu) / (replications.std(ddof=1) / math.sqrt(len(replications)))
-        assert abs(z) < 4, (kappa, replications.mean(), mu)
+        z, mean = replication_z(proposal, value, mu)
+        assert abs(z) < 4, (kappa, mean, mu)
         failed, log_w = run_shock_chain(20000, proposal, value, seed=1000)
         per_episode = (log_w.exp() * failed).numpy()
         estimates[kappa] = per_episode.var() / mu**2
@@ -222,11 +228,8 @@ def test_defensive_component_keeps_failures_the_value_underrates_weighed_low():
     for delta in (0.0, 0.4):
         proposal = ProposalConfig.one_deviation(HORIZON, epsilon=0.05, defensive_weight=delta,
                                                 defensive_temperature=0.1)
-        replications = np.array([float((lambda f, w: (w.exp() * f).mean())(*run_shock_chain(400, proposal, blind,
-                                                                                             seed=seed)))
-                                 for seed in range(60)])
-        z = (replications.mean() - mu) / (replications.std(ddof=1) / math.sqrt(len(replications)))
-        assert abs(z) < 4, (delta, replications.mean(), mu)
+        z, mean = replication_z(proposal, blind, mu)
+        assert abs(z) < 4, (delta, mean, mu)
         failed, log_w = run_shock_chain(20000, proposal, blind, seed=2000)
         relative_variance[delta] = float((log_w.exp() * failed).double().var()) / mu**2
     # measured at seed 2000: 87 without, 34 with (Monte Carlo ~186)

@@ -109,6 +109,9 @@ def test_q_matches_formula_with_stratification():
     torch.testing.assert_close(q, torch.cat([expected_a, expected_b]))
     flat = demonstration_proposal(scores, tasks, proposal=ProposalConfig(epsilon=0.2), stratify=False)
     torch.testing.assert_close(flat, 0.2 / 6 + 0.8 * scores / scores.sum())
+    # a defensive share over uniform demos is more floor: 0.1 + 0.1 of P_tau = P
+    defensive = demonstration_proposal(scores, tasks, proposal=ProposalConfig(epsilon=0.1, defensive_weight=0.1))
+    torch.testing.assert_close(defensive, q)
 
 
 def test_selection_frequencies_and_task_shares(dataset):
