@@ -94,12 +94,10 @@ def main(argv: list[str] | None = None) -> dict:
     split = ref.flat_split(domain.space)
     horizon = domain.env_config.max_steps
     scorer = CandidateScorer(load_criticality(args.criticality)[0], domain.space.candidates)
-    settings_grid = {}  # one row per (eps, rho, delta, tau); tau only matters where delta > 0
-    for delta in args.defensive_weights:
-        for tau in (args.defensive_temperatures if delta > 0 else [1.0]):
-            for eps in args.epsilons:
-                for rho in args.rhos:
-                    settings_grid[f"{eps}/{rho}/{delta}/{tau}"] = (eps, rho, delta, tau)
+    settings_grid = {f"{eps}/{rho}/{delta}/{tau}": (eps, rho, delta, tau)  # tau only matters where delta > 0
+                     for delta in args.defensive_weights
+                     for tau in (args.defensive_temperatures if delta > 0 else [1.0])
+                     for eps in args.epsilons for rho in args.rhos}
     natural = domain.space.natural_probs().double()
     episodes = []
     bar = tqdm(total=args.blocks * args.block, desc="K = 1 episodes", disable=args.no_progress)

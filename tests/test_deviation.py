@@ -132,6 +132,16 @@ def test_sample_one_deviation_draws_q_where_deviating_and_p_elsewhere_chi_square
         draw_deviation_slots(3, 0)
 
 
+def assert_fused_draw_matches(scores: torch.Tensor, config: ProposalConfig) -> None:
+    """The uniform-P hot path (:func:`draw_uniform_natural`) weighs each draw by ``config.proposal``'s ``q``."""
+    rows, num_candidates = scores.shape
+    fused = draw_uniform_natural(scores, config, episode_log_weight=torch.zeros(rows),
+                                 generator=torch.Generator().manual_seed(3))
+    q_rows = config.proposal(scores)
+    torch.testing.assert_close(fused.log_step_weight,
+                               -math.log(num_candidates) - q_rows.gather(-1, fused.index[:, None]).squeeze(-1).log())
+
+
 def test_value_excess_kappa_shapes_by_the_excess_over_the_mean():
     scores = torch.tensor([[0.1, 0.2, 0.6], [0.3, 0.3, 0.3]])
     q = mixture_proposal(scores, epsilon=0.1, kappa="value_excess")
@@ -143,11 +153,7 @@ def test_value_excess_kappa_shapes_by_the_excess_over_the_mean():
     # U = 0.05 + 0.05 + 0.15 = 0.25: P (V - U)_+ = (0, 0, 0.0875) -> (0, 0, 1)
     torch.testing.assert_close(q, 0.8 * torch.tensor([[0.0, 0.0, 1.0]], dtype=torch.float64) + 0.2 * natural)
     config = ProposalConfig(epsilon=0.1, kappa="value_excess")
-    fused = draw_uniform_natural(scores, config, episode_log_weight=torch.zeros(2),
-                                 generator=torch.Generator().manual_seed(3))  # the uniform-P hot path: same q
-    q_rows = config.proposal(scores)
-    torch.testing.assert_close(fused.log_step_weight,
-                               -math.log(3) - q_rows.gather(-1, fused.index[:, None]).squeeze(-1).log())
+    assert_fused_draw_matches(scores, config)
 
 
 
@@ -169,11 +175,7 @@ def test_excess_ratio_counts_only_candidates_above_rho_times_the_mean():
     torch.testing.assert_close(q, (0.9 * shaped + 0.1 * natural)[None])
     config = ProposalConfig.one_deviation(5, excess_ratio=3.0)
     scores = torch.rand(6, 9, generator=torch.Generator().manual_seed(0))
-    fused = draw_uniform_natural(scores, config, episode_log_weight=torch.zeros(6),
-                                 generator=torch.Generator().manual_seed(3))  # the uniform-P hot path: same q
-    q_rows = config.proposal(scores)
-    torch.testing.assert_close(fused.log_step_weight,
-                               -math.log(9) - q_rows.gather(-1, fused.index[:, None]).squeeze(-1).log())
+    assert_fused_draw_matches(scores, config)
     for bad in (0.5, float("inf"), float("nan")):
         with pytest.raises(ValueError, match="excess_ratio must be a finite number >= 1"):
             ProposalConfig(epsilon=0.1, kappa="value_excess", excess_ratio=bad)
@@ -199,11 +201,7 @@ def test_defensive_component_concrete_values_and_checks():
         mixture_proposal(scores, epsilon=0.4, kappa="value_excess", natural=natural))
     config = ProposalConfig.one_deviation(5, excess_ratio=1.5, defensive_weight=0.3, defensive_temperature=0.2)
     many = torch.rand(6, 9, generator=torch.Generator().manual_seed(0))
-    fused = draw_uniform_natural(many, config, episode_log_weight=torch.zeros(6),
-                                 generator=torch.Generator().manual_seed(3))  # uniform P: P_tau = P, same q
-    q_rows = config.proposal(many)
-    torch.testing.assert_close(fused.log_step_weight,
-                               -math.log(9) - q_rows.gather(-1, fused.index[:, None]).squeeze(-1).log())
+    assert_fused_draw_matches(many, config)  # uniform P: P_tau = P, same q
     for bad in (-0.1, 0.96, float("nan")):
         with pytest.raises(ValueError, match="defensive_weight must lie in"):
             ProposalConfig(epsilon=0.05, kappa="value_excess", defensive_weight=bad)
