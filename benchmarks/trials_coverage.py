@@ -13,7 +13,7 @@ extra event's weight scaled by 0 / 0.3 / 0.5 / 1 and a Jeffreys-type gamma. Writ
 
 Usage:
     python benchmarks/trials_coverage.py [--reps 300] [--trials 100] [--fit-trials 2000] [--epsilon 0.1] [--seed 0] \\
-        [--out benchmarks/results/trials_coverage.json]
+        [--slip-rate 0.0] [--out benchmarks/results/trials_coverage.json]
 """
 
 from __future__ import annotations
@@ -26,12 +26,16 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def failure_probability(features):
-    """The simulated operator: P(failure | configuration) from the banana's distance to the plate (pixels)."""
+def failure_probability(features, slip_rate: float = 0.0):
+    """The simulated operator: P(failure | configuration) from the banana's distance to the plate (pixels).
+
+    ``slip_rate``: a failure anywhere with this probability besides (a slip that no configuration
+    explains, so ``C`` cannot steer to it: ``p = s + (1 - s) logistic``).
+    """
     import numpy as np
 
     distance = np.hypot(features[:, 2] - features[:, 0], features[:, 3] - features[:, 1])
-    return 1.0 / (1.0 + np.exp(-(distance - 230.0) / 12.0))
+    return slip_rate + (1.0 - slip_rate) / (1.0 + np.exp(-(distance - 230.0) / 12.0))
 
 
 def scaled_midp_interval(values, weights, fraction: float, confidence: float = 0.95) -> tuple[float, float]:
@@ -77,6 +81,8 @@ def main() -> None:
     parser.add_argument("--fit-trials", type=int, default=2000)
     parser.add_argument("--epsilon", type=float, default=0.1, help="mixture weight of P (the paper: 0.1)")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--slip-rate", type=float, default=0.0,
+                        help="the operator also fails anywhere with this probability (default 0: the distance rule only)")
     parser.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results" / "trials_coverage.json")
     args = parser.parse_args()
     import numpy as np
@@ -98,11 +104,11 @@ def main() -> None:
     workspace = Workspace(plate_x=(40, 280), plate_y=(40, 200), banana_x=(40, 280), banana_y=(40, 200),
                           banana_length=60, min_separation=70)
     truth = float(failure_probability(configuration_features(
-        workspace, sample_candidates(workspace, 200_000, seed=args.seed + 99))).mean())
+        workspace, sample_candidates(workspace, 200_000, seed=args.seed + 99)), args.slip_rate).mean())
     rng = np.random.default_rng(args.seed)
     fit_configs = sample_candidates(workspace, args.fit_trials, seed=args.seed + 7)
     fit_features = configuration_features(workspace, fit_configs)
-    fit_failed = rng.random(args.fit_trials) < failure_probability(fit_features)
+    fit_failed = rng.random(args.fit_trials) < failure_probability(fit_features, args.slip_rate)
     model = make_criticality_model("real_robot")
     config = dataclasses.replace(get_preset("real_robot").fit, progress=False)
     start = time.perf_counter()
@@ -119,7 +125,7 @@ def main() -> None:
                              seed=args.seed * 100_000 + rep)
             features = plan.table[[c for c in plan.table if c.startswith("f_")]].to_numpy()
             failed = np.random.default_rng([args.seed, rep, arm == "guided"]).random(len(features)) \
-                < failure_probability(features)
+                < failure_probability(features, args.slip_rate)
             outcomes = outcomes_from_flags(plan, failed)
             if arm == "guided":  # per-trial W 1_f and W, for the interval variants below
                 weights = plan.table["w"].to_numpy(float)
@@ -148,7 +154,8 @@ def main() -> None:
     record = {"what": "coverage of the truth and CI width of crit-trials' estimate vs uniform trials, simulated operator",
               "truth": truth, "reps": args.reps, "trials": args.trials, "fit_trials": args.fit_trials,
               "fit_failures": int(fit_failed.sum()), "fit_val_metrics": fitted.val_metrics,
-              "fit_seconds": fit_seconds, "epsilon": args.epsilon, "seed": args.seed, "arms": summary,
+              "fit_seconds": fit_seconds, "epsilon": args.epsilon, "seed": args.seed, "slip_rate": args.slip_rate,
+              "arms": summary,
               "guided_interval_variants": variant_summary}
     atomic_write_json(args.out, record)
     print({arm: {k: round(v, 4) for k, v in s.items()} for arm, s in summary.items()}, "truth", round(truth, 4))

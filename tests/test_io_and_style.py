@@ -1,14 +1,16 @@
 """Atomic writes leave nothing half-written; the package's docstrings pass one checked format."""
 
 import json
+import os
 import shutil
+import stat
 import subprocess
 import sys
 from pathlib import Path
 
 import pytest
 
-from torchrl_crit.core.io import atomic_write_json, atomic_write_text
+from torchrl_crit.core.io import atomic_torch_save, atomic_write_json, atomic_write_text
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -26,6 +28,25 @@ def test_failed_write_keeps_old_content_and_no_temp(tmp_path):
         atomic_write_json(target, {"bad": object()})  # not serialisable: fails before writing
     assert target.read_text() == '{"ok": true}'
     assert [p.name for p in tmp_path.iterdir()] == ["results.json"]
+
+
+def test_atomic_writes_get_the_mode_a_plain_open_gives_not_tempfiles_private_one(tmp_path):
+    old_umask = os.umask(0o022)
+    try:
+        plain = tmp_path / "plain.txt"
+        plain.write_text("x")
+        written = [atomic_write_text(tmp_path / "a.md", "x"), atomic_write_json(tmp_path / "b.json", {}),
+                   atomic_torch_save({"w": 1}, tmp_path / "c.pt")]
+        assert {stat.S_IMODE(p.stat().st_mode) for p in written} == {stat.S_IMODE(plain.stat().st_mode)} == {0o644}
+        os.umask(0o077)  # a private umask gives private files
+        assert stat.S_IMODE(atomic_write_text(tmp_path / "d.md", "x").stat().st_mode) == 0o600
+    finally:
+        os.umask(old_umask)
+    kept = tmp_path / "kept.json"
+    kept.write_text("{}")
+    kept.chmod(0o640)
+    atomic_write_json(kept, {"new": 1})  # replacing a file keeps its mode, as open(path, "w") would
+    assert stat.S_IMODE(kept.stat().st_mode) == 0o640 and json.loads(kept.read_text()) == {"new": 1}
 
 
 @pytest.mark.skipif(shutil.which("ruff") is None and not (Path(sys.executable).parent / "ruff").exists(),

@@ -137,7 +137,7 @@ def test_tiny_libero_recipe_end_to_end(tmp_path):
     report = json.loads((out / "report.json").read_text())
     row = report["table"][SUITE]
     assert set(row) == {"base", "random", "finetune", "routed"}
-    assert all(cell["episodes"] == 8 for cell in row.values())
+    assert all(cell["episodes"] == 4 for cell in row.values())  # 2 tasks x eval.states_per_task 2
     assert 0.0 <= report["tau"][SUITE] <= 1.0
     assert (out / "report.png").exists() and "| libero_object |" in (out / "report.md").read_text()
     audits = sorted((out / "pools").glob("*.audit.json"))

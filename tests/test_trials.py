@@ -278,7 +278,7 @@ def test_two_policies_on_one_plan_give_paired_counts_and_a_routing_sweep():
 
 
 @pytest.mark.slow
-def test_crit_trials_cycle_features_fit_plan_record_estimate(tmp_path, monkeypatch):
+def test_crit_trials_cycle_features_fit_plan_record_estimate(tmp_path, monkeypatch, capsys):
     # the whole operator cycle through the CLI: a synthetic recording -> features -> labels from the simulated
     # operator -> fit -> plan -> outcomes of two policies -> estimate (report.md, report.json, routing.png)
     import pandas as pd
@@ -302,6 +302,8 @@ def test_crit_trials_cycle_features_fit_plan_record_estimate(tmp_path, monkeypat
     assert crit_trials(["plan", "--model", str(tmp_path / "crit.pt"), "--workspace", str(tmp_path / "ws.yaml"),
                         "--out", str(plan_dir), "--trials", "30", "--candidates", "2000",
                         "--sheet-format", "png"]) == 0
+    fit_failures = int(failed.sum())  # a few: the plan warns that guided trials may do worse than uniform ones
+    assert f"was fitted on {fit_failures} failures (fewer than --min-fit-failures 50)" in capsys.readouterr().err
     plan = load_plan(plan_dir)
     assert (plan_dir / "sheet.png").exists() and len(plan.table) == 30 and plan.settings["guided"]
     features = plan.table[[c for c in plan.table if c.startswith("f_")]].to_numpy()

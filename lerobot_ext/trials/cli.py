@@ -124,7 +124,14 @@ def _plan(args: argparse.Namespace) -> int:
     if not args.uniform:
         if args.model is None:
             raise SystemExit("crit-trials plan: give --model (a crit-trials fit checkpoint) or --uniform")
-        model, _ = load_criticality(args.model)
+        model, metadata = load_criticality(args.model)
+        fit_failures = metadata.get("failures")
+        if fit_failures is not None and fit_failures < args.min_fit_failures:
+            # measured on the simulated operator (benchmarks/README.md, "Real-robot trials"): C fitted on 6 / 24
+            # failures made the guided estimate's spread 2.4x / 1.15x uniform trials'; 54 failures: 0.79x
+            print(f"crit-trials plan: warning: {args.model} was fitted on {fit_failures} failures (fewer than "
+                  f"--min-fit-failures {args.min_fit_failures}); with so few, guided trials can estimate the failure "
+                  "rate worse than uniform ones. Label more trials and refit, or plan with --uniform", file=sys.stderr)
     plan = draw_plan(model, workspace, num_trials=args.trials, num_candidates=args.candidates,
                      epsilon=args.epsilon, seed=args.seed)
     try:
@@ -260,6 +267,9 @@ def main(argv: list[str] | None = None) -> int:
     plan.add_argument("--epsilon", type=float, default=0.1)
     plan.add_argument("--seed", type=int, default=0)
     plan.add_argument("--sheet-format", choices=("png", "pdf"), default="pdf")
+    plan.add_argument("--min-fit-failures", type=int, default=50,
+                      help="warn when --model was fitted on fewer failures (default 50: below it guided trials were "
+                           "no better than uniform ones on the simulated operator)")
     plan.add_argument("--force", action="store_true", help="replace a plan in --out")
     record = sub.add_parser("record", help="enter outcomes trial by trial (saved after each, resumable)")
     record.add_argument("--plan", type=Path, required=True)

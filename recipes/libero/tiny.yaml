@@ -4,7 +4,7 @@ tasks: [libero_object/0, libero_object/5]   # the scripted expert's tasks (pick 
 output_dir: outputs/libero_tiny
 criticality_epochs: 30          # paper preset: 200
 pool:
-  num_states: 16                # paper: ~1,000 per task (11 train + 5 validation)
+  num_states: 10                # paper: ~1,000 per task (7 train + 3 validation; 16 took 4 min longer in CI)
   validation_fraction: 0.3
 demos:
   root: recipes/libero/baseline_demos   # the 46 expert demos the baseline was trained on (train_baseline.py):
@@ -19,5 +19,5 @@ finetune:
   num_demos: 8                  # paper: ~1,000
   train_args: [--steps=4, --batch_size=8, --num_workers=0, --save_freq=4, --log_freq=2]
 eval:
-  states_per_task: 4            # paper: all 50 official states
+  states_per_task: 2            # paper: all 50 official states
   runs: 1                       # paper: 3

@@ -1,7 +1,9 @@
 """Atomic file writes: write to a temporary file beside the target, then rename.
 
 A crash or a bad input never leaves a half-written checkpoint, manifest or report on disk:
-the target either keeps its old content or holds the complete new one.
+the target either keeps its old content or holds the complete new one. The file gets the
+permissions a plain ``open(path, "w")`` would give it (the old file's where one is replaced, else
+``0o666`` less the umask), not ``tempfile``'s private ``0o600``.
 """
 
 from __future__ import annotations
@@ -27,7 +29,8 @@ def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
         path: the final destination; its parent folder is created if missing.
 
     Yields:
-        A temporary path in the same folder (same filesystem, so the rename is atomic).
+        A temporary path in the same folder (same filesystem, so the rename is atomic). The block
+        writes a file there; on success it takes :func:`_plain_file_mode` before the rename.
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -36,10 +39,21 @@ def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
     tmp_path = Path(tmp)
     try:
         yield tmp_path
+        os.chmod(tmp_path, _plain_file_mode(path))
         os.replace(tmp_path, path)
     finally:
         if tmp_path.exists():
             tmp_path.unlink()
+
+
+def _plain_file_mode(path: Path) -> int:
+    """The mode ``open(path, "w")`` would leave: the existing file's, else ``0o666 & ~umask``."""
+    try:
+        return path.stat().st_mode & 0o7777
+    except FileNotFoundError:
+        umask = os.umask(0)  # the only portable way to read the umask is to set it and put it back
+        os.umask(umask)
+        return 0o666 & ~umask
 
 
 def atomic_write_text(path: str | os.PathLike, text: str) -> Path:
