@@ -617,3 +617,46 @@ def test_crit_eval_rejects_a_policy_of_another_recipe(tmp_path):
     with pytest.raises(SystemExit, match="proxy round had no failure in 20 episodes.*proxy_episodes"):
         main(["--recipe", "pendulum", "--no-progress", "env.push_scale=1.0", "evaluation.fit.proxy_episodes=20",
               "evaluation.batch=20"])
+
+
+def test_the_weak_pendulum_baseline_is_the_reversed_linear_residual_and_fails_10x_more_than_it():
+    """env=weak's baseline (train_baseline.py --kind fast_reversed): its deterministic action is the linear
+    residual reversed beyond |omega| 0.6, and the reversal is its whole weakness: 10^6 exact episodes at the
+    recipe's push give 1,575 failures, the linear residual itself 159, the PD alone 963 (seed 123)."""
+    import importlib.util
+
+    from hydra import compose, initialize_config_dir
+    from tensordict import TensorDict
+    from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+    from torchrl_crit.domains.pendulum import (
+        PendulumConfig,
+        PendulumDomain,
+        monte_carlo_failure_rate,
+    )
+    from torchrl_crit.evolve.cli import recipe_path
+    from torchrl_crit.evolve.schema import validate_recipe_config
+
+    folder = recipe_path("pendulum")
+    with initialize_config_dir(config_dir=str(folder), version_base=None):
+        cfg = compose(config_name="config", overrides=["env=weak"])
+    validate_recipe_config(cfg, folder)
+    spec = importlib.util.spec_from_file_location("pendulum_train_baseline", folder / "train_baseline.py")
+    script = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(script)
+    actor = PendulumDomain().make_actor(tuple(cfg.env.actor_hidden))
+    actor.load_state_dict(torch.load(folder / cfg.env.baseline, weights_only=True)["actor"])
+    box = torch.rand(2000, 2, generator=torch.Generator().manual_seed(0)) * 2 - 1
+    states = box * torch.tensor([0.4, 2.0])  # theta in [-0.4, 0.4], omega in [-2, 2]
+    away = (states[:, 1].abs() - 0.6).abs() > 0.1  # off the smooth switch
+    with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+        action = actor(TensorDict({"observation": states}, [2000]))["action"].reshape(-1)
+        target = script.fast_reversed_residual(states, 0.6)
+        error = (action - target)[away].abs()
+        # measured: mean 0.012, 99th percentile 0.114 (the MLP rounds the clip's kinks); the signs agree
+        assert error.mean() < 0.02 and error.quantile(0.99) < 0.15 and ((action * target)[away] >= 0).float().mean() > 0.99
+        config = PendulumConfig(push_scale=cfg.env.push_scale, tail=cfg.env.tail, horizon=cfg.env.horizon)
+        weak, n = monte_carlo_failure_rate(config, 1_000_000, policy=actor, seed=123)
+        linear, _ = monte_carlo_failure_rate(config, 1_000_000, policy=script.linear_residual, seed=123)
+        pd_alone, _ = monte_carlo_failure_rate(config, 1_000_000, seed=123)
+    assert abs(weak - 1575) <= 60 and abs(linear - 159) <= 15 and abs(pd_alone - 963) <= 40, (weak, linear, pd_alone)
