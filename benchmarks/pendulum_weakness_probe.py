@@ -17,12 +17,7 @@ import argparse
 
 import torch
 
-from torchrl_crit.domains.pendulum import PendulumConfig, monte_carlo_outcomes
-
-
-def linear_residual(observation: torch.Tensor) -> torch.Tensor:
-    """``clip(-10 theta - 4 omega, -1, 1)``."""
-    return (-10.0 * observation[..., 0] - 4.0 * observation[..., 1]).clamp(-1.0, 1.0)
+from torchrl_crit.domains.pendulum import PendulumConfig, linear_residual, monte_carlo_outcomes
 
 
 def _away(o: torch.Tensor) -> torch.Tensor:

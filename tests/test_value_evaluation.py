@@ -632,6 +632,7 @@ def test_the_weak_pendulum_baseline_is_the_reversed_linear_residual_and_fails_10
     from torchrl_crit.domains.pendulum import (
         PendulumConfig,
         PendulumDomain,
+        linear_residual,
         monte_carlo_failure_rate,
     )
     from torchrl_crit.evolve.cli import recipe_path
@@ -656,7 +657,7 @@ def test_the_weak_pendulum_baseline_is_the_reversed_linear_residual_and_fails_10
         # measured: mean 0.012, 99th percentile 0.114 (the MLP rounds the clip's kinks); the signs agree
         assert error.mean() < 0.02 and error.quantile(0.99) < 0.15 and ((action * target)[away] >= 0).float().mean() > 0.99
         config = PendulumConfig(push_scale=cfg.env.push_scale, tail=cfg.env.tail, horizon=cfg.env.horizon)
-        weak, n = monte_carlo_failure_rate(config, 1_000_000, policy=actor, seed=123)
-        linear, _ = monte_carlo_failure_rate(config, 1_000_000, policy=script.linear_residual, seed=123)
+        weak, _ = monte_carlo_failure_rate(config, 1_000_000, policy=actor, seed=123)
+        linear, _ = monte_carlo_failure_rate(config, 1_000_000, policy=linear_residual, seed=123)
         pd_alone, _ = monte_carlo_failure_rate(config, 1_000_000, seed=123)
     assert abs(weak - 1575) <= 60 and abs(linear - 159) <= 15 and abs(pd_alone - 963) <= 40, (weak, linear, pd_alone)

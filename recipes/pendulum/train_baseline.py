@@ -30,15 +30,15 @@ from tensordict import TensorDict
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from torchrl_crit.core.io import atomic_torch_save
-from torchrl_crit.domains.pendulum import PendulumConfig, PendulumDomain, monte_carlo_failure_rate
+from torchrl_crit.domains.pendulum import (
+    PendulumConfig,
+    PendulumDomain,
+    linear_residual,
+    monte_carlo_failure_rate,
+)
 
 HERE = Path(__file__).parent
 OUT = {"pd": HERE / "baseline.pt", "fast_reversed": HERE / "weak_baseline.pt"}
-
-
-def linear_residual(observation: torch.Tensor) -> torch.Tensor:
-    """``clip(-10 theta - 4 omega, -1, 1)``: the best linear residual of a grid search (benchmarks/README.md)."""
-    return (-10.0 * observation[..., 0] - 4.0 * observation[..., 1]).clamp(-1.0, 1.0)
 
 
 def fast_reversed_residual(observation: torch.Tensor, fast_omega: float) -> torch.Tensor:

@@ -50,6 +50,7 @@ __all__ = [
     "PendulumEnv",
     "PendulumPush",
     "find_push_scale",
+    "linear_residual",
     "monte_carlo_failure_rate",
     "monte_carlo_outcomes",
     "pendulum_natural",
@@ -354,6 +355,15 @@ class PendulumEnv(EnvBase):
     def _set_seed(self, seed: int | None) -> None:
         self.generator = torch.Generator().manual_seed(int(seed or 0))
 
+
+
+def linear_residual(observation: torch.Tensor) -> torch.Tensor:
+    """The best linear residual of a grid search, ``a = clip(-10 theta - 4 omega, -1, 1)``, on ``[..., 2]`` observations.
+
+    Exact MC at push 18.92 (10^6 episodes, seed 123): 1.59e-4, against 9.63e-4 for the PD controller
+    alone; ``env=weak``'s baseline is this residual with a local defect (benchmarks/README.md).
+    """
+    return (-10.0 * observation[..., 0] - 4.0 * observation[..., 1]).clamp(-1.0, 1.0)
 
 
 class ResidualPolicyNet(nn.Module):
