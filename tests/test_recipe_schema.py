@@ -131,6 +131,27 @@ def test_a_reference_is_found_for_its_own_regime_only():
     validate_recipe_config(cfg, folder)  # a folder without this regime's reference is not an error
 
 
+@pytest.mark.parametrize("perturbation", ["bump_grid", "rare", "tail", "paper", "obstacles", "flat_obstacles"])
+def test_every_go2_regime_validates_for_crit_evolve(perturbation):
+    """Each shipped Go2 regime composes into a config the loop can run: its guided proposal suits its two-stage cells."""
+    cfg, folder = _go2_config([f"perturbation={perturbation}"])
+    validate_recipe_config(cfg, folder)
+
+
+def test_a_proposal_the_two_stage_draw_refuses_fails_before_anything_runs(tmp_path, capsys):
+    """kappa value with cells_per_dim is refused by the schema, not by the collector after round 0."""
+    from torchrl_crit.evolve.cli import main
+
+    cfg, folder = _go2_config(["perturbation.proposal.kappa=value", "perturbation.proposal.beta=1.0"])
+    with pytest.raises(RecipeConfigError, match="two-stage proposal takes kappa 'identity' or 'exp'.*got kappa 'value'"):
+        validate_recipe_config(cfg, folder)
+    run_dir = tmp_path / "run"
+    with pytest.raises(SystemExit):
+        main(["--recipe", "go2", "--run-dir", str(run_dir), "--no-progress", "perturbation=flat_obstacles",
+              "+perturbation.proposal.defensive_weight=0.4"])
+    assert "defensive_weight 0.4" in capsys.readouterr().err and not run_dir.exists()
+
+
 @pytest.mark.parametrize("overrides, message", [
     (["perturbation.height_range=[-0.1,0.1]"], "perturbation.height_range: reference [-0.05, 0.05], run [-0.1, 0.1]"),
     (["env.terrain.max_steps=30"], "env.terrain.max_steps: reference 40, run 30"),

@@ -661,3 +661,87 @@ def test_the_weak_pendulum_baseline_is_the_reversed_linear_residual_and_fails_10
         linear, _ = monte_carlo_failure_rate(config, 1_000_000, policy=linear_residual, seed=123)
         pd_alone, _ = monte_carlo_failure_rate(config, 1_000_000, seed=123)
     assert abs(weak - 1575) <= 60 and abs(linear - 159) <= 15 and abs(pd_alone - 963) <= 40, (weak, linear, pd_alone)
+
+
+# -- the pendulum's overcurrent trip (env=trip) -------------------------------------------------
+def test_a_motor_held_at_its_limit_trips_after_trip_steps_in_the_env_and_the_truth_alike():
+    """From |theta_0| in [0.45, 0.5] the PD alone is saturated (|20 theta| > 6) yet recovers: no failure without the
+    protection; with trip_steps=3 every episode fails at step 3, upright (|theta| < fail_angle), in the TorchRL env
+    and in monte_carlo_outcomes alike, and the env shows the streak as observation[..., 2] = k / 3."""
+    from torchrl.envs.utils import check_env_specs
+
+    from torchrl_crit.domains.pendulum import PendulumConfig, PendulumDomain, monte_carlo_outcomes
+
+    calm = dict(push_scale=0.0, init_angle=(0.45, 0.5))
+    assert not monte_carlo_outcomes(PendulumConfig(**calm), 2048, seed=0).any()
+    assert monte_carlo_outcomes(PendulumConfig(**calm, trip_steps=3), 2048, seed=0).all()
+    domain = PendulumDomain(PendulumConfig(**calm, trip_steps=3))
+    assert domain.observation_dim == 3 and domain.criticality_input_dim == 6
+    env = domain.make_env(domain.make_criticality_model(), num_envs=4, seed=0)
+    check_env_specs(env)
+    data = env.rollout(10, domain.make_baseline_policy())
+    assert data.shape == (4, 3) and bool(data["next", "terminated"][:, -1].all())
+    torch.testing.assert_close(data["next", "observation"][:, :2, 2], torch.tensor([[1 / 3, 2 / 3]] * 4))
+    assert bool((data["next", "observation"][:, -1, 0].abs() < 0.8).all())  # tripped, not fallen
+    with pytest.raises(ValueError, match="trip_steps must be a whole number >= 0"):
+        PendulumConfig(trip_steps=-1)
+
+
+def test_pendulum_trip_env_matches_the_monte_carlo_truth():
+    from torchrl_crit.domains.pendulum import (
+        PendulumConfig,
+        PendulumDomain,
+        monte_carlo_failure_rate,
+    )
+    from torchrl_crit.evolve.evaluate import evaluate_failure_rate
+
+    domain = PendulumDomain(PendulumConfig(push_scale=20.0, trip_steps=3))
+    failures, n = monte_carlo_failure_rate(domain.config, 200_000, seed=3)
+    truth = failures / n
+    assert 0.02 < truth < 0.5  # trips common here: the check has power
+    result = evaluate_failure_rate(lambda s: domain.make_base_env(s, num_envs=1000), domain.make_baseline_policy(),
+                                   None, max_episodes=3000, rel_half_width=1e-9, seed=5, progress=False)
+    assert abs(result.estimate.rate - truth) < 3.5 * math.sqrt(truth * (1 - truth) / 3000)
+
+
+def test_the_trip_baseline_is_the_linear_residual_blind_to_the_streak_and_easing_off_fixes_it():
+    """env=trip's baseline (train_baseline.py --kind trip_unaware): the linear residual whatever the streak;
+    10^6 exact episodes at the recipe's push give ~1,199 failures (the linear residual itself 1,184), and the
+    residual that eases off (acts against the PD) on the step before a trip 38: the weakness is the trip."""
+    from hydra import compose, initialize_config_dir
+    from tensordict import TensorDict
+    from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+    from torchrl_crit.domains.pendulum import (
+        PendulumConfig,
+        PendulumDomain,
+        linear_residual,
+        monte_carlo_failure_rate,
+    )
+    from torchrl_crit.evolve.cli import recipe_path
+    from torchrl_crit.evolve.schema import validate_recipe_config
+
+    folder = recipe_path("pendulum")
+    with initialize_config_dir(config_dir=str(folder), version_base=None):
+        cfg = compose(config_name="config", overrides=["env=trip"])
+    validate_recipe_config(cfg, folder)
+    config = PendulumConfig(push_scale=cfg.env.push_scale, tail=cfg.env.tail, horizon=cfg.env.horizon,
+                            trip_steps=cfg.env.trip_steps)
+    actor = PendulumDomain(config).make_actor(tuple(cfg.env.actor_hidden))
+    actor.load_state_dict(torch.load(folder / cfg.env.baseline, weights_only=True)["actor"])
+    box = torch.rand(2000, 2, generator=torch.Generator().manual_seed(0)) * 2 - 1
+    streak = torch.randint(0, config.trip_steps, (2000, 1), generator=torch.Generator().manual_seed(1))
+    states = torch.cat([box * torch.tensor([0.3, 1.5]), streak / config.trip_steps], -1)
+
+    def eases_off(observation):
+        last = observation[:, 2] >= (config.trip_steps - 1) / config.trip_steps - 1e-6  # one step from a trip
+        pd = -config.kp * observation[:, 0] - config.kd * observation[:, 1]
+        return torch.where(last, torch.sign(-pd), linear_residual(observation))
+
+    with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+        action = actor(TensorDict({"observation": states}, [2000]))["action"].reshape(-1)
+        error = (action - linear_residual(states)).abs()
+        assert error.mean() < 0.03 and error.quantile(0.99) < 0.2, (error.mean(), error.quantile(0.99))
+        baseline, _ = monte_carlo_failure_rate(config, 1_000_000, policy=actor, seed=123)
+        fixed, _ = monte_carlo_failure_rate(config, 1_000_000, policy=eases_off, seed=123)
+    assert abs(baseline - 1199) <= 60 and abs(fixed - 38) <= 10, (baseline, fixed)

@@ -13,11 +13,15 @@ policy is the residual.
   (a smooth switch over 0.03 rad/s). The actor learns it by regression of its deterministic
   action on states around the upright position (its exploration scale held at the zero-residual
   actor's, so collection explores alike). A policy that undoes the reversal fails ~10x less.
+- ``--kind trip_unaware`` (``trip_baseline.pt``, ``env=trip``): the best linear residual on a
+  motor with an overcurrent protection (``trip_steps`` 5, push 15), blind to the saturation streak
+  it observes: it holds the torque at the limit through a long recovery and trips (1.18e-3, nearly
+  all trips); easing off for the step before a trip fails ~30x less (3.8e-5).
 
 The script prints the exact Monte Carlo failure rate of what it wrote (10^6 episodes, seed 123)
 at ``--push-scale``.
 
-Usage: python recipes/pendulum/train_baseline.py [--kind pd|fast_reversed] [--out PATH]
+Usage: python recipes/pendulum/train_baseline.py [--kind pd|fast_reversed|trip_unaware] [--out PATH]
 """
 
 from __future__ import annotations
@@ -38,7 +42,9 @@ from torchrl_crit.domains.pendulum import (
 )
 
 HERE = Path(__file__).parent
-OUT = {"pd": HERE / "baseline.pt", "fast_reversed": HERE / "weak_baseline.pt"}
+OUT = {"pd": HERE / "baseline.pt", "fast_reversed": HERE / "weak_baseline.pt", "trip_unaware": HERE / "trip_baseline.pt"}
+#: env=trip's settings (recipes/pendulum/env/trip.yaml)
+TRIP = {"push_scale": 15.0, "trip_steps": 5}
 
 
 def fast_reversed_residual(observation: torch.Tensor, fast_omega: float) -> torch.Tensor:
@@ -47,17 +53,25 @@ def fast_reversed_residual(observation: torch.Tensor, fast_omega: float) -> torc
     return linear_residual(observation) * (1.0 - 2.0 * switch)  # +1 below the threshold, -1 above
 
 
-def fit_residual(actor: torch.nn.Module, target, *, steps: int = 4000, batch: int = 4096) -> float:
-    """Regress the actor's deterministic action on ``target`` (exploration scale kept); the last mean squared error."""
+def fit_residual(actor: torch.nn.Module, target, *, steps: int = 4000, batch: int = 4096, trip_steps: int = 0) -> float:
+    """Regress the actor's deterministic action on ``target`` (exploration scale kept); the last mean squared error.
+
+    With ``trip_steps`` the observations carry the saturation streak ``k / trip_steps``, ``k`` uniform
+    over ``0 .. trip_steps - 1`` (the values an episode that has not tripped can show).
+    """
     params = actor.module[0]  # the TensorDictModule writing loc and scale
+    observation_dim = 3 if trip_steps else 2
     with torch.no_grad():
-        scale0 = params(TensorDict({"observation": torch.zeros(1, 2)}, [1]))["scale"]
+        scale0 = params(TensorDict({"observation": torch.zeros(1, observation_dim)}, [1]))["scale"]
     optim = torch.optim.Adam(actor.parameters(), lr=3e-3)
     for step in range(steps):
         half = batch // 2  # half near upright (where episodes live), half over the whole box
         theta = torch.cat([0.15 * torch.randn(half), torch.empty(half).uniform_(-0.9, 0.9)])
         omega = torch.cat([0.8 * torch.randn(half), torch.empty(half).uniform_(-3.0, 3.0)])
         observation = torch.stack([theta, omega], -1)
+        if trip_steps:
+            streak = torch.randint(0, trip_steps, (batch,)).float() / trip_steps
+            observation = torch.cat([observation, streak[:, None]], -1)
         out = params(TensorDict({"observation": observation}, [batch]))
         action = actor.get_dist(out).deterministic_sample.reshape(-1)
         action_error = (action - target(observation)).pow(2).mean()
@@ -78,25 +92,31 @@ def main() -> None:
     parser.add_argument("--out", type=Path, default=None, help="default: baseline.pt / weak_baseline.pt beside this")
     parser.add_argument("--hidden", type=int, nargs="+", default=[32, 32])
     parser.add_argument("--fast-omega", type=float, default=0.6, help="|omega| beyond which the weak residual flips")
-    parser.add_argument("--push-scale", type=float, default=18.92, help="for the printed exact failure rate")
+    parser.add_argument("--push-scale", type=float, default=None,
+                        help="for the printed exact failure rate (default: 18.92; trip_unaware: 15)")
     args = parser.parse_args()
     out = args.out or OUT[args.kind]
+    trip_steps = TRIP["trip_steps"] if args.kind == "trip_unaware" else 0
+    push_scale = args.push_scale or (TRIP["push_scale"] if trip_steps else 18.92)
+    config = PendulumConfig(push_scale=push_scale, trip_steps=trip_steps)
     torch.manual_seed(0)
-    actor = PendulumDomain().make_actor(tuple(args.hidden))
+    actor = PendulumDomain(config).make_actor(tuple(args.hidden))
     if args.kind == "pd":
         with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
             action = actor(TensorDict({"observation": torch.randn(64, 2)}, [64]))["action"]
         if action.abs().max() > 1e-6:
             raise RuntimeError(f"the baseline's residual is not zero (max {action.abs().max():.2e})")
         what = "the PD controller (zero residual)"
-    else:
+    elif args.kind == "fast_reversed":
         error = fit_residual(actor, lambda obs: fast_reversed_residual(obs, args.fast_omega))
         what = f"the linear residual reversed beyond |omega| {args.fast_omega} (regression MSE {error:.1e})"
-    config = PendulumConfig(push_scale=args.push_scale)
+    else:
+        error = fit_residual(actor, linear_residual, trip_steps=trip_steps)
+        what = f"the linear residual, blind to the saturation streak (trip_steps {trip_steps}; regression MSE {error:.1e})"
     with set_exploration_type(ExplorationType.DETERMINISTIC):
         failures, episodes = monte_carlo_failure_rate(config, 1_000_000, policy=actor, seed=123)
     atomic_torch_save({"actor": actor.state_dict(), "hidden": list(args.hidden)}, out)
-    print(f"wrote {out}: {what}; exact failure rate at push {args.push_scale}: {failures / episodes:.3e}")
+    print(f"wrote {out}: {what}; exact failure rate at push {push_scale}: {failures / episodes:.3e}")
 
 
 if __name__ == "__main__":

@@ -76,7 +76,12 @@ from torchrl_crit.core.routing import (
     sweep_routing_threshold,
 )
 from torchrl_crit.core.space import PerturbationSpace, cartesian_grid
-from torchrl_crit.core.two_stage import CellPartition, TwoStageDraw, TwoStageProposal
+from torchrl_crit.core.two_stage import (
+    CellPartition,
+    TwoStageDraw,
+    TwoStageProposal,
+    check_two_stage_config,
+)
 from torchrl_crit.core.weights import (
     accumulate_log_weight,
     effective_sample_size,
@@ -111,6 +116,7 @@ __all__ = [
     "ValueTrainingSet",
     "TwoStageDraw",
     "TwoStageProposal",
+    "check_two_stage_config",
     "accumulate_log_weight",
     "build_criticality_model",
     "calibration_table",

@@ -39,7 +39,7 @@ from torchrl_crit.core.proposal import (
 )
 from torchrl_crit.core.space import PerturbationSpace
 
-__all__ = ["CellPartition", "TwoStageDraw", "TwoStageProposal"]
+__all__ = ["CellPartition", "TwoStageDraw", "TwoStageProposal", "check_two_stage_config"]
 
 
 @dataclass
@@ -128,6 +128,22 @@ class TwoStageDraw(NamedTuple):
     max_criticality_cell: torch.Tensor  # [N] max C over the chosen cell's candidates
 
 
+def check_two_stage_config(config: ProposalConfig) -> None:
+    """Raise ``ValueError`` unless the two-stage draw can take ``config`` (kappa ``identity`` / ``exp``, single-step).
+
+    A recipe whose perturbation space has two-stage cells (``cells_per_dim``) draws its collection
+    proposal this way; the schema calls this before anything runs, not after round 0.
+    """
+    if config.kappa in ("value", "value_excess") or config.gate_ratio is not None \
+            or config.deviation_steps is not None or config.defensive_weight > 0:
+        raise ValueError(
+            f"the two-stage proposal takes kappa 'identity' or 'exp' without gate_ratio, deviation_steps or "
+            f"defensive_weight (got kappa {config.kappa!r}, gate_ratio {config.gate_ratio}, deviation_steps "
+            f"{config.deviation_steps}, defensive_weight {config.defensive_weight}); draw value, one-deviation and "
+            f"defensive proposals single-stage (partition=None: no cells_per_dim)"
+        )
+
+
 class TwoStageProposal:
     """Draws by the two-stage proposal with exact weights (see the module docstring).
 
@@ -154,12 +170,7 @@ class TwoStageProposal:
         self.space = space
         self.partition = partition
         self.config = config if config is not None else ProposalConfig()
-        if self.config.kappa in ("value", "value_excess") or self.config.gate_ratio is not None \
-                or self.config.deviation_steps is not None or self.config.defensive_weight > 0:
-            raise ValueError(
-                "the two-stage proposal takes kappa 'identity' or 'exp' without gate_ratio, deviation_steps or "
-                "defensive_weight; draw value, one-deviation and defensive proposals single-stage (partition=None)"
-            )
+        check_two_stage_config(self.config)
         self.cell_config = (
             self.config if cell_epsilon is None else ProposalConfig(
                 epsilon=cell_epsilon, kappa=self.config.kappa, beta=self.config.beta,

@@ -17,6 +17,13 @@ is a product of tilted marginals ``P(x) \propto e^{-tail |x|}``, ``P(d) \propto 
   motors are rare, and one of them fails the policy only in a vulnerable state;
 - ``tail = 0``: the **accumulating** regime: uniform pushes, failures from many small pushes adding up.
 
+With ``trip_steps = K > 0`` the motor has an overcurrent protection, a second failure mode: a
+motor driven at its limit for ``K`` consecutive steps trips, and the episode fails. The policy
+and the criticality model then observe the saturation streak (``observation`` gains a third
+entry, ``streak / K``). Failures other than falls then come from states that only the rarer push
+sequences reach (a long saturated recovery), and avoiding them takes an action that the fall
+geometry does not suggest (easing off the torque for a step): the ``env=trip`` recipe.
+
 The failure rate is set by ``push_scale`` (:func:`find_push_scale` finds the scale of a target
 rate); :func:`monte_carlo_failure_rate` runs the dynamics without TorchRL on ``2^20`` episodes
 per batch, so a truth over ``10^7`` episodes takes seconds. The TorchRL env (:class:`PendulumEnv`,
@@ -78,6 +85,8 @@ class PendulumConfig:
         residual_scale: torque of a unit residual action.
         fail_angle: ``|theta|`` beyond which the episode fails.
         init_angle: range of ``|theta_0|`` (random sign), ``omega_0 = 0``.
+        trip_steps: consecutive saturated steps (``|u| >= limit`` before the clip) after which the
+            motor's overcurrent protection trips and the episode fails; 0: no protection.
     """
 
     push_scale: float = 30.0
@@ -93,9 +102,13 @@ class PendulumConfig:
     residual_scale: float = 2.0
     fail_angle: float = 0.8
     init_angle: tuple[float, float] = (0.08, 0.12)
+    trip_steps: int = 0
 
     def __post_init__(self) -> None:
         self.init_angle = tuple(float(v) for v in self.init_angle)
+        if int(self.trip_steps) != self.trip_steps or self.trip_steps < 0:
+            raise ValueError(f"trip_steps must be a whole number >= 0 (0: no overcurrent protection), got {self.trip_steps}")
+        self.trip_steps = int(self.trip_steps)
         if self.push_scale < 0 or self.tail < 0:
             raise ValueError(f"push_scale and tail must be >= 0, got {self.push_scale} and {self.tail}")
         if self.points_per_dim < 2 or self.horizon < 1 or self.dt <= 0:
@@ -105,6 +118,11 @@ class PendulumConfig:
         low, high = self.init_angle
         if not 0.0 <= low <= high < self.fail_angle:
             raise ValueError(f"init_angle must satisfy 0 <= low <= high < fail_angle, got {self.init_angle}")
+
+    @property
+    def observation_dim(self) -> int:
+        """``[theta, omega]``, plus ``streak / trip_steps`` where the motor can trip."""
+        return 3 if self.trip_steps else 2
 
 
 def pendulum_natural(config: PendulumConfig) -> PerturbationSpace:
@@ -120,14 +138,28 @@ def pendulum_natural(config: PendulumConfig) -> PerturbationSpace:
 
 
 def pendulum_step(
-    theta: torch.Tensor, omega: torch.Tensor, action: torch.Tensor, perturbation: torch.Tensor, config: PendulumConfig
-) -> tuple[torch.Tensor, torch.Tensor]:
-    """One step of every pendulum: ``[N]`` angles and rates, ``[N]`` actions, ``[N, 2]`` perturbations."""
+    theta: torch.Tensor, omega: torch.Tensor, action: torch.Tensor, perturbation: torch.Tensor, config: PendulumConfig,
+    *, return_saturated: bool = False,
+) -> tuple[torch.Tensor, ...]:
+    """One step of every pendulum: ``[N]`` angles and rates, ``[N]`` actions, ``[N, 2]`` perturbations.
+
+    Returns ``(theta', omega')``, and with ``return_saturated`` also whether each motor was driven
+    at its limit (``|u| >= limit`` before the clip; what the overcurrent protection counts).
+    """
     limit = config.max_torque * (1.0 - config.weakness * perturbation[..., 1])
-    torque = -config.kp * theta - config.kd * omega + config.residual_scale * action
-    torque = torch.maximum(torch.minimum(torque, limit), -limit)
+    demanded = -config.kp * theta - config.kd * omega + config.residual_scale * action
+    torque = torch.maximum(torch.minimum(demanded, limit), -limit)
     omega = omega + config.dt * (config.gravity * torch.sin(theta) + torque + config.push_scale * perturbation[..., 0])
+    if return_saturated:
+        return theta + config.dt * omega, omega, demanded.abs() >= limit
     return theta + config.dt * omega, omega
+
+
+def _observation(theta: torch.Tensor, omega: torch.Tensor, streak: torch.Tensor, config: PendulumConfig) -> torch.Tensor:
+    """``[N, observation_dim]``: ``[theta, omega]`` (and ``streak / trip_steps`` where the motor can trip)."""
+    if not config.trip_steps:
+        return torch.stack([theta, omega], -1)
+    return torch.stack([theta, omega, streak.to(theta.dtype) / config.trip_steps], -1)
 
 
 def _initial_state(num: int, config: PendulumConfig, generator: torch.Generator | None) -> torch.Tensor:
@@ -199,14 +231,18 @@ def monte_carlo_outcomes(
         num = _BLOCK * len(generators)
         state = torch.cat([_initial_state(_BLOCK, config, g) for g in generators])
         theta, omega = state[:, 0], state[:, 1]
+        streak = torch.zeros(num, dtype=torch.long)  # consecutive saturated steps (the trip's counter)
         failed = torch.zeros(num, dtype=torch.bool)
         for step in range(config.horizon):
             uniform = torch.cat([torch.rand(_BLOCK, dtype=torch.float64, generator=g) for g in generators])
             index = torch.searchsorted(cdf, uniform, right=True)
             push = space.candidates[index.clamp_max_(space.num_candidates - 1)]
-            action = act(torch.stack([theta, omega], -1), step).reshape(num)
-            theta, omega = pendulum_step(theta, omega, action, push, config)
+            action = act(_observation(theta, omega, streak, config), step).reshape(num)
+            theta, omega, saturated = pendulum_step(theta, omega, action, push, config, return_saturated=True)
+            streak = torch.where(saturated, streak + 1, torch.zeros_like(streak))
             failed |= theta.abs() > config.fail_angle
+            if config.trip_steps:
+                failed |= streak >= config.trip_steps
             # a failed pendulum is frozen: its episode has ended
             theta = torch.where(failed, torch.zeros_like(theta), theta)
             omega = torch.where(failed, torch.zeros_like(omega), omega)
@@ -218,7 +254,7 @@ def monte_carlo_outcomes(
 
 def _policy_function(policy: PolicyFn | TensorDictModuleBase | None, config: PendulumConfig,
                      space: PerturbationSpace, criticality: nn.Module | None) -> Callable[[torch.Tensor, int], torch.Tensor]:
-    """``(observation [N, 2], step) -> action`` of any accepted ``policy`` argument."""
+    """``(observation [N, observation_dim], step) -> action`` of any accepted ``policy`` argument."""
     if policy is None:
         return lambda observation, step: torch.zeros(observation.shape[0])
     if not isinstance(policy, TensorDictModuleBase):
@@ -296,9 +332,11 @@ class PendulumPush:
 class PendulumEnv(EnvBase):
     """``num_envs`` pendulums in one TorchRL env (``batch_size [N]``); partial resets by ``"_reset"``.
 
-    Observations: ``"observation"`` ``[N, 2]`` (theta, omega) and ``"time_left"`` ``[N, 1]``
-    (share of the horizon left). The action is the residual torque in ``[-1, 1]``. Failure
-    (``|theta| > fail_angle``) terminates; the horizon truncates. Reward: ``1 - (theta / fail)^2``.
+    Observations: ``"observation"`` ``[N, 2]`` (theta, omega; ``[N, 3]`` with the saturation streak
+    ``/ trip_steps`` where the motor can trip) and ``"time_left"`` ``[N, 1]`` (share of the horizon
+    left). The action is the residual torque in ``[-1, 1]``. Failure (``|theta| > fail_angle``, or
+    ``trip_steps`` saturated steps in a row) terminates; the horizon truncates. Reward:
+    ``1 - (theta / fail)^2``.
 
     Examples:
         >>> env = PendulumEnv(PendulumConfig(), num_envs=4)
@@ -311,7 +349,7 @@ class PendulumEnv(EnvBase):
         self.config = config or PendulumConfig()
         n = num_envs
         self.observation_spec = Composite(
-            observation=Unbounded(shape=(n, 2), dtype=torch.float32),
+            observation=Unbounded(shape=(n, self.config.observation_dim), dtype=torch.float32),
             time_left=Bounded(low=0.0, high=1.0, shape=(n, 1), dtype=torch.float32),
             shape=(n,),
         )
@@ -323,12 +361,14 @@ class PendulumEnv(EnvBase):
         )
         self.state = torch.zeros(n, 2)
         self.steps = torch.zeros(n, dtype=torch.long)
+        self.streak = torch.zeros(n, dtype=torch.long)
         self.perturbation = torch.zeros(n, 2)
         self._set_seed(seed)
 
     def _observe(self) -> dict[str, torch.Tensor]:
         time_left = (self.config.horizon - self.steps).float().div(self.config.horizon).unsqueeze(-1)
-        return {"observation": self.state.clone(), TIME_LEFT: time_left}
+        observation = _observation(self.state[:, 0], self.state[:, 1], self.streak, self.config)
+        return {"observation": observation, TIME_LEFT: time_left}
 
     def _reset(self, tensordict: TensorDictBase | None) -> TensorDictBase:
         n = self.batch_size[0]
@@ -337,16 +377,20 @@ class PendulumEnv(EnvBase):
         fresh = _initial_state(n, self.config, self.generator)
         self.state = torch.where(mask[:, None], fresh, self.state)
         self.steps = torch.where(mask, torch.zeros_like(self.steps), self.steps)
+        self.streak = torch.where(mask, torch.zeros_like(self.streak), self.streak)
         done = torch.zeros(n, 1, dtype=torch.bool)
         return TensorDict({**self._observe(), "done": done, "terminated": done.clone(),
                            "truncated": done.clone()}, batch_size=self.batch_size)
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         action = tensordict.get("action").reshape(-1).clamp(-1.0, 1.0)
-        theta, omega = pendulum_step(self.state[:, 0], self.state[:, 1], action, self.perturbation, self.config)
+        theta, omega, saturated = pendulum_step(self.state[:, 0], self.state[:, 1], action, self.perturbation,
+                                                self.config, return_saturated=True)
         self.state = torch.stack([theta, omega], -1)
         self.steps = self.steps + 1
-        terminated = (theta.abs() > self.config.fail_angle).unsqueeze(-1)
+        self.streak = torch.where(saturated, self.streak + 1, torch.zeros_like(self.streak))
+        tripped = (self.streak >= self.config.trip_steps) if self.config.trip_steps else torch.zeros_like(saturated)
+        terminated = ((theta.abs() > self.config.fail_angle) | tripped).unsqueeze(-1)
         truncated = (self.steps >= self.config.horizon).unsqueeze(-1) & ~terminated
         reward = (1.0 - (theta / self.config.fail_angle) ** 2).unsqueeze(-1)
         return TensorDict({**self._observe(), "reward": reward, "done": terminated | truncated,
@@ -367,14 +411,14 @@ def linear_residual(observation: torch.Tensor) -> torch.Tensor:
 
 
 class ResidualPolicyNet(nn.Module):
-    """``[theta, omega] -> tanh(MLP)``: the residual torque in ``[-1, 1]``; zero at initialisation.
+    """``observation -> tanh(MLP)``: the residual torque in ``[-1, 1]``; zero at initialisation.
 
     The baseline is the PD controller alone (this net's last layer is zero); finetuning moves it.
     """
 
-    def __init__(self, hidden: tuple[int, ...] = (32, 32)) -> None:
+    def __init__(self, hidden: tuple[int, ...] = (32, 32), observation_dim: int = 2) -> None:
         super().__init__()
-        widths = (2, *hidden)
+        widths = (observation_dim, *hidden)
         layers: list[nn.Module] = []
         for a, b in zip(widths[:-1], widths[1:], strict=True):
             layers += [nn.Linear(a, b), nn.Tanh()]
@@ -408,20 +452,23 @@ class PendulumDomain(PerturbationDomain):
     def __init__(self, config: PendulumConfig | None = None, *, last_k: int = 5, negative_keep: float = 1.0) -> None:
         self.config = config or PendulumConfig()
         self.space = pendulum_natural(self.config)
-        self.observation_dim = 2
+        self.observation_dim = self.config.observation_dim
         self.action_low = torch.tensor([-1.0])
         self.action_high = torch.tensor([1.0])
         self.labeling = LastKLabeling(last_k=last_k, negative_keep=negative_keep, full_length=None)
 
     @property
     def criticality_input_dim(self) -> int:
-        return 3 + self.space.dim
+        return self.observation_dim + 1 + self.space.dim
 
     def make_criticality_model(self, hidden: tuple[int, ...] | None = None) -> nn.Module:
-        """The ``pendulum`` preset on ``[theta, omega, time_left, push, weakness]`` (``hidden`` overrides its widths)."""
+        """The ``pendulum`` preset on ``[observation, time_left, push, weakness]`` (``hidden`` overrides its widths)."""
         from torchrl_crit.core.criticality.presets import make_criticality_model
 
-        return make_criticality_model("pendulum", **({"hidden": list(hidden)} if hidden else {}))
+        overrides: dict[str, Any] = {"hidden": list(hidden)} if hidden else {}
+        if self.criticality_input_dim != 5:  # the preset's 5 inputs, plus the trip's streak
+            overrides["in_features"] = self.criticality_input_dim
+        return make_criticality_model("pendulum", **overrides)
 
     def make_base_env(self, seed: int = 0, num_envs: int = 1) -> Any:
         """``num_envs`` pendulums in one env, with :class:`ApplyPerturbation` as last transform."""
@@ -435,7 +482,8 @@ class PendulumDomain(PerturbationDomain):
         """The baseline as a TorchRL policy: the PD controller plus ``net``'s residual (zero by default)."""
         from tensordict.nn import TensorDictModule
 
-        return TensorDictModule(net if net is not None else ResidualPolicyNet(), in_keys=["observation"],
+        return TensorDictModule(net if net is not None else ResidualPolicyNet(observation_dim=self.observation_dim),
+                                in_keys=["observation"],
                                 out_keys=["action"])
 
     def make_batched_env(self, seed: int, num_envs: int) -> Any:

@@ -323,11 +323,16 @@ def validate_recipe_config(cfg: Any, recipe_dir: str | Path, *, build_domain: bo
 
     if build_domain and all(group in cfg for group in ("env", "perturbation", "criticality")):
         try:
-            make_domain(cfg.env, cfg.perturbation, cfg.criticality)
+            domain = make_domain(cfg.env, cfg.perturbation, cfg.criticality)
             if "proposal" in cfg.perturbation:
-                make_proposal(cfg.perturbation)
+                proposals = [make_proposal(cfg.perturbation)]
                 if "eval" in cfg and cfg.eval.get("is_proposal"):
-                    make_proposal(cfg.perturbation, cfg.eval.is_proposal)
+                    proposals.append(make_proposal(cfg.perturbation, cfg.eval.is_proposal))
+                if getattr(domain, "partition", None) is not None:  # drawn two-stage by the loop's collectors
+                    from torchrl_crit.core.two_stage import check_two_stage_config
+
+                    for proposal in proposals:
+                        check_two_stage_config(proposal)
             if "fit" in cfg.criticality:
                 make_fit_config(cfg.criticality, 0)
         except (ValueError, TypeError, KeyError, AttributeError, OmegaConfBaseException) as err:

@@ -26,9 +26,9 @@ height_tail: 0.0
 # ~4.7% of episodes meet one); +-0.04 / 0.08 m 1e-9 each (P > 0 everywhere, practically absent)
 height_weights: [2.0e-4, 2.0e-4, 2.0e-4, 1.0e-9, 1.0e-9, 0.998799996, 1.0e-9, 1.0e-9, 2.0e-4, 2.0e-4, 2.0e-4]
 cells_per_dim: [5, 5, 2, 1] # two-stage cells for crit-evolve (11 height levels: one height cell)
-proposal:                   # per-step value proposal (evaluation=one_deviation replaces it in crit-eval)
-  epsilon: 0.05
-  kappa: value
-  beta: 1.0
+proposal:                   # crit-evolve's guided collection, as the quick regime (softmax(3 C) mixed with eps 0.01;
+  epsilon: 0.01             # crit-eval reads the evaluation group's instead). It read kappa value, which the
+  kappa: exp                # two-stage draw of cells_per_dim refuses: crit-evolve stopped after round 0, now
+  beta: 3.0                 # the schema says so before anything runs
   gate_threshold: null
-  guard_threshold: null
+  guard_threshold: 0.01

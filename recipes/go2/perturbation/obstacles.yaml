@@ -16,9 +16,9 @@ height_tail: 0.0
 # three axes): +-0.022 m on 99.9% of steps, +-0.067 m 0.06%, each tall level 0.015% (0.09% of steps)
 height_weights: [1.5e-4, 1.5e-4, 1.5e-4, 3.0e-4, 0.5, 0.5, 3.0e-4, 1.5e-4, 1.5e-4, 1.5e-4]
 cells_per_dim: [5, 5, 2, 2] # as the tail regime, for crit-evolve (crit-eval scores every candidate)
-proposal:                   # per-step value proposal (evaluation=one_deviation replaces it in crit-eval)
-  epsilon: 0.05
-  kappa: value
-  beta: 1.0
+proposal:                   # crit-evolve's guided collection, as the quick regime (softmax(3 C) mixed with eps 0.01;
+  epsilon: 0.01             # crit-eval reads the evaluation group's instead). It read kappa value, which the
+  kappa: exp                # two-stage draw of cells_per_dim refuses: crit-evolve stopped after round 0, now
+  beta: 3.0                 # the schema says so before anything runs
   gate_threshold: null
-  guard_threshold: null
+  guard_threshold: 0.01
