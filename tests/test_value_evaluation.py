@@ -619,34 +619,39 @@ def test_crit_eval_rejects_a_policy_of_another_recipe(tmp_path):
               "evaluation.batch=20"])
 
 
+def _shipped_pendulum_baseline(env_choice):
+    """``(recipe folder, PendulumConfig, baseline actor)`` of the pendulum recipe's ``env=<env_choice>`` (validated)."""
+    from hydra import compose, initialize_config_dir
+
+    from torchrl_crit.domains.pendulum import PendulumConfig, PendulumDomain
+    from torchrl_crit.evolve.cli import recipe_path
+    from torchrl_crit.evolve.schema import validate_recipe_config
+
+    folder = recipe_path("pendulum")
+    with initialize_config_dir(config_dir=str(folder), version_base=None):
+        cfg = compose(config_name="config", overrides=[f"env={env_choice}"])
+    validate_recipe_config(cfg, folder)
+    config = PendulumConfig(**{k: v for k, v in cfg.env.items() if k in PendulumConfig.__dataclass_fields__})
+    actor = PendulumDomain(config).make_actor(tuple(cfg.env.actor_hidden))
+    actor.load_state_dict(torch.load(folder / cfg.env.baseline, weights_only=True)["actor"])
+    return folder, config, actor
+
+
 def test_the_weak_pendulum_baseline_is_the_reversed_linear_residual_and_fails_10x_more_than_it():
     """env=weak's baseline (train_baseline.py --kind fast_reversed): its deterministic action is the linear
     residual reversed beyond |omega| 0.6, and the reversal is its whole weakness: 10^6 exact episodes at the
     recipe's push give 1,575 failures, the linear residual itself 159, the PD alone 963 (seed 123)."""
     import importlib.util
 
-    from hydra import compose, initialize_config_dir
     from tensordict import TensorDict
     from torchrl.envs.utils import ExplorationType, set_exploration_type
 
-    from torchrl_crit.domains.pendulum import (
-        PendulumConfig,
-        PendulumDomain,
-        linear_residual,
-        monte_carlo_failure_rate,
-    )
-    from torchrl_crit.evolve.cli import recipe_path
-    from torchrl_crit.evolve.schema import validate_recipe_config
+    from torchrl_crit.domains.pendulum import linear_residual, monte_carlo_failure_rate
 
-    folder = recipe_path("pendulum")
-    with initialize_config_dir(config_dir=str(folder), version_base=None):
-        cfg = compose(config_name="config", overrides=["env=weak"])
-    validate_recipe_config(cfg, folder)
+    folder, config, actor = _shipped_pendulum_baseline("weak")
     spec = importlib.util.spec_from_file_location("pendulum_train_baseline", folder / "train_baseline.py")
     script = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(script)
-    actor = PendulumDomain().make_actor(tuple(cfg.env.actor_hidden))
-    actor.load_state_dict(torch.load(folder / cfg.env.baseline, weights_only=True)["actor"])
     box = torch.rand(2000, 2, generator=torch.Generator().manual_seed(0)) * 2 - 1
     states = box * torch.tensor([0.4, 2.0])  # theta in [-0.4, 0.4], omega in [-2, 2]
     away = (states[:, 1].abs() - 0.6).abs() > 0.1  # off the smooth switch
@@ -656,7 +661,6 @@ def test_the_weak_pendulum_baseline_is_the_reversed_linear_residual_and_fails_10
         error = (action - target)[away].abs()
         # measured: mean 0.012, 99th percentile 0.114 (the MLP rounds the clip's kinks); the signs agree
         assert error.mean() < 0.02 and error.quantile(0.99) < 0.15 and ((action * target)[away] >= 0).float().mean() > 0.99
-        config = PendulumConfig(push_scale=cfg.env.push_scale, tail=cfg.env.tail, horizon=cfg.env.horizon)
         weak, _ = monte_carlo_failure_rate(config, 1_000_000, policy=actor, seed=123)
         linear, _ = monte_carlo_failure_rate(config, 1_000_000, policy=linear_residual, seed=123)
         pd_alone, _ = monte_carlo_failure_rate(config, 1_000_000, seed=123)
@@ -708,27 +712,13 @@ def test_the_trip_baseline_is_the_linear_residual_blind_to_the_streak_and_easing
     """env=trip's baseline (train_baseline.py --kind trip_unaware): the linear residual whatever the streak;
     10^6 exact episodes at the recipe's push give ~1,199 failures (the linear residual itself 1,184), and the
     residual that eases off (acts against the PD) on the step before a trip 38: the weakness is the trip."""
-    from hydra import compose, initialize_config_dir
     from tensordict import TensorDict
     from torchrl.envs.utils import ExplorationType, set_exploration_type
 
-    from torchrl_crit.domains.pendulum import (
-        PendulumConfig,
-        PendulumDomain,
-        linear_residual,
-        monte_carlo_failure_rate,
-    )
-    from torchrl_crit.evolve.cli import recipe_path
-    from torchrl_crit.evolve.schema import validate_recipe_config
+    from torchrl_crit.domains.pendulum import linear_residual, monte_carlo_failure_rate
 
-    folder = recipe_path("pendulum")
-    with initialize_config_dir(config_dir=str(folder), version_base=None):
-        cfg = compose(config_name="config", overrides=["env=trip"])
-    validate_recipe_config(cfg, folder)
-    config = PendulumConfig(push_scale=cfg.env.push_scale, tail=cfg.env.tail, horizon=cfg.env.horizon,
-                            trip_steps=cfg.env.trip_steps)
-    actor = PendulumDomain(config).make_actor(tuple(cfg.env.actor_hidden))
-    actor.load_state_dict(torch.load(folder / cfg.env.baseline, weights_only=True)["actor"])
+    _, config, actor = _shipped_pendulum_baseline("trip")
+    assert config.trip_steps == 5 and config.push_scale == 15.0
     box = torch.rand(2000, 2, generator=torch.Generator().manual_seed(0)) * 2 - 1
     streak = torch.randint(0, config.trip_steps, (2000, 1), generator=torch.Generator().manual_seed(1))
     states = torch.cat([box * torch.tensor([0.3, 1.5]), streak / config.trip_steps], -1)

@@ -1,5 +1,5 @@
 domain: pendulum
-push_scale: 15.0            # milder pushes than env=rare: falls are rare (the linear residual: < 1e-5 without a trip)
+push_scale: 15.0            # milder pushes than env=rare: falls are rare (the linear residual without a trip: 2e-6)
 tail: 8.0
 horizon: 40
 trip_steps: 5               # a second failure mode: 5 saturated steps in a row trip the motor (the policy sees the streak)
