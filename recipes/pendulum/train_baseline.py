@@ -30,6 +30,7 @@ import argparse
 from pathlib import Path
 
 import torch
+from omegaconf import OmegaConf
 from tensordict import TensorDict
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
@@ -43,8 +44,6 @@ from torchrl_crit.domains.pendulum import (
 
 HERE = Path(__file__).parent
 OUT = {"pd": HERE / "baseline.pt", "fast_reversed": HERE / "weak_baseline.pt", "trip_unaware": HERE / "trip_baseline.pt"}
-#: env=trip's settings (recipes/pendulum/env/trip.yaml)
-TRIP = {"push_scale": 15.0, "trip_steps": 5}
 
 
 def fast_reversed_residual(observation: torch.Tensor, fast_omega: float) -> torch.Tensor:
@@ -53,16 +52,16 @@ def fast_reversed_residual(observation: torch.Tensor, fast_omega: float) -> torc
     return linear_residual(observation) * (1.0 - 2.0 * switch)  # +1 below the threshold, -1 above
 
 
-def fit_residual(actor: torch.nn.Module, target, *, steps: int = 4000, batch: int = 4096, trip_steps: int = 0) -> float:
+def fit_residual(actor: torch.nn.Module, target, config: PendulumConfig, *, steps: int = 4000, batch: int = 4096) -> float:
     """Regress the actor's deterministic action on ``target`` (exploration scale kept); the last mean squared error.
 
-    With ``trip_steps`` the observations carry the saturation streak ``k / trip_steps``, ``k`` uniform
-    over ``0 .. trip_steps - 1`` (the values an episode that has not tripped can show).
+    Where ``config`` has a trip, the observations carry the saturation streak ``k / trip_steps``, ``k``
+    uniform over ``0 .. trip_steps - 1`` (the values an episode that has not tripped can show).
     """
     params = actor.module[0]  # the TensorDictModule writing loc and scale
-    observation_dim = 3 if trip_steps else 2
+    trip_steps = config.trip_steps
     with torch.no_grad():
-        scale0 = params(TensorDict({"observation": torch.zeros(1, observation_dim)}, [1]))["scale"]
+        scale0 = params(TensorDict({"observation": torch.zeros(1, config.observation_dim)}, [1]))["scale"]
     optim = torch.optim.Adam(actor.parameters(), lr=3e-3)
     for step in range(steps):
         half = batch // 2  # half near upright (where episodes live), half over the whole box
@@ -96,8 +95,10 @@ def main() -> None:
                         help="for the printed exact failure rate (default: 18.92; trip_unaware: 15)")
     args = parser.parse_args()
     out = args.out or OUT[args.kind]
-    trip_steps = TRIP["trip_steps"] if args.kind == "trip_unaware" else 0
-    push_scale = args.push_scale or (TRIP["push_scale"] if trip_steps else 18.92)
+    # trip_unaware: env=trip's settings, read from its recipe option (recipes/pendulum/env/trip.yaml)
+    trip = OmegaConf.load(HERE / "env" / "trip.yaml") if args.kind == "trip_unaware" else None
+    trip_steps = int(trip.trip_steps) if trip is not None else 0
+    push_scale = args.push_scale or (float(trip.push_scale) if trip is not None else 18.92)
     config = PendulumConfig(push_scale=push_scale, trip_steps=trip_steps)
     torch.manual_seed(0)
     actor = PendulumDomain(config).make_actor(tuple(args.hidden))
@@ -108,10 +109,10 @@ def main() -> None:
             raise RuntimeError(f"the baseline's residual is not zero (max {action.abs().max():.2e})")
         what = "the PD controller (zero residual)"
     elif args.kind == "fast_reversed":
-        error = fit_residual(actor, lambda obs: fast_reversed_residual(obs, args.fast_omega))
+        error = fit_residual(actor, lambda obs: fast_reversed_residual(obs, args.fast_omega), config)
         what = f"the linear residual reversed beyond |omega| {args.fast_omega} (regression MSE {error:.1e})"
     else:
-        error = fit_residual(actor, linear_residual, trip_steps=trip_steps)
+        error = fit_residual(actor, linear_residual, config)
         what = f"the linear residual, blind to the saturation streak (trip_steps {trip_steps}; regression MSE {error:.1e})"
     with set_exploration_type(ExplorationType.DETERMINISTIC):
         failures, episodes = monte_carlo_failure_rate(config, 1_000_000, policy=actor, seed=123)

@@ -162,6 +162,14 @@ def _observation(theta: torch.Tensor, omega: torch.Tensor, streak: torch.Tensor,
     return torch.stack([theta, omega, streak.to(theta.dtype) / config.trip_steps], -1)
 
 
+def _advance_streak(streak: torch.Tensor, saturated: torch.Tensor,
+                    config: PendulumConfig) -> tuple[torch.Tensor, torch.Tensor]:
+    """The saturation streak after a step (``+1`` if saturated, else 0) and whether the motor tripped on it."""
+    streak = torch.where(saturated, streak + 1, torch.zeros_like(streak))
+    tripped = streak >= config.trip_steps if config.trip_steps else torch.zeros_like(saturated)
+    return streak, tripped
+
+
 def _initial_state(num: int, config: PendulumConfig, generator: torch.Generator | None) -> torch.Tensor:
     low, high = config.init_angle
     magnitude = low + (high - low) * torch.rand(num, generator=generator)
@@ -239,10 +247,8 @@ def monte_carlo_outcomes(
             push = space.candidates[index.clamp_max_(space.num_candidates - 1)]
             action = act(_observation(theta, omega, streak, config), step).reshape(num)
             theta, omega, saturated = pendulum_step(theta, omega, action, push, config, return_saturated=True)
-            streak = torch.where(saturated, streak + 1, torch.zeros_like(streak))
-            failed |= theta.abs() > config.fail_angle
-            if config.trip_steps:
-                failed |= streak >= config.trip_steps
+            streak, tripped = _advance_streak(streak, saturated, config)
+            failed |= (theta.abs() > config.fail_angle) | tripped
             # a failed pendulum is frozen: its episode has ended
             theta = torch.where(failed, torch.zeros_like(theta), theta)
             omega = torch.where(failed, torch.zeros_like(omega), omega)
@@ -388,8 +394,7 @@ class PendulumEnv(EnvBase):
                                                 self.config, return_saturated=True)
         self.state = torch.stack([theta, omega], -1)
         self.steps = self.steps + 1
-        self.streak = torch.where(saturated, self.streak + 1, torch.zeros_like(self.streak))
-        tripped = (self.streak >= self.config.trip_steps) if self.config.trip_steps else torch.zeros_like(saturated)
+        self.streak, tripped = _advance_streak(self.streak, saturated, self.config)
         terminated = ((theta.abs() > self.config.fail_angle) | tripped).unsqueeze(-1)
         truncated = (self.steps >= self.config.horizon).unsqueeze(-1) & ~terminated
         reward = (1.0 - (theta / self.config.fail_angle) ** 2).unsqueeze(-1)
@@ -466,9 +471,7 @@ class PendulumDomain(PerturbationDomain):
         from torchrl_crit.core.criticality.presets import make_criticality_model
 
         overrides: dict[str, Any] = {"hidden": list(hidden)} if hidden else {}
-        if self.criticality_input_dim != 5:  # the preset's 5 inputs, plus the trip's streak
-            overrides["in_features"] = self.criticality_input_dim
-        return make_criticality_model("pendulum", **overrides)
+        return make_criticality_model("pendulum", in_features=self.criticality_input_dim, **overrides)
 
     def make_base_env(self, seed: int = 0, num_envs: int = 1) -> Any:
         """``num_envs`` pendulums in one env, with :class:`ApplyPerturbation` as last transform."""
