@@ -4,8 +4,10 @@ The operator fails a configuration with a known probability (a logistic rule: th
 the plate fails; ~2.4% of the workspace). One uniform round of ``--fit-trials`` trials trains the
 ``real_robot`` criticality preset; then, ``--reps`` times, a fresh plan of ``--trials`` guided trials
 (10,000 candidates, eps 0.1, with replacement) is drawn, the operator's outcomes simulated and the
-IS estimate with its 95% CI computed, mid-p gamma (the default) and percentile bootstrap (``lerobot_ext.trials``: the same
-``draw_plan`` -> outcomes -> ``estimate_trials`` path as ``crit-trials``); beside it uniform trials
+IS estimate with its 95% CI computed, the calibrated mid-p gamma (the default: its tails simulated under the plan's
+``C``), the uncalibrated mid-p gamma and the percentile bootstrap (``lerobot_ext.trials``: the same
+``draw_plan`` -> outcomes -> ``estimate_trials`` path as ``crit-trials``, which falls back to the uncalibrated
+interval where ``C`` saw fewer than 20 failures or the outcomes fail its model check); beside it uniform trials
 on the same budget with the exact Clopper-Pearson interval. Reports coverage of the truth (a
 200,000-configuration Monte Carlo of the rule) and the mean CI width per arm, and (diagnostics,
 ``guided_interval_variants``) the guided plans' coverage under the mid-p gamma interval with its
@@ -39,7 +41,7 @@ def failure_probability(features, slip_rate: float = 0.0):
 
 
 def scaled_midp_interval(values, weights, fraction: float, confidence: float = 0.95) -> tuple[float, float]:
-    """The mid-p gamma interval with the extra event's weight scaled by ``fraction`` (1: the default; a diagnostic)."""
+    """The mid-p gamma interval with the extra event's weight scaled by ``fraction`` (1: uncalibrated ``gamma_midp``; a diagnostic)."""
     from scipy import stats
     from scipy.optimize import brentq
 
@@ -97,14 +99,14 @@ def main() -> None:
         sample_candidates,
     )
     from torchrl_crit.core.criticality.presets import get_preset, make_criticality_model
-    from torchrl_crit.core.fit import fit_criticality
+    from torchrl_crit.core.fit import fit_criticality, predict_proba
     from torchrl_crit.core.io import atomic_write_json
 
     torch.manual_seed(args.seed)
     workspace = Workspace(plate_x=(40, 280), plate_y=(40, 200), banana_x=(40, 280), banana_y=(40, 200),
                           banana_length=60, min_separation=70)
-    truth = float(failure_probability(configuration_features(
-        workspace, sample_candidates(workspace, 200_000, seed=args.seed + 99)), args.slip_rate).mean())
+    truth_features = configuration_features(workspace, sample_candidates(workspace, 200_000, seed=args.seed + 99))
+    truth = float(failure_probability(truth_features, args.slip_rate).mean())
     rng = np.random.default_rng(args.seed)
     fit_configs = sample_candidates(workspace, args.fit_trials, seed=args.seed + 7)
     fit_features = configuration_features(workspace, fit_configs)
@@ -116,13 +118,15 @@ def main() -> None:
                              torch.as_tensor(fit_failed, dtype=torch.float32), config=config)
     model.eval()
     fit_seconds = time.perf_counter() - start
+    # the fitted C's own rate: how far its level is off (the calibrated CI rescales it)
+    model_rate = float(predict_proba(model, torch.as_tensor(truth_features, dtype=torch.float32)).mean())
     arms: dict[str, dict[str, list[float]]] = {arm: {"rate": [], "low": [], "high": []}
-                                               for arm in ("guided", "guided_bootstrap", "uniform")}
-    guided_plans = []
+                                               for arm in ("guided", "guided_gamma_midp", "guided_bootstrap", "uniform")}
+    guided_plans, calibrated_share = [], []
     for rep in tqdm(range(args.reps), desc="plan -> record -> estimate"):
         for arm, arm_model in (("guided", model), ("uniform", None)):
             plan = draw_plan(arm_model, workspace, num_trials=args.trials, epsilon=args.epsilon,
-                             seed=args.seed * 100_000 + rep)
+                             seed=args.seed * 100_000 + rep, fit_failures=int(fit_failed.sum()))  # as crit-trials plan
             features = plan.table[[c for c in plan.table if c.startswith("f_")]].to_numpy()
             failed = np.random.default_rng([args.seed, rep, arm == "guided"]).random(len(features)) \
                 < failure_probability(features, args.slip_rate)
@@ -130,19 +134,22 @@ def main() -> None:
             if arm == "guided":  # per-trial W 1_f and W, for the interval variants below
                 weights = plan.table["w"].to_numpy(float)
                 guided_plans.append((weights * failed, weights))
-            est = estimate_trials(plan, outcomes, n_boot=1000, seed=rep)["policies"]["policy"]  # mid-p gamma CI
+            est = estimate_trials(plan, outcomes, n_boot=1000, seed=rep)["policies"]["policy"]  # the default CI
             for key in ("rate", "low", "high"):
                 arms[arm][key].append(est[key])
-            if arm == "guided":  # the same plan and outcomes with the percentile bootstrap CI
-                est = estimate_trials(plan, outcomes, n_boot=1000, seed=rep, interval="bootstrap")["policies"]["policy"]
+            if arm == "guided":
+                calibrated_share.append(est["interval_used"] == "calibrated")
+            for interval in ("gamma_midp", "bootstrap") if arm == "guided" else ():  # the same plan, other CIs
+                est = estimate_trials(plan, outcomes, n_boot=1000, seed=rep, interval=interval)["policies"]["policy"]
                 for key in ("rate", "low", "high"):
-                    arms["guided_bootstrap"][key].append(est[key])
+                    arms[f"guided_{interval}"][key].append(est[key])
     summary = {}
     for arm, values in arms.items():
         low, high, rate = (np.array(values[k]) for k in ("low", "high", "rate"))
         summary[arm] = {"coverage": float(np.mean((low <= truth) & (truth <= high))),
                         "mean_width": float(np.mean(high - low)), "mean_rate": float(rate.mean()),
-                        "rate_std": float(rate.std(ddof=1))}
+                        "rate_std": float(rate.std(ddof=1)), "upper_misses": float(np.mean(high < truth)),
+                        "lower_misses": float(np.mean(low > truth))}
     variants = {f"extra_event_x{f:g}": [scaled_midp_interval(v, w, f) for v, w in guided_plans] for f in FRACTIONS}
     variants["jeffreys_gamma"] = [jeffreys_gamma_interval(v, w) for v, w in guided_plans]
     variant_summary = {}
@@ -154,8 +161,8 @@ def main() -> None:
     record = {"what": "coverage of the truth and CI width of crit-trials' estimate vs uniform trials, simulated operator",
               "truth": truth, "reps": args.reps, "trials": args.trials, "fit_trials": args.fit_trials,
               "fit_failures": int(fit_failed.sum()), "fit_val_metrics": fitted.val_metrics,
-              "fit_seconds": fit_seconds, "epsilon": args.epsilon, "seed": args.seed, "slip_rate": args.slip_rate,
-              "arms": summary,
+              "fit_seconds": fit_seconds, "model_mean_C": model_rate, "epsilon": args.epsilon, "seed": args.seed, "slip_rate": args.slip_rate,
+              "arms": summary, "guided_calibrated_share": float(np.mean(calibrated_share)),
               "guided_interval_variants": variant_summary}
     atomic_write_json(args.out, record)
     print({arm: {k: round(v, 4) for k, v in s.items()} for arm, s in summary.items()}, "truth", round(truth, 4))

@@ -210,6 +210,93 @@ def test_gamma_midp_covers_where_the_bootstrap_misses_unseen_heavy_failures():
     assert width["gamma_midp"] < uniform_width, (width, uniform_width)
 
 
+
+def _level_shifted_problem(scale: float = 0.6):
+    """2,000 configurations; C puts the failures at x > 0.85 (a logistic edge), the truth is 0.6 C:
+    C has the failures' shape but over-rates their level, as the fitted real_robot preset did (+40%)."""
+    x = np.random.default_rng(0).random(2000)
+    scores = 0.3 / (1 + np.exp(-(x - 0.9) / 0.03))
+    q = 0.1 / 2000 + 0.9 * scores / scores.sum()  # the eps-mixture, eps 0.1
+    return scores, q, np.minimum(1.0, scale * scores)
+
+
+def test_calibrated_gamma_midp_covers_at_its_nominal_level_where_the_uncalibrated_over_covers():
+    """300 plans of 100 trials from q: the tails calibrated under the family p = c C cover ~95% at about
+    half the uncalibrated interval's width, which over-covers (its extra event of the mean weight ~1
+    stands for a failure where q rarely looks, and here none is)."""
+    from torchrl_crit.core.estimate import calibrated_gamma_midp_interval, gamma_midp_interval
+
+    scores, q, fail_prob = _level_shifted_problem()
+    truth, intervals, checked = fail_prob.mean(), {"calibrated": [], "gamma_midp": []}, []
+    for rep in range(300):
+        rng = np.random.default_rng([1, rep])
+        picked = rng.choice(scores.size, 100, p=q)
+        weights = 1.0 / (scores.size * q[picked])
+        values = weights * (rng.random(100) < fail_prob[picked])
+        ci = calibrated_gamma_midp_interval(values, weights, candidate_scores=scores, candidate_proposal=q,
+                                            simulations=500, seed=rep)
+        intervals["calibrated"].append((ci.low, ci.high))
+        checked.append(ci.calibrated)
+        intervals["gamma_midp"].append(gamma_midp_interval(values, weights))
+    coverage = {k: np.mean([lo <= truth <= hi for lo, hi in v]) for k, v in intervals.items()}
+    width = {k: np.mean([hi - lo for lo, hi in v]) for k, v in intervals.items()}
+    # measured (1,000 simulations): calibrated 0.96 at width 0.022, uncalibrated 0.987 at 0.041
+    assert 0.92 <= coverage["calibrated"] <= 0.985, coverage
+    assert coverage["gamma_midp"] >= 0.98, coverage
+    assert width["calibrated"] < 0.7 * width["gamma_midp"], width
+    assert np.mean(checked) > 0.9  # the model check passes where C has the failures' shape (measured 0.957)
+
+
+def test_calibrated_gamma_midp_falls_back_where_the_failures_lie_where_c_does_not_look():
+    """C knows only the hot edge; a second failure region of the same mass lies where C is ~0, seen through
+    the eps share of q with weights ~10. The model check refuses C on the plans that saw a cold failure,
+    which then get the uncalibrated interval. (On the 84% of plans that saw none, nothing in the data shows
+    the cold region: the calibrated CI covers 0.38 of all plans, the uncalibrated 0.925 through its extra
+    event; the price of calibrating under C, benchmarks/README.md.)"""
+    from torchrl_crit.core.estimate import calibrated_gamma_midp_interval
+
+    scores, q, fail_prob = _level_shifted_problem()
+    x = np.random.default_rng(0).random(2000)
+    cold = (x > 0.2) & (x < 0.35)  # C ~ 0 there
+    fail_prob = fail_prob + np.where(cold, fail_prob.sum() / cold.sum(), 0.0)
+    truth, covered, refused, cold_seen = fail_prob.mean(), [], [], []
+    for rep in range(200):
+        rng = np.random.default_rng([2, rep])
+        picked = rng.choice(scores.size, 100, p=q)
+        weights = 1.0 / (scores.size * q[picked])
+        failed = rng.random(100) < fail_prob[picked]
+        ci = calibrated_gamma_midp_interval(weights * failed, weights, candidate_scores=scores, candidate_proposal=q,
+                                            simulations=300, seed=rep)
+        covered.append(ci.low <= truth <= ci.high)
+        refused.append(not ci.calibrated)
+        cold_seen.append(bool((failed & cold[picked]).any()))
+    refused, cold_seen, covered = np.array(refused), np.array(cold_seen), np.array(covered)
+    assert cold_seen.sum() >= 20 and refused[cold_seen].mean() > 0.9, (cold_seen.sum(), refused[cold_seen].mean())
+    assert refused[~cold_seen].mean() < 0.1  # measured 0.05
+    assert covered[cold_seen].mean() >= 0.9  # measured 0.935 (the calibrated CI without the check: 0.87)
+
+
+def test_calibrated_gamma_midp_refuses_what_is_not_a_model_of_the_failures():
+    from torchrl_crit.core.estimate import calibrated_gamma_midp_interval
+
+    scores, q, _ = _level_shifted_problem()
+    values, weights = np.zeros(10), np.ones(10)
+    with pytest.raises(ValueError, match="one entry per candidate"):
+        calibrated_gamma_midp_interval(values, weights, candidate_scores=scores, candidate_proposal=q[:-1])
+    with pytest.raises(ValueError, match="failure probabilities in"):
+        calibrated_gamma_midp_interval(values, weights, candidate_scores=scores * 10, candidate_proposal=q)
+    with pytest.raises(ValueError, match="every candidate_score is 0"):
+        calibrated_gamma_midp_interval(values, weights, candidate_scores=0 * scores, candidate_proposal=q)
+    with pytest.raises(ValueError, match="q > 0"):
+        calibrated_gamma_midp_interval(values, weights, candidate_scores=scores, candidate_proposal=0 * q)
+    with pytest.raises(ValueError, match="at least 100"):
+        calibrated_gamma_midp_interval(values, weights, candidate_scores=scores, candidate_proposal=q, simulations=10)
+    ci = calibrated_gamma_midp_interval(values, weights, candidate_scores=scores, candidate_proposal=q)
+    assert ci.low == 0.0 and 0.0 < ci.high < 1.0 and ci.calibrated  # no failure seen: an upper bound, not [0, 1]
+    with pytest.raises(ValueError, match="model_check_level"):
+        calibrated_gamma_midp_interval(values, weights, candidate_scores=scores, candidate_proposal=q,
+                                       model_check_level=1.5)
+
 # -- rate_ratio_interval: the CI of a ratio of two independent estimates (the report's change vs baseline) -------
 def test_rate_ratio_interval_covers_the_true_ratio_at_its_nominal_level():
     """Two independent Monte Carlo runs (Clopper-Pearson CIs) at 1% and 2%, 2,000 episodes each: the MOVER

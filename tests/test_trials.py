@@ -1,5 +1,7 @@
 """Real-robot trials: scene features from synthetic frames with known poses, LeRobot datasets and folders."""
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -220,6 +222,18 @@ def test_plan_files_round_trip_and_an_edited_plan_is_refused(tmp_path):
         write_plan(plan, tmp_path / "plan")
     sheet = write_plan_sheet(loaded, tmp_path / "plan" / "sheet.png")
     assert sheet.stat().st_size > 10_000
+    # the candidates the calibrated interval simulates from: written beside the plan, read back, checked
+    assert np.array_equal(loaded.candidate_scores, plan.candidate_scores) and loaded.candidate_scores.shape == (2_000,)
+    assert np.isclose(loaded.candidate_proposal.sum(), 1.0)
+    pool = tmp_path / "plan" / "candidates.npz"
+    pool_bytes = pool.read_bytes()
+    np.savez(pool, C=plan.candidate_scores * 0.5, q=plan.candidate_proposal)
+    with pytest.raises(ValueError, match="candidates.npz does not match"):
+        load_plan(tmp_path / "plan")
+    pool.unlink()
+    with pytest.raises(FileNotFoundError, match="candidates.npz is missing"):
+        load_plan(tmp_path / "plan")
+    pool.write_bytes(pool_bytes)
     csv = tmp_path / "plan" / "plan.csv"
     csv.write_text(csv.read_text().replace("\n3,", "\n4,", 1))  # a hand edit
     with pytest.raises(ValueError, match="edited by hand"):
@@ -275,6 +289,22 @@ def test_two_policies_on_one_plan_give_paired_counts_and_a_routing_sweep():
     assert report["policies"]["ft"]["rate"] <= report["policies"]["base"]["rate"]
     assert report["routing"]["failure_rate"] <= min(report["policies"]["base"]["rate"],
                                                     report["policies"]["ft"]["rate"]) + 1e-12
+    for name, est in report["policies"].items():  # the default interval: calibrated under the plan's C
+        plain = estimate_trials(plan, outcomes, interval="gamma_midp")["policies"][name]
+        assert est["low"] <= est["rate"] <= est["high"] and (est["low"], est["high"]) != (plain["low"], plain["high"])
+        assert est["interval_used"] == "calibrated" and plain["interval_used"] == "gamma_midp"
+    few = dataclasses.replace(plan, settings={**plan.settings, "fit_failures": 6})  # C fitted on 6 failures
+    assert all(est["interval_used"] == "gamma_midp" and est["high"] == pytest.approx(plain["high"])
+               for est, plain in zip(estimate_trials(few, outcomes)["policies"].values(),
+                                     estimate_trials(plan, outcomes, interval="gamma_midp")["policies"].values(),
+                                     strict=True))
+    stripped = dataclasses.replace(plan, candidate_scores=None, candidate_proposal=None)  # a plan from before
+    with pytest.raises(ValueError, match="has none"):
+        estimate_trials(stripped, outcomes)
+    assert estimate_trials(stripped, outcomes, interval="gamma_midp")["policies"]["base"]["high"] == pytest.approx(
+        estimate_trials(plan, outcomes, interval="gamma_midp")["policies"]["base"]["high"])
+    with pytest.raises(ValueError, match="choose one of"):
+        estimate_trials(plan, outcomes, interval="wald")
 
 
 @pytest.mark.slow

@@ -120,7 +120,7 @@ def _plan(args: argparse.Namespace) -> int:
         workspace = Workspace(**(yaml.safe_load(args.workspace.read_text()) or {}))
     except (TypeError, ValueError) as err:
         raise SystemExit(f"crit-trials plan: {args.workspace}: {err}") from err
-    model = None
+    model, fit_failures = None, None
     if not args.uniform:
         if args.model is None:
             raise SystemExit("crit-trials plan: give --model (a crit-trials fit checkpoint) or --uniform")
@@ -133,7 +133,7 @@ def _plan(args: argparse.Namespace) -> int:
                   f"--min-fit-failures {args.min_fit_failures}); with so few, guided trials can estimate the failure "
                   "rate worse than uniform ones. Label more trials and refit, or plan with --uniform", file=sys.stderr)
     plan = draw_plan(model, workspace, num_trials=args.trials, num_candidates=args.candidates,
-                     epsilon=args.epsilon, seed=args.seed)
+                     epsilon=args.epsilon, seed=args.seed, fit_failures=fit_failures)
     try:
         write_plan(plan, args.out, force=args.force)
     except FileExistsError as err:
@@ -155,6 +155,12 @@ def _record(args: argparse.Namespace) -> int:
     return 0
 
 
+#: How report.md names each interval of :func:`~lerobot_ext.trials.outcomes.estimate_trials`.
+_INTERVAL_NAMES = {"calibrated": "mid-p gamma, tails calibrated under the plan's C",
+                  "gamma_midp": "mid-p gamma (uncalibrated, conservative)", "bootstrap": "percentile bootstrap",
+                  "clopper_pearson": "Clopper-Pearson (uniform trials)"}
+
+
 def _estimate(args: argparse.Namespace) -> int:
     import json
 
@@ -171,11 +177,21 @@ def _estimate(args: argparse.Namespace) -> int:
     atomic_write_json(args.out / "report.json", report)
     lines = [f"# Trial report: {args.plan}", "",
              f"{plan.settings['num_trials']} trials from {plan.settings['num_candidates']} candidates, "
-             f"{'guided (eps ' + str(plan.settings['epsilon']) + ')' if plan.settings['guided'] else 'uniform'}.", "",
+             f"{'guided (eps ' + str(plan.settings['epsilon']) + ')' if plan.settings['guided'] else 'uniform'}; "
+             f"CI: {_INTERVAL_NAMES[report['interval']]}.", "",
              "| policy | failures / trials | failure rate [95% CI] | failure ESS |", "|---|---|---|---|"]
     for name, est in report["policies"].items():
         lines.append(f"| {name} | {est['failures']} / {est['trials']} | {est['rate']:.4g} "
                      f"[{est['low']:.4g}, {est['high']:.4g}] | {est['failure_ess']:.1f} |")
+    fit_failures = plan.settings.get("fit_failures")
+    for name, est in report["policies"].items():
+        if report["interval"] != "calibrated" or est["interval_used"] == "calibrated":
+            continue
+        why = (f"C was fitted on {fit_failures} failures, too few to trust its shape"
+               if "model_check_p" not in est else
+               f"fewer failures than the estimate implies under C (model check p = {est['model_check_p']:.2g}: "
+               "failures where C does not look; refit C on these outcomes before the next plan)")
+        lines += ["", f"{name}: the CI is the uncalibrated, conservative one: {why}."]
     if "paired" in report:
         p = report["paired"]
         lines += ["", f"Paired ({p['base']} -> {p['finetuned']}): F->S {p['fail_to_success']}, "
@@ -279,9 +295,10 @@ def main(argv: list[str] | None = None) -> int:
     estimate.add_argument("--plan", type=Path, required=True)
     estimate.add_argument("--outcomes", type=Path, required=True)
     estimate.add_argument("--out", type=Path, required=True, help="report folder")
-    estimate.add_argument("--seed", type=int, default=0, help="bootstrap seed")
-    estimate.add_argument("--interval", choices=("gamma_midp", "bootstrap"), default="gamma_midp",
-                          help="CI of a guided plan: mid-p gamma (default; covers with tens of trials) or percentile bootstrap")
+    estimate.add_argument("--seed", type=int, default=0, help="seed of the bootstrap or of the calibration's simulations")
+    estimate.add_argument("--interval", choices=("calibrated", "gamma_midp", "bootstrap"), default="calibrated",
+                          help="CI of a guided plan: mid-p gamma calibrated by simulation under the plan's C (default), "
+                               "mid-p gamma uncalibrated (conservative) or percentile bootstrap (under-covers)")
     curate = sub.add_parser("curate", help="the successful trials' episodes as a curated dataset (failures: refit only)")
     curate.add_argument("--dataset", type=Path, required=True, help="the recording (LeRobotDataset root)")
     curate.add_argument("--plan", type=Path, required=True)

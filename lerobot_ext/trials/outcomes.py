@@ -9,9 +9,11 @@ every answer and resumes where it stopped).
 
 .. math:: \hat\mu_{IS} = \frac{1}{n} \sum_i w_i 1_f(i), \qquad w_i = P_i / q_i
 
-with a mid-p gamma CI by default (:func:`torchrl_crit.core.estimate.gamma_midp_interval`: with 50-100
-trials the percentile bootstrap under-covers, 0.73-0.87 in benchmarks/trials_coverage.py; a uniform plan,
-every ``w = 1``: the failure share with its Clopper-Pearson interval), and for two
+with a mid-p gamma CI whose tails are calibrated by simulation under the plan's ``C`` by default
+(:func:`torchrl_crit.core.estimate.calibrated_gamma_midp_interval`; with 50-100 trials the percentile
+bootstrap under-covers, 0.73-0.87 in benchmarks/trials_coverage.py, and the uncalibrated mid-p gamma
+interval over-covers, 0.98-0.99; a uniform plan, every ``w = 1``: the failure share with its
+Clopper-Pearson interval), and for two
 policies on the same plan the paired failure->success / success->failure counts with McNemar's
 p-value and the routed failure rate per ``tau`` (route to the second policy where ``C >= tau``).
 """
@@ -140,15 +142,26 @@ def record_interactive(plan: TrialPlan, path: str | Path, *, policy: str = "poli
     return _check(table, plan, str(path))
 
 
+_INTERVALS = ("calibrated", "gamma_midp", "bootstrap")
+
+
 def estimate_trials(plan: TrialPlan, outcomes: pd.DataFrame, *, confidence: float = 0.95, n_boot: int = 2000,
                     seed: int = 0, thresholds: Any = None,
-                    interval: Literal["gamma_midp", "bootstrap"] = "gamma_midp") -> dict[str, Any]:
+                    interval: Literal["calibrated", "gamma_midp", "bootstrap"] = "calibrated",
+                    simulations: int = 1000, calibrate_min_fit_failures: int = 20) -> dict[str, Any]:
     """The IS failure rate per policy; for two policies also the paired counts and the routing sweep.
 
     Every policy must have an outcome for every trial of the plan (the estimate needs all ``n``).
-    ``interval`` picks a guided plan's CI: ``"gamma_midp"`` (default; conservative: coverage 0.98-0.99
-    of 300 simulated plans of 100 trials, width 14-19% below uniform trials') or ``"bootstrap"``
-    (percentile; 0.73-0.87 there).
+    ``interval`` picks a guided plan's CI: ``"calibrated"`` (default: the mid-p gamma interval with its
+    tails calibrated by ``simulations`` plans under the plan's own ``C``,
+    :func:`~torchrl_crit.core.estimate.calibrated_gamma_midp_interval`; needs the plan's candidates,
+    written by ``crit-trials plan``), ``"gamma_midp"`` (uncalibrated; conservative where ``q`` steers to
+    the failures) or ``"bootstrap"`` (percentile; under-covers with tens of trials). The coverage of each
+    on a simulated operator is in benchmarks/README.md (``trials_coverage.py``). The calibrated interval
+    trusts ``C``'s shape, so a plan whose ``C`` was fitted on fewer than ``calibrate_min_fit_failures``
+    failures (the plan's ``fit_failures``, where known) gets ``"gamma_midp"`` instead (on the simulated
+    operator: ``C`` from 6 failures, the calibrated CI covered 0.64, the uncalibrated 0.92; from 24, 0.96),
+    as does a policy whose outcomes fail the model check; ``interval_used`` says which.
 
     Returns:
         ``{"policies": {name: {"rate", "low", "high", "trials", "failures", "ess"}}, "paired": {...},
@@ -156,10 +169,24 @@ def estimate_trials(plan: TrialPlan, outcomes: pd.DataFrame, *, confidence: floa
     """
     import torch
 
-    from torchrl_crit.core.estimate import failure_rate, paired_outcomes
+    from torchrl_crit.core.estimate import (
+        calibrated_gamma_midp_interval,
+        failure_rate,
+        paired_outcomes,
+    )
     from torchrl_crit.core.routing import sweep_routing_threshold
     from torchrl_crit.core.weights import effective_sample_size
 
+    if interval not in _INTERVALS:
+        raise ValueError(f"interval={interval!r}: choose one of {_INTERVALS}")
+    guided = bool(plan.settings.get("guided", True))
+    if guided and interval == "calibrated" and plan.candidate_scores is None:
+        raise ValueError("interval='calibrated' simulates plans from the plan's candidates, and this plan has none "
+                         "(candidates.npz, written by crit-trials plan since 2026-12-21): draw the plan again, or "
+                         "pass interval='gamma_midp' (conservative)")
+    fit_failures = plan.settings.get("fit_failures")
+    calibrate = guided and interval == "calibrated" and (fit_failures is None
+                                                          or fit_failures >= calibrate_min_fit_failures)
     trials = plan.table["trial_id"].to_numpy(int)
     log_weight = torch.as_tensor(plan.log_weight)
     per_policy: dict[str, np.ndarray] = {}
@@ -173,14 +200,26 @@ def estimate_trials(plan: TrialPlan, outcomes: pd.DataFrame, *, confidence: floa
     if not per_policy:
         raise ValueError("no outcomes recorded")
     report: dict[str, Any] = {"plan": {k: plan.settings[k] for k in ("num_trials", "num_candidates", "epsilon",
-                                                                      "guided", "seed")}, "policies": {}}
-    guided = bool(plan.settings.get("guided", True))
+                                                                      "guided", "seed")},
+                              "interval": interval if guided else "clopper_pearson", "policies": {}}
     for name, failed in per_policy.items():
         # uniform trials (every w = 1): the failure share with its exact Clopper-Pearson interval
         est = failure_rate(torch.as_tensor(failed), log_weight if guided else None, confidence=confidence,
-                           n_boot=n_boot, seed=seed, interval=interval)
+                           n_boot=n_boot, seed=seed, interval="bootstrap" if interval == "bootstrap" else "gamma_midp")
+        used = ("bootstrap" if interval == "bootstrap" else "gamma_midp") if guided else "clopper_pearson"
+        low, high, extra = est.low, est.high, {}
+        if calibrate:
+            weights = plan.table["w"].to_numpy(float)
+            ci = calibrated_gamma_midp_interval(
+                weights * failed, weights, candidate_scores=plan.candidate_scores,
+                candidate_proposal=plan.candidate_proposal, confidence=confidence, simulations=simulations, seed=seed)
+            # calibrated False: the outcomes failed the model check (failures where C does not look), and
+            # the interval is the uncalibrated, conservative one
+            low, high, extra = ci.low, ci.high, {"model_check_p": ci.model_check_p}
+            used = "calibrated" if ci.calibrated else "gamma_midp"
         fail_lw = log_weight[torch.as_tensor(failed)]
-        report["policies"][name] = {"rate": est.rate, "low": est.low, "high": est.high, "trials": int(len(failed)),
+        report["policies"][name] = {"rate": est.rate, "low": low, "high": high, "interval_used": used, **extra,
+                                    "trials": int(len(failed)),
                                     "failures": int(failed.sum()),
                                     "failure_ess": effective_sample_size(fail_lw) if len(fail_lw) else 0.0}
     if len(per_policy) == 2:

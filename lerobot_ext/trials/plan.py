@@ -16,7 +16,8 @@ dependent and ``P / q`` no longer the right weight (it would need each candidate
 probability); a configuration drawn twice is tested twice.
 
 Writes ``plan.csv`` (trial id, configuration, features, ``C``, ``q``, ``w``), ``plan.json`` (the
-settings, the candidates' hash and the plan's own hash, so that an edited plan is caught) and a
+settings, the candidates' hash and the plan's own hash, so that an edited plan is caught),
+``candidates.npz`` (every candidate's ``C`` and ``q``, for the calibrated interval) and a
 printable sheet (one small picture per trial: where the plate and the banana go).
 """
 
@@ -138,10 +139,17 @@ def configuration_features(workspace: Workspace, configurations: np.ndarray) -> 
 
 @dataclass
 class TrialPlan:
-    """A drawn plan: the trials' rows and the settings that produced them."""
+    """A drawn plan: the trials' rows and the settings that produced them.
+
+    ``candidate_scores`` / ``candidate_proposal``: ``C`` and ``q`` of all ``K`` candidates the trials
+    were drawn from (a guided plan; ``None`` for uniform trials), which the calibrated interval of
+    :func:`~torchrl_crit.core.estimate.calibrated_gamma_midp_interval` simulates plans from.
+    """
 
     table: pd.DataFrame
     settings: dict[str, Any]
+    candidate_scores: np.ndarray | None = None
+    candidate_proposal: np.ndarray | None = None
 
     @property
     def log_weight(self) -> np.ndarray:
@@ -158,7 +166,8 @@ def _score(model: Any, features: np.ndarray) -> np.ndarray:
 
 
 def draw_plan(model: Any, workspace: Workspace, *, num_trials: int = 100, num_candidates: int = 10_000,
-              epsilon: float = 0.1, seed: int = 0, candidate_seed: int | None = None) -> TrialPlan:
+              epsilon: float = 0.1, seed: int = 0, candidate_seed: int | None = None,
+              fit_failures: int | None = None) -> TrialPlan:
     """Score ``num_candidates`` configurations with ``model`` and draw ``num_trials`` from ``q`` (with replacement).
 
     Args:
@@ -170,6 +179,8 @@ def draw_plan(model: Any, workspace: Workspace, *, num_trials: int = 100, num_ca
         epsilon: mixture weight of ``P`` (the paper: 0.1).
         seed: seed of the draw.
         candidate_seed: seed of the candidates (default ``seed``).
+        fit_failures: the failures ``model`` was fitted on, where known (recorded in the settings: the
+            estimate calibrates its CI under ``C`` only where ``C`` saw enough of them).
 
     Returns:
         :class:`TrialPlan` with columns ``trial_id``, :data:`CONFIG_NAMES`, the features, ``C``, ``q``, ``w``.
@@ -202,19 +213,35 @@ def draw_plan(model: Any, workspace: Workspace, *, num_trials: int = 100, num_ca
     settings = {"num_trials": num_trials, "num_candidates": num_candidates,
                 "epsilon": epsilon if model is not None else 1.0, "seed": seed, "candidate_seed": candidate_seed,
                 "guided": model is not None, "replacement": True, "workspace": workspace.settings(),
+                "fit_failures": None if fit_failures is None else int(fit_failures),
                 "candidates_sha256": hashlib.sha256(np.ascontiguousarray(candidates).tobytes()).hexdigest()}
-    return TrialPlan(table=table, settings=settings)
+    if model is None:
+        return TrialPlan(table=table, settings=settings)
+    return TrialPlan(table=table, settings=settings, candidate_scores=scores, candidate_proposal=q / q.sum())
+
+
+def _candidates_sha256(scores: np.ndarray, proposal: np.ndarray) -> str:
+    return hashlib.sha256(np.ascontiguousarray(np.stack([scores, proposal]), dtype=np.float64).tobytes()).hexdigest()
 
 
 def write_plan(plan: TrialPlan, folder: str | Path, *, force: bool = False) -> Path:
-    """``plan.csv`` and ``plan.json`` (settings + the table's hash) in ``folder``, each written atomically."""
+    """``plan.csv``, ``plan.json`` (settings + the table's hash) and, for a guided plan, ``candidates.npz``
+    (every candidate's ``C`` and ``q``) in ``folder``, each written atomically.
+    """
     folder = Path(folder)
-    csv, meta = folder / "plan.csv", folder / "plan.json"
+    csv, meta, pool = folder / "plan.csv", folder / "plan.json", folder / "candidates.npz"
     if (csv.exists() or meta.exists()) and not force:
         raise FileExistsError(f"{folder} already holds a plan; choose another folder or pass force=True")
     text = plan.table.to_csv(index=False, float_format="%.17g")
+    extra = {}
+    if plan.candidate_scores is not None:
+        with atomic_path(pool) as tmp, open(tmp, "wb") as handle:
+            np.savez(handle, C=plan.candidate_scores, q=plan.candidate_proposal)
+        extra["candidates_npz_sha256"] = _candidates_sha256(plan.candidate_scores, plan.candidate_proposal)
+    elif pool.exists():
+        pool.unlink()  # a uniform plan replacing a guided one (force): no stale candidates beside it
     atomic_write_text(csv, text)
-    atomic_write_json(meta, {**plan.settings, "table_sha256": hashlib.sha256(text.encode()).hexdigest()})
+    atomic_write_json(meta, {**plan.settings, **extra, "table_sha256": hashlib.sha256(text.encode()).hexdigest()})
     return csv
 
 
@@ -247,7 +274,20 @@ def load_plan(folder: str | Path) -> TrialPlan:
     if len(bad):
         raise ValueError(f"{csv}: w != 1 / (K q) for trial(s) {table['trial_id'].iloc[bad].tolist()}")
     settings.pop("table_sha256")
-    return TrialPlan(table=table, settings=settings)
+    scores = proposal = None
+    digest = settings.pop("candidates_npz_sha256", None)
+    if digest is not None:  # a guided plan written with its candidates (older plans have none)
+        pool = folder / "candidates.npz"
+        if not pool.exists():
+            raise FileNotFoundError(f"{pool} is missing: plan.json says the plan was written with it; "
+                                    "copy the whole plan folder")
+        with np.load(pool) as arrays:
+            scores, proposal = arrays["C"].astype(np.float64), arrays["q"].astype(np.float64)
+        if _candidates_sha256(scores, proposal) != digest:
+            raise ValueError(f"{pool} does not match the plan it was written with: draw a new plan instead of editing one")
+        if len(scores) != settings["num_candidates"]:
+            raise ValueError(f"{pool} holds {len(scores)} candidates, the plan {settings['num_candidates']}")
+    return TrialPlan(table=table, settings=settings, candidate_scores=scores, candidate_proposal=proposal)
 
 
 def write_plan_sheet(plan: TrialPlan, path: str | Path, *, image_size: tuple[int, int] | None = None,

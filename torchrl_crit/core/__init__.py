@@ -30,9 +30,11 @@ from torchrl_crit.core.deviation import (
 )
 from torchrl_crit.core.draw import PerturbationDraw, PerturbationSampler
 from torchrl_crit.core.estimate import (
+    CalibratedInterval,
     FailureRateEstimate,
     PairedComparison,
     SequentialFailureRate,
+    calibrated_gamma_midp_interval,
     failure_rate,
     gamma_midp_interval,
     paired_outcomes,
@@ -132,6 +134,8 @@ __all__ = [
     "fit_criticality",
     "future_log_ratio",
     "gamma_midp_interval",
+    "calibrated_gamma_midp_interval",
+    "CalibratedInterval",
     "get_preset",
     "guard_active",
     "keys",
