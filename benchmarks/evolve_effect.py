@@ -204,6 +204,9 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     args = parser.parse_args(argv)
     if args.seeds < 1 or args.rounds < 1:
         parser.error("--seeds and --rounds must be >= 1")
+    if any(o.replace(" ", "").lower() in ("loop.control_arm=false", "++loop.control_arm=false") for o in args.overrides):
+        parser.error("loop.control_arm=false: the study compares the guided arm with the control; for guided "
+                     "rounds alone run crit-evolve --recipe pendulum loop.control_arm=false ... instead")
     runs = []
     for seed in tqdm(range(args.seed, args.seed + args.seeds), desc="seeds", disable=args.no_progress):
         runs.append(run_seed(args.out.parent / "runs" / f"seed_{seed}", seed, args.rounds, list(args.overrides),
