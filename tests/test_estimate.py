@@ -153,6 +153,15 @@ def test_is_interval_without_spread_is_everything_a_rate_can_be(failed, log_weig
     assert (est.low, est.high) == (0.0, 1.0)
 
 
+def test_gamma_midp_interval_of_a_sample_without_failures_is_an_upper_bound():
+    from torchrl_crit.core.estimate import gamma_midp_interval
+
+    log_w = torch.log(torch.linspace(0.5, 2.0, 100, dtype=torch.float64))
+    est = failure_rate(torch.zeros(100), log_w, interval="gamma_midp")
+    assert (est.low, est.high) == gamma_midp_interval(np.zeros(100), np.exp(log_w.numpy()))
+    assert est.low == 0.0 and 0.0 < est.high < 0.1  # not [0, 1], as the bootstrap's "no spread" guard gives
+
+
 def test_is_interval_stays_inside_zero_one():
     est = failure_rate(torch.tensor([1, 0, 0]), torch.tensor([0.5, 0.0, 0.0], dtype=torch.float64))
     assert 0.0 <= est.low <= est.rate and est.high == 1.0  # the bootstrap's upper end was 1.65
@@ -204,7 +213,7 @@ def test_gamma_midp_covers_where_the_bootstrap_misses_unseen_heavy_failures():
         width[kind] = np.mean([e.high - e.low for e in est])
     uniform = torch.bernoulli(torch.full((reps, n), mu, dtype=torch.float64), generator=g)
     uniform_width = np.mean([(e := failure_rate(uniform[r])).high - e.low for r in range(reps)])
-    # measured (seed 5): bootstrap 0.32, gamma mid-p 0.997 at width 0.045; uniform Clopper-Pearson 0.058
+    # measured (seed 5, 2026-12-21): bootstrap 0.35, gamma mid-p 0.995 at width 0.047; uniform Clopper-Pearson 0.058
     assert coverage["bootstrap"] < 0.8, coverage
     assert coverage["gamma_midp"] >= 0.95, coverage
     assert width["gamma_midp"] < uniform_width, (width, uniform_width)

@@ -212,6 +212,34 @@ def test_plan_weights_are_p_over_q_and_the_estimate_is_unbiased():
     assert 0.015 < truth < 0.035  # rare: ~2.4% of configurations fail
 
 
+def test_the_cycle_covers_the_truth_at_its_nominal_level_and_beats_uniform_trials():
+    # 200 plans of 100 guided trials -> the simulated operator's outcomes -> estimate_trials (the default,
+    # calibrated CI): coverage of the truth within 93-97% up to the binomial noise of 200 plans, and the CI
+    # narrower than uniform trials' Clopper-Pearson. C (DistanceModel) is off in level and edge from the
+    # operator, as a fitted one is.
+    truth = operator_failure_probability(configuration_features(WORKSPACE, sample_candidates(WORKSPACE, 200_000,
+                                                                                             seed=99))).mean()
+    model, covered, width, used, uniform_width = DistanceModel(), [], [], [], []
+    for rep in range(200):
+        for guided in (True, False):
+            plan = draw_plan(model if guided else None, WORKSPACE, num_trials=100, num_candidates=10_000,
+                             seed=10_000 + rep, fit_failures=54)
+            features = plan.table[[c for c in plan.table if c.startswith("f_")]].to_numpy()
+            failed = np.random.default_rng([rep, guided]).random(100) < operator_failure_probability(features)
+            est = estimate_trials(plan, outcomes_from_flags(plan, failed), simulations=500, seed=rep)["policies"]["policy"]
+            if guided:
+                covered.append(est["low"] <= truth <= est["high"])
+                width.append(est["high"] - est["low"])
+                used.append(est["interval_used"])
+            else:
+                uniform_width.append(est["high"] - est["low"])
+    # measured: coverage 0.975 (the uncalibrated interval on the same plans 0.99), width 0.029 (uniform
+    # 0.070), calibrated on 0.975 of the plans
+    assert 0.91 <= np.mean(covered) <= 0.985, np.mean(covered)
+    assert np.mean(width) < 0.6 * np.mean(uniform_width), (np.mean(width), np.mean(uniform_width))
+    assert np.mean([u == "calibrated" for u in used]) > 0.9
+
+
 def test_plan_files_round_trip_and_an_edited_plan_is_refused(tmp_path):
     plan = draw_plan(DistanceModel(), WORKSPACE, num_trials=20, num_candidates=2_000, seed=3)
     write_plan(plan, tmp_path / "plan")

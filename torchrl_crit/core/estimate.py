@@ -448,12 +448,12 @@ def failure_rate(
     weights = np.exp(log_w)
     values = weights * failed_np  # W_i 1_f(s_i)
     rate = float(values.mean())
-    if n < 2 or values.min() == values.max():
+    if interval == "gamma_midp":  # its extra event gives an interval even where no trial failed
+        low, high = gamma_midp_interval(values, weights, confidence=confidence)
+    elif n < 2 or values.min() == values.max():
         # no spread to resample (one episode, or all W_i 1_f equal): the data say nothing about
         # the error, so the interval is everything a rate can be
         low, high = 0.0, 1.0
-    elif interval == "gamma_midp":
-        low, high = gamma_midp_interval(values, weights, confidence=confidence)
     else:
         low, high = _bootstrap_weighted_mean(
             values, n_boot=n_boot, confidence=confidence, rng=np.random.default_rng(seed)
