@@ -204,7 +204,10 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     args = parser.parse_args(argv)
     if args.seeds < 1 or args.rounds < 1:
         parser.error("--seeds and --rounds must be >= 1")
-    if any(o.replace(" ", "").lower() in ("loop.control_arm=false", "++loop.control_arm=false") for o in args.overrides):
+    from hydra.core.override_parser.overrides_parser import OverridesParser
+
+    if any(o.key_or_group.lstrip("+") == "loop.control_arm" and o.value() is False
+           for o in OverridesParser.create().parse_overrides(list(args.overrides))):  # Hydra's own parse of the value
         parser.error("loop.control_arm=false: the study compares the guided arm with the control; for guided "
                      "rounds alone run crit-evolve --recipe pendulum loop.control_arm=false ... instead")
     runs = []

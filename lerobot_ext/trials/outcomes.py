@@ -160,7 +160,7 @@ def estimate_trials(plan: TrialPlan, outcomes: pd.DataFrame, *, confidence: floa
     on a simulated operator is in benchmarks/README.md (``trials_coverage.py``). The calibrated interval
     trusts ``C``'s shape, so a plan whose ``C`` was fitted on fewer than ``calibrate_min_fit_failures``
     failures (the plan's ``fit_failures``, where known) gets ``"gamma_midp"`` instead (on the simulated
-    operator: ``C`` from 6 failures, the calibrated CI covered 0.64, the uncalibrated 0.92; from 24, 0.96),
+    operator: ``C`` from 6 failures, the calibrated CI covered 0.64, the uncalibrated 0.90; from 24, 0.96),
     as does a policy whose outcomes fail the model check; ``interval_used`` says which.
 
     Returns:
@@ -187,6 +187,7 @@ def estimate_trials(plan: TrialPlan, outcomes: pd.DataFrame, *, confidence: floa
     fit_failures = plan.settings.get("fit_failures")
     calibrate = guided and interval == "calibrated" and (fit_failures is None
                                                           or fit_failures >= calibrate_min_fit_failures)
+    uncalibrated = "bootstrap" if interval == "bootstrap" else "gamma_midp"  # failure_rate's interval (calibrated: the fallback)
     trials = plan.table["trial_id"].to_numpy(int)
     log_weight = torch.as_tensor(plan.log_weight)
     per_policy: dict[str, np.ndarray] = {}
@@ -205,8 +206,8 @@ def estimate_trials(plan: TrialPlan, outcomes: pd.DataFrame, *, confidence: floa
     for name, failed in per_policy.items():
         # uniform trials (every w = 1): the failure share with its exact Clopper-Pearson interval
         est = failure_rate(torch.as_tensor(failed), log_weight if guided else None, confidence=confidence,
-                           n_boot=n_boot, seed=seed, interval="bootstrap" if interval == "bootstrap" else "gamma_midp")
-        used = ("bootstrap" if interval == "bootstrap" else "gamma_midp") if guided else "clopper_pearson"
+                           n_boot=n_boot, seed=seed, interval=uncalibrated)
+        used = uncalibrated if guided else "clopper_pearson"
         low, high, extra = est.low, est.high, {}
         if calibrate:
             weights = plan.table["w"].to_numpy(float)

@@ -187,16 +187,15 @@ def gamma_midp_interval(values: np.ndarray, weights: np.ndarray, *, confidence: 
     weights = np.asarray(weights, dtype=np.float64).reshape(-1)
     if values.size == 0 or values.shape != weights.shape:
         raise ValueError(f"values and weights need one entry per trial each, got {values.size} and {weights.size}")
-    n = values.size
     alpha = 1.0 - confidence
-    y, spread, extra = values.mean(), float((values**2).sum()) / n**2, float(weights.mean()) / n
+    y, spread, extra = (float(statistic) for statistic in _gamma_statistics(values, weights))
     with_one_more = stats.gamma((y + extra) ** 2 / (spread + extra**2), scale=(spread + extra**2) / (y + extra))
     if y <= 0:  # G_0 is a point mass at 0: F = 1/2 + G_1 / 2, so the low end is 0
         return 0.0, min(1.0, float(with_one_more.ppf(1.0 - alpha)))
     observed = stats.gamma(y**2 / spread, scale=spread / y)
 
     def midp(rate: float) -> float:
-        return 0.5 * (observed.cdf(rate) + with_one_more.cdf(rate))
+        return float(_midp_gamma_cdf(rate, y, spread, extra))
 
     top = float(max(observed.ppf(1 - 1e-12), with_one_more.ppf(1 - 1e-12)))
     low = brentq(lambda rate: midp(rate) - alpha / 2, 0.0, top)
@@ -351,9 +350,12 @@ def calibrated_gamma_midp_interval(values: np.ndarray, weights: np.ndarray, *, c
         if check_p < model_check_level:  # too few failures for the estimate: they lie where C does not look
             return uncalibrated(check_p)
 
-    def inside(log_scale: float) -> bool:
-        _, root, low_q, high_q = at(log_scale)
+    def included(point: tuple[float, float, float, float]) -> bool:
+        _, root, low_q, high_q = point
         return low_q <= root <= high_q
+
+    def inside(log_scale: float) -> bool:
+        return included(at(log_scale))
 
     def crossing(inner: float, outer: float) -> float:
         """Bisect between an included ``log c`` and an excluded one; the edge's ``mu(c)``."""
@@ -367,16 +369,16 @@ def calibrated_gamma_midp_interval(values: np.ndarray, weights: np.ndarray, *, c
     grid = np.linspace(*bracket, 33)
     points = [at(g) for g in grid]
     rates = np.array([point[0] for point in points])
-    included = np.array([low_q <= root <= high_q for _, root, low_q, high_q in points])
-    if not included.any():  # no scale of C reproduces the data's root: C is not a model of these failures
+    inclusion = np.array([included(point) for point in points])
+    if not inclusion.any():  # no scale of C reproduces the data's root: C is not a model of these failures
         return uncalibrated(check_p)
-    candidates = np.flatnonzero(included)
+    candidates = np.flatnonzero(inclusion)
     centre = candidates[np.argmin(np.abs(np.log(np.maximum(rates[candidates], 1e-300)) -
                                          math.log(max(estimate, 1e-300))))]
     first, last = centre, centre
-    while first > 0 and included[first - 1]:
+    while first > 0 and inclusion[first - 1]:
         first -= 1
-    while last < grid.size - 1 and included[last + 1]:
+    while last < grid.size - 1 and inclusion[last + 1]:
         last += 1
     low = 0.0 if first == 0 else crossing(grid[first], grid[first - 1])
     high = 1.0 if last == grid.size - 1 else crossing(grid[last], grid[last + 1])
