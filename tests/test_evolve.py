@@ -10,6 +10,7 @@ import time
 from pathlib import Path
 
 import pytest
+from omegaconf import OmegaConf
 
 pytest.importorskip("mujoco")
 
@@ -234,7 +235,7 @@ def test_pendulum_effect_study_end_to_end_at_tiny_scale(tmp_path):
     """
     out = tmp_path / "study" / "results.json"
     cmd = [sys.executable, "benchmarks/evolve_effect.py", "--seeds", "1", "--rounds", "1", "--seed", "3", "--out",
-           str(out), "--no-progress", *PENDULUM_TINY]
+           str(out), "--no-progress", *PENDULUM_TINY, "collector.action_noise=0.5"]  # env=trip's study settings
     result = subprocess.run(cmd, capture_output=True, text=True, timeout=900, env={**os.environ, "MPLBACKEND": "Agg"},
                             cwd=Path(__file__).resolve().parents[1])
     assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
@@ -249,6 +250,7 @@ def test_pendulum_effect_study_end_to_end_at_tiny_scale(tmp_path):
     run_dir = out.parent / "runs" / "seed_3"
     metrics = {m["unit"]: m for m in _metrics(run_dir)}
     assert metrics["round0_collect"]["episodes"] == 400 and metrics["round0_collect"]["failures"] > 0
+    assert OmegaConf.load(run_dir / "config.yaml").collector.action_noise == 0.5
     # the exact evaluation: 20,000 shared-seed episodes per policy, paired with the baseline's
     assert metrics["guided_r1_eval"]["exact"]["n"] == 20000
     assert metrics["guided_r1_eval"]["exact_paired_vs_baseline"]["n"] == 20000
@@ -268,14 +270,16 @@ def test_pendulum_effect_study_end_to_end_at_tiny_scale(tmp_path):
     # benchmarks/finetune_variants.py on the same run: no override reproduces the loop's round-1 policy
     # outcome for outcome; another setting is judged on the same shared episodes
     variants = tmp_path / "variants.jsonl"
-    for extra in ([], ["optim.steps=80", "loss.lambda_bc=0.5"], ["perturbation.proposal.deviation_steps=40"]):
+    for extra in ([], ["optim.steps=80", "loss.lambda_bc=0.5", "loss.inverting_gradients=true"],
+                  ["perturbation.proposal.deviation_steps=40"]):
         cmd = [sys.executable, "benchmarks/finetune_variants.py", "--run", str(run_dir), "--out", str(variants), *extra]
         result = subprocess.run(cmd, capture_output=True, text=True, timeout=600, cwd=Path(__file__).resolve().parents[1])
         assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
     same, other, recollected = (json.loads(line) for line in variants.read_text().splitlines())
     assert same["exact"]["rate"] == metrics["guided_r1_eval"]["exact"]["rate"]
     assert same["paired_vs_run_policy"]["fail_to_success"] == same["paired_vs_run_policy"]["success_to_fail"] == 0
-    assert other["overrides"] == ["optim.steps=80", "loss.lambda_bc=0.5"] and other["exact"]["n"] == 20000
+    assert other["overrides"] == ["optim.steps=80", "loss.lambda_bc=0.5", "loss.inverting_gradients=true"]
+    assert other["exact"]["n"] == 20000
     assert other["paired_vs_baseline"]["n"] == 20000 and other["collected"] is None
     # a proposal override re-collects guided round 1 in a scratch copy; the run keeps its own rollouts
     assert recollected["collected"]["episodes"] == 200 and recollected["exact"]["n"] == 20000

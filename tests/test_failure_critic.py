@@ -155,3 +155,52 @@ def test_bootstrapped_value_is_unbiased_under_a_proposal():
         wounded = loss.failure_value(loss.qvalue_network_params, torch.tensor([[1.0, 1.0]]), torch.zeros(1, 1))
     assert float(wounded) == pytest.approx(0.2, abs=0.03)
     assert float(start) == pytest.approx(0.04, abs=0.015)
+
+
+def test_inverting_gradients_scale_by_the_room_left_in_descents_direction():
+    """Concrete values: at a = 0.9 a step that raises a gets (1 - a) / 2 = 0.05 of the gradient, one that lowers it 0.95."""
+    from torchrl_crit.objectives import _InvertingGradient
+
+    loc = torch.tensor([3.0, 3.0, -3.0], requires_grad=True)
+    action = torch.tensor([0.9, 0.9, -0.9])
+    out = _InvertingGradient.apply(loc, action)
+    assert torch.equal(out.detach(), action)
+    (out * torch.tensor([-1.0, 1.0, 1.0])).sum().backward()  # dL/da: raise a, lower a, lower a (at -0.9)
+    assert torch.allclose(loc.grad, torch.tensor([-0.05, 0.95, 0.05]))
+
+
+def test_a_policy_saturated_at_the_failing_bound_gets_its_full_step_only_with_inverting_gradients():
+    """The policy term's gradient on the actor's last bias at a start saturated at a = +1 (loc = 5) where a > 0 fails:
+    through tanh it is tanh'(5) = 1.8e-4 of the action gradient, with inverting gradients (1 + a) / 2 ~ 1 of it."""
+    grads = {}
+    for inverting in (False, True):
+        torch.manual_seed(0)
+        actor = _actor()
+        with torch.no_grad():
+            actor.module[0].module[0][-1].bias.copy_(torch.tensor([5.0, 0.0]))
+        q = nn.Linear(3, 1)
+        with torch.no_grad():  # Q's logit rises with the action: U falls as a falls
+            q.weight.copy_(torch.tensor([[0.0, 0.0, 4.0]]))
+            q.bias.zero_()
+        loss = FailureCriticBCLoss(actor, q, CANDIDATES, torch.tensor([0.5, 0.5]), action_low=-1.0, action_high=1.0,
+                                   lambda_bc=0.0, normalize=False, inverting_gradients=inverting)
+        td = _bandit(16, torch.Generator().manual_seed(0))
+        loss.policy_loss(td)[0].backward()
+        grads[inverting] = float(actor.module[0].module[0][-1].bias.grad[0])
+    # dU/da at a = tanh(5): sigmoid'(4 a) * 4 for both candidates (Q ignores x), the same in both runs
+    a = torch.tanh(torch.tensor(5.0))
+    du_da = float(torch.sigmoid(4 * a) * (1 - torch.sigmoid(4 * a)) * 4)
+    assert grads[False] == pytest.approx(du_da * float(1 - a**2), rel=1e-3)
+    assert grads[True] == pytest.approx(du_da * float((1 + a) / 2), rel=1e-3)
+    assert grads[True] / grads[False] > 5000
+
+
+def test_inverting_gradients_need_a_tanh_normal_actor():
+    from torch.distributions import Normal
+
+    net = TensorDictModule(nn.Sequential(nn.Linear(1, 2), NormalParamExtractor()), in_keys=["observation"],
+                           out_keys=["loc", "scale"])
+    actor = ProbabilisticActor(net, in_keys=["loc", "scale"], distribution_class=Normal)
+    with pytest.raises(ValueError, match="TanhNormal ProbabilisticActor"):
+        FailureCriticBCLoss(actor, nn.Linear(3, 1), CANDIDATES, torch.tensor([0.5, 0.5]), action_low=-1.0,
+                            action_high=1.0, inverting_gradients=True)

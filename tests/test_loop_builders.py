@@ -9,6 +9,7 @@ from torchrl_crit.evolve.builders import (
     DOMAINS,
     make_collector,
     make_domain,
+    make_exploration_policy,
     make_proposal,
     register_domain,
 )
@@ -39,6 +40,50 @@ def test_make_collector_rejects_an_unknown_backend():
     with pytest.raises(ValueError, match="use 'local' or 'ray'"):
         make_collector(OmegaConf.create({"backend": "slurm"}), lambda i: None, None, total_frames=10,
                        exploration_type=ExplorationType.RANDOM)
+
+
+def _constant_policy(value: float, dim: int = 2):
+    import torch
+    from tensordict.nn import TensorDictModule
+
+    class Constant(torch.nn.Module):
+        def forward(self, observation):
+            return torch.full((*observation.shape[:-1], dim), value)
+
+    return TensorDictModule(Constant(), in_keys=["observation"], out_keys=["action"])
+
+
+def test_make_exploration_policy_adds_clipped_gaussian_noise_only_while_exploring():
+    """sigma * half-range Gaussian noise per action dim (KS test), clipped at the bounds, off when deterministic."""
+    import torch
+    from scipy import stats
+    from tensordict import TensorDict
+    from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+    class Bounds:
+        action_low = torch.tensor([-2.0, 0.0])
+        action_high = torch.tensor([2.0, 1.0])
+
+    policy = _constant_policy(0.5)
+    assert make_exploration_policy(OmegaConf.create({"action_noise": 0.0}), policy, Bounds()) is policy
+    assert make_exploration_policy(OmegaConf.create({}), policy, Bounds()) is policy  # run configs from before it
+    noisy = make_exploration_policy(OmegaConf.create({"action_noise": 0.3}), policy, Bounds())
+    td = TensorDict({"observation": torch.zeros(20000, 3)}, [20000])
+    torch.manual_seed(0)
+    with set_exploration_type(ExplorationType.RANDOM), torch.no_grad():
+        action = noisy(td.clone())["action"]
+    with set_exploration_type(ExplorationType.DETERMINISTIC), torch.no_grad():
+        assert torch.equal(noisy(td.clone())["action"], torch.full((20000, 2), 0.5))
+    # dim 0: range [-2, 2], half-range 2 -> N(0.5, 0.6^2), clipped at 2 (P ~ 1e-3): inside, a plain normal
+    inside = action[:, 0][action[:, 0] < 2.0]
+    assert stats.kstest(inside.numpy(), stats.truncnorm(-10, 1.5 / 0.6, loc=0.5, scale=0.6).cdf).pvalue > 0.01
+    # dim 1: range [0, 1], half-range 0.5 -> N(0.5, 0.15^2), clipped into [0, 1]
+    assert float(action[:, 1].std()) == pytest.approx(0.15, rel=0.03)
+    assert float(action[:, 1].min()) >= 0.0 and float(action[:, 1].max()) <= 1.0
+    edge = make_exploration_policy(OmegaConf.create({"action_noise": 1.0}), _constant_policy(2.0), Bounds())
+    with set_exploration_type(ExplorationType.RANDOM), torch.no_grad():
+        clipped = edge(td.clone())["action"][:, 0]
+    assert float(clipped.max()) == 2.0 and float((clipped == 2.0).float().mean()) == pytest.approx(0.5, abs=0.02)
 
 
 def test_go2_builders_read_the_recipe_groups():

@@ -35,6 +35,7 @@ def test_every_shipped_recipe_and_group_option_validates(recipe):
     ("loop=nonexistent", "Could not find 'loop/nonexistent'"),
     ("eval.routing_taus=[2.0]", "eval.routing_taus=[2.0]: must be a non-empty list of thresholds in [0, 1]"),
     ("collector.backend=dask", "collector.backend='dask': must be 'local' or 'ray'"),
+    ("collector.action_noise=-0.1", "collector.action_noise=-0.1: the std of the additive action noise"),
     ("optim.lr=0", "optim.lr=0"),
     ("perturbation.proposal.epsilon=2.0", "do not make a gym_force domain"),
     ("env.horizon=0", "do not make a gym_force domain"),

@@ -26,6 +26,7 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModule
 from tensordict.utils import NestedKey, unravel_key
+from torchrl.modules import TanhNormal
 from torchrl.objectives import LossModule
 from torchrl.objectives.value.functional import reward2go
 
@@ -509,6 +510,33 @@ def task_weights_from_failures(failed: torch.Tensor, task: torch.Tensor, num_tas
     return (num_tasks * rates / rates.sum()).float()  # mean 1 over tasks
 
 
+class _InvertingGradient(torch.autograd.Function):
+    r"""Value: the policy's scaled action ``a``; gradient to the pre-tanh ``loc``: the action's, inverted at the bounds.
+
+    .. math::
+
+        \frac{\partial \mathcal{L}}{\partial\, \mathrm{loc}} = \frac{\partial \mathcal{L}}{\partial a} \cdot
+        \begin{cases} (1 - a) / 2 & \text{descent raises } a\ (\partial \mathcal{L} / \partial a < 0) \\
+                       (1 + a) / 2 & \text{otherwise} \end{cases}
+
+    instead of ``(1 - a^2)``, tanh's own derivative, which vanishes in both directions where
+    ``|loc|`` is large (Hausknecht and Stone 2016, "Deep Reinforcement Learning in Parameterized
+    Action Space", inverting gradients): a policy saturated at a bound is moved away from it at
+    full rate and never pushed past it.
+    """
+
+    @staticmethod
+    def forward(ctx, loc: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        ctx.save_for_backward(action)
+        return action.clone()
+
+    @staticmethod
+    def backward(ctx, grad_action: torch.Tensor) -> tuple[torch.Tensor, None]:
+        (action,) = ctx.saved_tensors
+        room = torch.where(grad_action < 0, 1 - action, 1 + action) / 2  # share of the range left in descent's direction
+        return grad_action * room, None
+
+
 class FailureCriticBCLoss(LossModule):
     r"""Deterministic policy gradient through a fitted failure critic, with a BC anchor (TD3+BC-style).
 
@@ -558,6 +586,11 @@ class FailureCriticBCLoss(LossModule):
             keeps ``E[U]``, whose step shrinks with the evidence of failure (measured on the
             pendulum: the normalised step turns a critic fitted on a few failures' noise into a
             much worse policy, benchmarks/README.md).
+        inverting_gradients: pass the policy term's action gradient to a TanhNormal actor's
+            ``loc`` by inverting gradients (Hausknecht and Stone 2016) instead of through tanh,
+            whose derivative vanishes where the starting policy saturates (``|loc| ~ 5`` puts it
+            at ``1e-4``): there the policy cannot move, and a shared feature that moves other
+            states drags the saturated ones along (measured on ``env=trip``, benchmarks/README.md).
 
     Examples:
         >>> from torch import nn
@@ -601,7 +634,8 @@ class FailureCriticBCLoss(LossModule):
     def __init__(self, actor_network: TensorDictModule, qvalue_network: torch.nn.Module, candidates: torch.Tensor,
                  natural: torch.Tensor, *, action_low: torch.Tensor | float, action_high: torch.Tensor | float,
                  state_keys: tuple[NestedKey, ...] = ("observation",), lambda_q: float = 1.0,
-                 lambda_bc: float = 1.0, log_failure: bool = False, normalize: bool = True) -> None:
+                 lambda_bc: float = 1.0, log_failure: bool = False, normalize: bool = True,
+                 inverting_gradients: bool = False) -> None:
         super().__init__()
         if min(lambda_q, lambda_bc) < 0:
             raise ValueError("lambda_q and lambda_bc must be >= 0")
@@ -619,6 +653,11 @@ class FailureCriticBCLoss(LossModule):
         self.state_keys = tuple(state_keys)
         self.lambda_q, self.lambda_bc = lambda_q, lambda_bc
         self.log_failure, self.normalize = log_failure, normalize
+        self.inverting_gradients = inverting_gradients
+        distribution = getattr(getattr(actor_network, "module", [None])[-1], "distribution_class", None)
+        if inverting_gradients and distribution is not TanhNormal:
+            raise ValueError("inverting_gradients=True reads the pre-tanh 'loc' of a TanhNormal ProbabilisticActor, got "
+                             f"distribution {distribution}; use inverting_gradients=False")
 
     def _forward_value_estimator_keys(self, **kwargs) -> None:
         """The critic's targets are built in :meth:`qvalue_loss`: nothing to forward."""
@@ -638,12 +677,21 @@ class FailureCriticBCLoss(LossModule):
     def _scaled(self, action: torch.Tensor) -> torch.Tensor:
         return 2 * (action - self.action_low) / (self.action_high - self.action_low) - 1  # bounds -> [-1, 1]
 
-    def _policy_action(self, tensordict: TensorDictBase, prefix: tuple[str, ...] = ()) -> torch.Tensor:
-        """The actor's deterministic action, scaled to [-1, 1], at the (``next``) observation entries."""
+    def _policy_action(self, tensordict: TensorDictBase, prefix: tuple[str, ...] = (),
+                       inverting: bool = False) -> torch.Tensor:
+        """The actor's deterministic action, scaled to [-1, 1], at the (``next``) observation entries.
+
+        ``inverting``: its gradient reaches the actor's ``loc`` by :class:`_InvertingGradient`.
+        """
         source = tensordict.get(prefix[0]) if prefix else tensordict
         obs = source.select(*self.actor_network.in_keys, strict=False)
-        action = self.actor_network.get_dist(obs.copy()).deterministic_sample
-        return self._scaled(action.reshape(tensordict.numel(), -1))
+        params = self.actor_network.get_dist_params(obs.copy())
+        action = self._scaled(self.actor_network.build_dist_from_params(params).deterministic_sample
+                              .reshape(tensordict.numel(), -1))
+        if not inverting:
+            return action
+        loc = params.get("loc").reshape(action.shape)
+        return _InvertingGradient.apply(loc, action.detach())
 
     def _logits(self, params: TensorDictBase, state: torch.Tensor, perturbation: torch.Tensor,
                 action: torch.Tensor) -> torch.Tensor:
@@ -678,7 +726,7 @@ class FailureCriticBCLoss(LossModule):
 
     def policy_loss(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, dict]:
         """``lambda_q E[U(s, pi(s))] / sg(E[U]) + lambda_bc E||pi(s) - pi_0(s)||^2`` (critic frozen)."""
-        action = self._policy_action(tensordict)
+        action = self._policy_action(tensordict, inverting=self.inverting_gradients)
         value = self.failure_value(self.qvalue_network_params.detach(), self._state(tensordict), action)
         anchor = self._scaled(tensordict.get(self.tensor_keys.start_action).float().reshape(action.shape))
         deviation = (action - anchor).pow(2).sum(-1)

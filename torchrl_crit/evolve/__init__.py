@@ -12,7 +12,8 @@
 from torchrl_crit.core.lazy import lazy_exports
 
 lazy_exports(globals(), {
-    "torchrl_crit.evolve.builders": ["DOMAINS", "register_domain", "make_collector", "make_domain", "make_loss"],
+    "torchrl_crit.evolve.builders": ["DOMAINS", "register_domain", "make_collector", "make_domain",
+                                     "make_exploration_policy", "make_loss"],
     "torchrl_crit.evolve.finetune": ["finetune"],
     "torchrl_crit.evolve.evaluate": ["evaluate_failure_rate", "fit_value_criticality", "ValueFitConfig"],
     "torchrl_crit.evolve.loop": ["Evolve", "SEEDS"],

@@ -39,6 +39,7 @@ __all__ = [
     "make_collector",
     "make_domain",
     "make_evaluation_proposal",
+    "make_exploration_policy",
     "make_fit_config",
     "make_logger",
     "make_loss",
@@ -173,6 +174,35 @@ def make_collector(collector: DictConfig, make_env: Callable[[int], Any], policy
     raise ValueError(f"collector.backend={collector.backend!r}: use 'local' or 'ray'")
 
 
+def make_exploration_policy(collector: DictConfig, policy: nn.Module, domain: PerturbationDomain) -> nn.Module:
+    r"""The collection policy: ``policy`` followed by TorchRL's ``AdditiveGaussianModule`` where ``collector.action_noise > 0``.
+
+    .. math::
+
+        a = \mathrm{clip}\big(a_\pi + \sigma\, h\, \epsilon,\ a_{low},\ a_{high}\big), \qquad
+        \epsilon \sim \mathcal{N}(0, I), \quad h = (a_{high} - a_{low}) / 2,
+
+    with ``sigma = collector.action_noise`` (constant: no annealing). The noise acts only where the
+    collector explores (``ExplorationType.RANDOM``). Why: a TanhNormal actor's own sampling vanishes
+    where its mean saturates (pre-tanh loc -4.7 at scale 1 puts every draw within 0.01 of the
+    bound), which are the states where a saturating policy fails; a failure critic cannot learn an
+    action its data never hold there (measured on ``env=trip``, benchmarks/README.md).
+    ``collector.action_noise`` 0 (the default) returns ``policy`` itself.
+    """
+    sigma = float(collector.get("action_noise", 0.0) or 0.0)
+    if sigma <= 0:
+        return policy
+    from tensordict.nn import TensorDictSequential
+    from torchrl.data import Bounded
+    from torchrl.modules import AdditiveGaussianModule
+
+    low, high = domain.action_low.float(), domain.action_high.float()
+    spec = Bounded(low=low, high=high, shape=low.shape)
+    noise = AdditiveGaussianModule(spec, sigma_init=sigma, sigma_end=sigma, annealing_num_steps=1,
+                                   std=((high - low) / 2).tolist(), action_key="action")  # std h per action dim
+    return TensorDictSequential(policy, noise)
+
+
 class LossSetup(NamedTuple):
     """What :func:`make_loss` builds: the loss, the data it reads and metadata for the log.
 
@@ -254,7 +284,8 @@ def _failure_critic_setup(loss: DictConfig, actor: nn.Module, domain: Perturbati
                                   action_low=domain.action_low, action_high=domain.action_high, state_keys=state_keys,
                                   lambda_q=float(loss.get("lambda_q", 1.0)), lambda_bc=float(loss.lambda_bc),
                                   log_failure=bool(loss.get("log_failure", False)),
-                                  normalize=bool(loss.get("normalize", True)))
+                                  normalize=bool(loss.get("normalize", True)),
+                                  inverting_gradients=bool(loss.get("inverting_gradients", False)))
     updater = HardUpdate(loss_fn, value_network_update_interval=int(loss.get("target_update_interval", 100)))
     return LossSetup(loss_fn, data, {}, str(loss.get("sampling", "uniform")), updater)
 

@@ -54,6 +54,7 @@ from torchrl_crit.evolve.builders import (
     make_collector,
     make_domain,
     make_evaluation_proposal,
+    make_exploration_policy,
     make_fit_config,
     make_logger,
     make_proposal,
@@ -194,6 +195,8 @@ class Evolve:
                                    num_envs=self.cfg.collector.num_envs, score_uniform=reads_scores)
 
         exploration = ExplorationType.RANDOM if explore else ExplorationType.DETERMINISTIC
+        if explore:  # collection: the actor's own sampling, plus the collector group's action noise
+            policy = make_exploration_policy(self.cfg.collector, policy, domain)
         torch.manual_seed(seed)
         return collect_episodes(
             lambda total: make_collector(self.cfg.collector, make_env, policy, total_frames=total,

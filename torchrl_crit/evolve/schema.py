@@ -131,6 +131,7 @@ class CollectorSchema:
     backend: str = "local"
     num_envs: int = 1
     frames_per_batch: int = 200
+    action_noise: float = 0.0
     ray: Any = None
 
     def __post_init__(self) -> None:
@@ -138,6 +139,9 @@ class CollectorSchema:
             raise RecipeConfigError(f"collector.backend={self.backend!r}: must be 'local' or 'ray'")
         _whole("collector.num_envs", self.num_envs, 1)
         _whole("collector.frames_per_batch", self.frames_per_batch, 1)
+        if not self.action_noise >= 0:
+            raise RecipeConfigError(f"collector.action_noise={self.action_noise!r}: the std of the additive action "
+                                    "noise (in units of the action range's half-width) must be >= 0; 0 turns it off")
 
 
 @dataclass
@@ -199,6 +203,7 @@ class FailureCriticBCLossSchema:
     lambda_bc: float = 0.001
     log_failure: bool = False
     normalize: bool = True
+    inverting_gradients: bool = False
     qvalue_hidden: list[int] = field(default_factory=lambda: [64, 64])
     target_update_interval: int = 50
     sampling: str = "uniform"

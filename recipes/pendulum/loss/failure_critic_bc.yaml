@@ -2,6 +2,7 @@ type: failure_critic_bc     # DPG through a fitted failure critic Q(s, x, a) + B
 lambda_q: 1.0
 lambda_bc: 0.001            # anchor to the starting policy's action (measured at mu 9e-3: 0.1 -> 16%, 0.01 -> 26%, 0.001 -> 57% fewer failures)
 log_failure: false          # minimise E[U] / sg(E[U]) (log U: 41% at the same settings)
+inverting_gradients: false  # the policy term's gradient through tanh (true: inverting gradients, Hausknecht and Stone 2016)
 normalize: true             # scale-free step (false: E[U] itself; both arms then gain alike on the pendulum, benchmarks/README.md)
 qvalue_hidden: [64, 64]
 target_update_interval: 50  # hard target updates (fitted Q iteration: >= horizon of them in the warmup)
