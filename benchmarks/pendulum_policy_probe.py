@@ -21,7 +21,8 @@ import torch
 from omegaconf import OmegaConf
 from tensordict import TensorDict
 
-from torchrl_crit.domains.pendulum import PendulumConfig, PendulumDomain, monte_carlo_outcomes
+from torchrl_crit.domains.pendulum import PendulumDomain, monte_carlo_outcomes
+from torchrl_crit.evolve.builders import make_domain
 
 RECIPE = Path(__file__).resolve().parents[1] / "recipes" / "pendulum"
 
@@ -48,14 +49,16 @@ def main() -> None:
     parser.add_argument("--episodes", type=int, default=200_000)
     args = parser.parse_args()
     env = OmegaConf.load(RECIPE / "env" / "trip.yaml")
-    config = PendulumConfig(push_scale=float(env.push_scale), tail=float(env.tail), horizon=int(env.horizon),
-                            trip_steps=int(env.trip_steps))
-    domain = PendulumDomain(config)
+    # the loop's own domain builder on the recipe's groups (every PendulumConfig field env=trip sets)
+    domain = make_domain(env, OmegaConf.load(RECIPE / "perturbation" / "grid.yaml"),
+                         OmegaConf.load(RECIPE / "criticality" / "value.yaml"))
+    config = domain.config
     hidden = tuple(env.actor_hidden)
     shipped = torch.load(RECIPE / env.baseline, weights_only=True)
     baseline = _actor(domain, shipped["actor"], tuple(shipped.get("hidden", hidden)))
     policy = _actor(domain, torch.load(args.policy, weights_only=True), hidden)
     trip = config.trip_steps
+    pol, base = _function(policy), _function(baseline)
 
     theta = torch.tensor([-0.3, -0.2, -0.15, -0.1, 0.1, 0.15, 0.2, 0.3])
     omega = torch.tensor([-1.0, -0.5, 0.0, 0.5, 1.0])
@@ -65,10 +68,8 @@ def main() -> None:
             obs = torch.stack([t.expand(len(omega)), omega, torch.full((len(omega),), streak / trip)], -1)
             with torch.no_grad():
                 loc = baseline.get_dist_params(TensorDict({"observation": obs}, [len(omega)]))["loc"].reshape(-1)
-            action = _function(policy)(obs)
+            action = pol(obs)
             print(f"  {t:+.2f}: " + "  ".join(f"{a:+.2f}({b:+.1f})" for a, b in zip(action, loc, strict=True)))
-
-    pol, base = _function(policy), _function(baseline)
 
     def zero(o: torch.Tensor) -> torch.Tensor:
         return torch.zeros(o.shape[0], dtype=o.dtype)
