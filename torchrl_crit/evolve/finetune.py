@@ -77,8 +77,16 @@ def finetune(start: nn.Module, data: TensorDictBase, *, episode_id: torch.Tensor
     optimizer = torch.optim.Adam(loss_fn.parameters(), lr=optim.lr)
     history = []
     warmup = int(optim.get("critic_warmup", 0))  # steps that train everything but the policy term
+    # a loss with a critic sub-loss computes only that one in the warmup (TorchRL's TD3 scripts call
+    # value_loss alone between actor updates): the policy term's pass over every candidate is not wasted
+    critic_loss = getattr(loss_fn, "qvalue_loss", None)
     for step in tqdm(range(optim.steps), desc=tag, disable=not progress, leave=False):
-        out = loss_fn(rb.sample())
+        batch = rb.sample()
+        if step < warmup and critic_loss is not None:
+            loss_q, meta_q = critic_loss(batch)
+            out = {"loss_qvalue": loss_q, **{k: torch.as_tensor(v).detach().float() for k, v in meta_q.items()}}
+        else:
+            out = loss_fn(batch)
         total = sum(v for k, v in out.items() if k.startswith("loss_") and (step >= warmup or k != "loss_policy"))
         optimizer.zero_grad()
         total.backward()
@@ -87,7 +95,7 @@ def finetune(start: nn.Module, data: TensorDictBase, *, episode_id: torch.Tensor
             target_updater.step()
         if step % 50 == 0 or step == optim.steps - 1:
             history.append({"step": step, **{k: float(v.detach()) for k, v in out.items() if v.numel() == 1}})
-            if logger is not None:
+            if logger is not None and "loss_policy" in out:
                 logger.log_scalar(f"{tag}/loss_policy", out["loss_policy"].item(), step=step)
     shutil.rmtree(scratch_dir, ignore_errors=True)
     return actor, {"transitions": int(data.numel()), "history": history, **metadata}
