@@ -204,3 +204,50 @@ def test_inverting_gradients_need_a_tanh_normal_actor():
     with pytest.raises(ValueError, match="TanhNormal ProbabilisticActor"):
         FailureCriticBCLoss(actor, nn.Linear(3, 1), CANDIDATES, torch.tensor([0.5, 0.5]), action_low=-1.0,
                             action_high=1.0, inverting_gradients=True)
+
+
+class _Critic(nn.Module):
+    """A fixed logit on ``[state, x, a]``: smooth (``2 x + a - 3``) or only the last candidate dangerous."""
+
+    def __init__(self, rare: bool):
+        super().__init__()
+        self.rare = rare
+        self.scale = nn.Parameter(torch.tensor(1.0))
+
+    def forward(self, inputs):
+        x, a = inputs[:, 1:2], inputs[:, 2:3]
+        logit = torch.where(x > 0.99, 3.0, -6.0) if self.rare else 2 * x + a - 3
+        return self.scale * logit
+
+
+def test_sampled_candidates_estimate_the_failure_value_without_bias():
+    """``candidate_samples=4`` over 4,000 replications: the mean U within 4 standard errors of the exact sum at rho 0
+    and 0.5; where only a candidate of P 0.002 fails (Go2's rare tall bump), the uniform share halves the spread."""
+    candidates = torch.linspace(-1, 1, 50)[:, None]
+    natural = torch.full((50,), 0.998 / 49)
+    natural[-1] = 0.002
+    state, action = torch.zeros(4000, 1), torch.full((4000, 1), 0.3)
+    spread = {}
+    for rare in (False, True):
+        exact = FailureCriticBCLoss(_actor(), _Critic(rare), candidates, natural, action_low=-1.0, action_high=1.0)
+        with torch.no_grad():
+            truth = float(exact.failure_value(exact.qvalue_network_params, state[:1], action[:1]))
+        for share in (0.0, 0.5):
+            torch.manual_seed(0)
+            sampled = FailureCriticBCLoss(_actor(), _Critic(rare), candidates, natural, action_low=-1.0,
+                                          action_high=1.0, candidate_samples=4, candidate_uniform_share=share)
+            with torch.no_grad():
+                estimates = sampled.failure_value(sampled.qvalue_network_params, state, action)
+            standard_error = float(estimates.std()) / 4000 ** 0.5
+            assert abs(float(estimates.mean()) - truth) < 4 * standard_error, (rare, share, float(estimates.mean()), truth)
+            spread[rare, share] = float(estimates.std())
+    assert spread[True, 0.5] < 0.5 * spread[True, 0.0], spread
+
+
+def test_bad_candidate_samples_are_refused_with_the_way_out():
+    for bad, match in ((0, "candidate_samples must be a whole number >= 1"), (2.5, "candidate_samples"),
+                       (True, "candidate_samples")):
+        with pytest.raises(ValueError, match=match):
+            _loss(candidate_samples=bad)
+    with pytest.raises(ValueError, match=r"candidate_uniform_share must be in \[0, 1\)"):
+        _loss(candidate_samples=4, candidate_uniform_share=1.0)

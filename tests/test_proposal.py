@@ -183,3 +183,29 @@ def test_fused_draw_matches_reference_weights_and_frequencies(config):
     for r in range(5):
         counts = torch.bincount(index[:, r], minlength=40).numpy()
         assert stats.chisquare(counts, q[r].numpy() * n).pvalue > 1e-4, r
+
+
+def test_expectation_draws_follow_the_mixture_and_weigh_it_back_to_p():
+    """draw_expectation_candidates: chi-square of 60,000 draws' frequencies against (1 - rho) P + rho / K, weights P / q
+    (ones at rho 0, at most 1 / (1 - rho)), and the weighted mean of f unbiased for E_P[f] over 2,000 rows."""
+    from scipy.stats import chisquare
+
+    from torchrl_crit.core.proposal import draw_expectation_candidates
+
+    natural = torch.tensor([0.9, 0.07, 0.02, 0.01])
+    for share in (0.0, 0.5):
+        draws = draw_expectation_candidates(natural, 3000, 20, uniform_share=share,
+                                            generator=torch.Generator().manual_seed(0))
+        q = (1 - share) * natural + share / 4
+        counts = torch.bincount(draws.index.reshape(-1), minlength=4).double()
+        expected = q.double() / q.double().sum() * counts.sum()
+        assert chisquare(counts.numpy(), expected.numpy()).pvalue > 0.01
+        assert torch.allclose(draws.weight, (natural / q)[draws.index]) and float(draws.weight.max()) <= 1 / (1 - share) + 1e-6
+        f = torch.tensor([0.0, 0.1, 0.5, 1.0])
+        estimates = (f[draws.index] * draws.weight).mean(-1)
+        assert abs(float(estimates.mean()) - float(f @ natural)) < 4 * float(estimates.std()) / 3000 ** 0.5
+    assert torch.equal(draw_expectation_candidates(natural, 5, 2).weight, torch.ones(5, 2))
+    with pytest.raises(ValueError, match="samples must be a whole number >= 1"):
+        draw_expectation_candidates(natural, 5, 0)
+    with pytest.raises(ValueError, match=r"uniform_share must be in \[0, 1\)"):
+        draw_expectation_candidates(natural, 5, 2, uniform_share=-0.1)

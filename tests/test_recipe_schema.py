@@ -173,3 +173,20 @@ def test_a_reference_file_of_another_regime_is_a_clear_error(tmp_path, capsys, o
     cfg, folder = _go2_config(["eval.reference=../../benchmarks/reference/go2_bump_grid.json",
                                "perturbation.proposal.beta=5.0"])
     validate_recipe_config(cfg, folder)
+
+
+@pytest.mark.parametrize("override, message", [
+    ("loss.candidate_samples=0", "loss.candidate_samples=0: must be a whole number >= 1"),
+    ("loss.candidate_samples=2.5", "loss.candidate_samples"),
+    ("loss.candidate_uniform_share=1.0", "loss.candidate_uniform_share=1.0: must be in [0, 1)"),
+])
+def test_bad_failure_critic_candidate_draws_stop_before_anything_runs(tmp_path, capsys, override, message):
+    from torchrl_crit.evolve.cli import main
+
+    run_dir = tmp_path / "run"
+    with pytest.raises(SystemExit) as stop:
+        main(["--recipe", "gym_force", "--run-dir", str(run_dir), "--no-progress", "loss=failure_critic_bc", "optim=critic",
+              override])
+    err = capsys.readouterr().err
+    assert stop.value.code == 2 and message in err and "Traceback" not in err, err[-2000:]
+    assert not run_dir.exists()

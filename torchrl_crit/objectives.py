@@ -30,6 +30,8 @@ from torchrl.modules import TanhNormal
 from torchrl.objectives import LossModule
 from torchrl.objectives.value.functional import reward2go
 
+from torchrl_crit.core.proposal import draw_expectation_candidates
+
 __all__ = [
     "AWRBCLoss",
     "CrashHingeRepulsion",
@@ -591,6 +593,14 @@ class FailureCriticBCLoss(LossModule):
             whose derivative vanishes where the starting policy saturates (``|loc| ~ 5`` puts it
             at ``1e-4``): there the policy cannot move, and a shared feature that moves other
             states drags the saturated ones along (measured on ``env=trip``, benchmarks/README.md).
+        candidate_samples: estimate ``U`` from this many candidates per state, drawn from
+            ``q = (1 - rho) P + rho / K`` and weighted ``P / q``
+            (:func:`~torchrl_crit.core.proposal.draw_expectation_candidates`: unbiased for ``U``;
+            the critic's BCE gradient is linear in its target, so its expected step is the exact
+            one) instead of the exact sum over all ``K``; ``None``: the exact sum. For candidate
+            sets too large to score per state (Go2: 10^4 bumps, 36 s per step exactly).
+        candidate_uniform_share: ``rho``, the share of the draws spread uniformly over the
+            candidates (keeps the rare ones ``P`` gives little mass in every handful of draws).
 
     Examples:
         >>> from torch import nn
@@ -635,10 +645,19 @@ class FailureCriticBCLoss(LossModule):
                  natural: torch.Tensor, *, action_low: torch.Tensor | float, action_high: torch.Tensor | float,
                  state_keys: tuple[NestedKey, ...] = ("observation",), lambda_q: float = 1.0,
                  lambda_bc: float = 1.0, log_failure: bool = False, normalize: bool = True,
-                 inverting_gradients: bool = False) -> None:
+                 inverting_gradients: bool = False, candidate_samples: int | None = None,
+                 candidate_uniform_share: float = 0.5) -> None:
         super().__init__()
         if min(lambda_q, lambda_bc) < 0:
             raise ValueError("lambda_q and lambda_bc must be >= 0")
+        if candidate_samples is not None and (isinstance(candidate_samples, bool) or int(candidate_samples) != candidate_samples
+                                              or candidate_samples < 1):
+            raise ValueError(f"candidate_samples must be a whole number >= 1, or None for the exact sum over the "
+                             f"candidates, got {candidate_samples!r}")
+        if not 0.0 <= float(candidate_uniform_share) < 1.0:
+            raise ValueError(f"candidate_uniform_share must be in [0, 1) (0: draw from P), got {candidate_uniform_share!r}")
+        self.candidate_samples = None if candidate_samples is None else int(candidate_samples)
+        self.candidate_uniform_share = float(candidate_uniform_share)
         candidates = torch.as_tensor(candidates, dtype=torch.float32)
         natural = torch.as_tensor(natural, dtype=torch.float32).reshape(-1)
         if candidates.ndim != 2 or candidates.shape[0] != natural.numel():
@@ -699,11 +718,20 @@ class FailureCriticBCLoss(LossModule):
             return self.qvalue_network(torch.cat([state, perturbation, action], -1)).squeeze(-1)
 
     def failure_value(self, params: TensorDictBase, state: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
-        """``U(s, a) = sum_x P(x) sigmoid(Q(s, x, a))`` for ``[N]`` states and actions."""
+        """``U(s, a) = sum_x P(x) sigmoid(Q(s, x, a))`` for ``[N]`` states and actions.
+
+        Where ``candidate_samples`` is set, estimated from that many weighted draws per state.
+        """
         n, k = state.shape[0], self.candidates.shape[0]
-        logits = self._logits(params, state.repeat_interleave(k, 0), self.candidates.repeat(n, 1),
-                              action.repeat_interleave(k, 0)).reshape(n, k)
-        return torch.sigmoid(logits) @ self.natural  # U = sum_x P(x) Q(s, x, a)
+        if self.candidate_samples is None:
+            logits = self._logits(params, state.repeat_interleave(k, 0), self.candidates.repeat(n, 1),
+                                  action.repeat_interleave(k, 0)).reshape(n, k)
+            return torch.sigmoid(logits) @ self.natural  # U = sum_x P(x) Q(s, x, a)
+        m = self.candidate_samples
+        draws = draw_expectation_candidates(self.natural, n, m, uniform_share=self.candidate_uniform_share)
+        logits = self._logits(params, state.repeat_interleave(m, 0), self.candidates[draws.index.reshape(-1)],
+                              action.repeat_interleave(m, 0)).reshape(n, m)
+        return (torch.sigmoid(logits) * draws.weight).mean(-1)  # U ~ (1/m) sum_j P/q(x_j) Q(s, x_j, a), x_j ~ q
 
     # -- named sub-losses, each (loss, metadata) -------------------------------------------
     def qvalue_loss(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, dict]:

@@ -62,8 +62,10 @@ from torchrl_crit.core.labels import (
 )
 from torchrl_crit.core.proposal import (
     KAPPAS,
+    ExpectationDraws,
     ProposalConfig,
     ProposalDraw,
+    draw_expectation_candidates,
     draw_from_proposal,
     guard_active,
     mixture_proposal,
@@ -101,6 +103,7 @@ __all__ = [
     "CriticalityMLP",
     "CriticalityModule",
     "CriticalityPreset",
+    "ExpectationDraws",
     "FailureRateEstimate",
     "FitConfig",
     "FitResult",
@@ -125,6 +128,7 @@ __all__ = [
     "cartesian_grid",
     "criticality_metrics",
     "draw_deviation_slots",
+    "draw_expectation_candidates",
     "draw_from_proposal",
     "effective_sample_size",
     "episode_log_weights",

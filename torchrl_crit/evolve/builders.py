@@ -285,7 +285,9 @@ def _failure_critic_setup(loss: DictConfig, actor: nn.Module, domain: Perturbati
                                   lambda_q=float(loss.get("lambda_q", 1.0)), lambda_bc=float(loss.lambda_bc),
                                   log_failure=bool(loss.get("log_failure", False)),
                                   normalize=bool(loss.get("normalize", True)),
-                                  inverting_gradients=bool(loss.get("inverting_gradients", False)))
+                                  inverting_gradients=bool(loss.get("inverting_gradients", False)),
+                                  candidate_samples=loss.get("candidate_samples", None),
+                                  candidate_uniform_share=float(loss.get("candidate_uniform_share", 0.5)))
     updater = HardUpdate(loss_fn, value_network_update_interval=int(loss.get("target_update_interval", 100)))
     return LossSetup(loss_fn, data, {}, str(loss.get("sampling", "uniform")), updater)
 

@@ -204,6 +204,8 @@ class FailureCriticBCLossSchema:
     log_failure: bool = False
     normalize: bool = True
     inverting_gradients: bool = False
+    candidate_samples: int | None = None
+    candidate_uniform_share: float = 0.5
     qvalue_hidden: list[int] = field(default_factory=lambda: [64, 64])
     target_update_interval: int = 50
     sampling: str = "uniform"
@@ -215,6 +217,11 @@ class FailureCriticBCLossSchema:
         if self.lambda_q < 0 or self.lambda_bc < 0:
             raise RecipeConfigError(f"loss.lambda_q={self.lambda_q!r}, loss.lambda_bc={self.lambda_bc!r}: must be >= 0")
         _whole("loss.target_update_interval", self.target_update_interval, 1)
+        if self.candidate_samples is not None:
+            _whole("loss.candidate_samples", self.candidate_samples, 1)
+        if not 0.0 <= self.candidate_uniform_share < 1.0:
+            raise RecipeConfigError(f"loss.candidate_uniform_share={self.candidate_uniform_share!r}: must be in [0, 1) "
+                                    "(0: draw from P itself)")
         if self.sampling not in ("uniform", "episode_weight"):
             raise RecipeConfigError(f"loss.sampling={self.sampling!r}: must be 'uniform' or 'episode_weight'")
         if not self.qvalue_hidden or any(isinstance(w, bool) or int(w) < 1 for w in self.qvalue_hidden):

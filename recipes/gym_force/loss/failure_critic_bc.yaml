@@ -4,6 +4,9 @@ lambda_bc: 0.001            # measured on the pendulum only (benchmarks/README.m
 log_failure: false          # minimise E[U] / sg(E[U]) (log U: 41% at the same settings)
 inverting_gradients: false  # the policy term's gradient through tanh (true: inverting gradients, Hausknecht and Stone 2016)
 normalize: true             # scale-free step (false: E[U] itself; both arms then gain alike on the pendulum, benchmarks/README.md)
+candidate_samples: null     # U = E_P[Q] summed over every candidate (a number m: m draws per state from
+                            # (1 - rho) P + rho uniform, weighted P / q: unbiased, m instead of K evaluations)
+candidate_uniform_share: 0.5  # rho (read where candidate_samples is set)
 qvalue_hidden: [64, 64]
 target_update_interval: 50  # hard target updates (fitted Q iteration: >= horizon of them in the warmup)
 sampling: uniform           # Q conditions on the perturbation: no likelihood ratio needed

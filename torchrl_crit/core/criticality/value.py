@@ -47,6 +47,7 @@ from torch import nn
 from tqdm.auto import tqdm
 
 from torchrl_crit.core.criticality.scoring import score_candidates_naive
+from torchrl_crit.core.proposal import draw_expectation_candidates
 
 __all__ = [
     "BootstrapTransitions",
@@ -245,7 +246,7 @@ def bootstrapped_value_targets(model: nn.Module, candidates: torch.Tensor, natur
     per_call = max(1, max_rows // candidate_samples)
     for start in range(0, todo.numel(), per_call):
         rows = todo[start:start + per_call]
-        drawn = torch.multinomial(natural, rows.numel() * candidate_samples, replacement=True, generator=generator)
+        drawn = draw_expectation_candidates(natural, rows.numel(), candidate_samples, generator=generator).index.reshape(-1)
         states = transitions.next_states[rows].float().repeat_interleave(candidate_samples, 0)
         logits = model(torch.cat([states, candidates[drawn]], -1)).reshape(rows.numel(), candidate_samples)
         targets[rows] = torch.sigmoid(logits).mean(-1)  # U(s') ~ (1/m) sum_j V(s', a_j), a_j ~ P
