@@ -251,3 +251,20 @@ def test_bad_candidate_samples_are_refused_with_the_way_out():
             _loss(candidate_samples=bad)
     with pytest.raises(ValueError, match=r"candidate_uniform_share must be in \[0, 1\)"):
         _loss(candidate_samples=4, candidate_uniform_share=1.0)
+
+
+def test_the_step_benchmark_times_the_exact_sum_and_the_draws(tmp_path):
+    """benchmarks/failure_critic_step.py at tiny scale on the pendulum: the loop's own objective, one timed step each."""
+    import json
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    out = tmp_path / "step.json"
+    cmd = [sys.executable, "benchmarks/failure_critic_step.py", "--recipe", "pendulum", "--samples", "4", "--steps", "1",
+           "--exact-steps", "1", "--batch-size", "8", "--out", str(out), "env=trip"]
+    result = subprocess.run(cmd, capture_output=True, text=True, timeout=300, cwd=Path(__file__).resolve().parents[1])
+    assert result.returncode == 0, result.stdout[-2000:] + result.stderr[-2000:]
+    rows = json.loads(out.read_text())["rows"]
+    assert [(r["candidate_samples"], r["candidates_per_state"], r["steps"]) for r in rows] == [(None, 121, 1), (4, 4, 1)]
+    assert all(r["seconds_per_step"] > 0 for r in rows) and "| exact | 121 |" in result.stdout
