@@ -624,8 +624,10 @@ def draw_expectation_candidates(natural: torch.Tensor, rows: int, samples: int, 
     Examples:
         >>> natural = torch.tensor([0.999, 0.001])
         >>> draws = draw_expectation_candidates(natural, 4, 3, uniform_share=0.5, generator=torch.Generator().manual_seed(0))
-        >>> draws.index.shape, bool(((draws.weight - 0.999 / 0.9995).abs() < 1e-6)[draws.index == 0].all())
-        (torch.Size([4, 3]), True)
+        >>> draws.index.shape
+        torch.Size([4, 3])
+        >>> bool(torch.allclose(draws.weight, (natural / (0.5 * natural + 0.5 / 2))[draws.index]))  # P / q
+        True
     """
     if isinstance(samples, bool) or int(samples) != samples or samples < 1:
         raise ValueError(f"samples must be a whole number >= 1 (or use the exact sum over all candidates), got {samples!r}")
