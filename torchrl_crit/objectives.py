@@ -30,7 +30,7 @@ from torchrl.modules import TanhNormal
 from torchrl.objectives import LossModule
 from torchrl.objectives.value.functional import reward2go
 
-from torchrl_crit.core.proposal import draw_expectation_candidates
+from torchrl_crit.core.proposal import _check_expectation_draws, draw_expectation_candidates
 
 __all__ = [
     "AWRBCLoss",
@@ -650,12 +650,8 @@ class FailureCriticBCLoss(LossModule):
         super().__init__()
         if min(lambda_q, lambda_bc) < 0:
             raise ValueError("lambda_q and lambda_bc must be >= 0")
-        if candidate_samples is not None and (isinstance(candidate_samples, bool) or int(candidate_samples) != candidate_samples
-                                              or candidate_samples < 1):
-            raise ValueError(f"candidate_samples must be a whole number >= 1, or None for the exact sum over the "
-                             f"candidates, got {candidate_samples!r}")
-        if not 0.0 <= float(candidate_uniform_share) < 1.0:
-            raise ValueError(f"candidate_uniform_share must be in [0, 1) (0: draw from P), got {candidate_uniform_share!r}")
+        _check_expectation_draws(1 if candidate_samples is None else candidate_samples, candidate_uniform_share,
+                                 samples_name="candidate_samples", share_name="candidate_uniform_share")
         self.candidate_samples = None if candidate_samples is None else int(candidate_samples)
         self.candidate_uniform_share = float(candidate_uniform_share)
         candidates = torch.as_tensor(candidates, dtype=torch.float32)

@@ -595,6 +595,16 @@ class ExpectationDraws(NamedTuple):
     weight: torch.Tensor
 
 
+def _check_expectation_draws(samples: Any, uniform_share: Any, *, samples_name: str = "samples",
+                             share_name: str = "uniform_share") -> None:
+    """Raise ``ValueError`` unless ``samples`` is a whole number >= 1 and ``uniform_share`` lies in ``[0, 1)``."""
+    if isinstance(samples, bool) or int(samples) != samples or samples < 1:
+        raise ValueError(f"{samples_name} must be a whole number >= 1 (None: the exact sum over all candidates), "
+                         f"got {samples!r}")
+    if not 0.0 <= float(uniform_share) < 1.0:
+        raise ValueError(f"{share_name} must be in [0, 1) (0: draw from P itself), got {uniform_share!r}")
+
+
 def draw_expectation_candidates(natural: torch.Tensor, rows: int, samples: int, *, uniform_share: float = 0.0,
                                 generator: torch.Generator | None = None) -> ExpectationDraws:
     r"""``m`` candidates per row from ``q = (1 - rho) P + rho / K``, weighted to estimate ``E_P[f]`` without bias.
@@ -629,10 +639,7 @@ def draw_expectation_candidates(natural: torch.Tensor, rows: int, samples: int, 
         >>> bool(torch.allclose(draws.weight, (natural / (0.5 * natural + 0.5 / 2))[draws.index]))  # P / q
         True
     """
-    if isinstance(samples, bool) or int(samples) != samples or samples < 1:
-        raise ValueError(f"samples must be a whole number >= 1 (or use the exact sum over all candidates), got {samples!r}")
-    if not 0.0 <= float(uniform_share) < 1.0:
-        raise ValueError(f"uniform_share must be in [0, 1) (0: draw from P itself), got {uniform_share!r}")
+    _check_expectation_draws(samples, uniform_share)
     natural = natural.to(torch.float32)
     proposal = natural if uniform_share == 0.0 else (1 - uniform_share) * natural + uniform_share / natural.numel()
     index = torch.multinomial(proposal, rows * int(samples), replacement=True, generator=generator).reshape(rows, -1)
