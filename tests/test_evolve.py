@@ -235,7 +235,7 @@ def test_pendulum_effect_study_end_to_end_at_tiny_scale(tmp_path):
     """
     out = tmp_path / "study" / "results.json"
     cmd = [sys.executable, "benchmarks/evolve_effect.py", "--seeds", "1", "--rounds", "1", "--seed", "3", "--out",
-           str(out), "--no-progress", *PENDULUM_TINY, "collector.action_noise=0.5"]  # env=trip's study settings
+           str(out), "--no-progress", *PENDULUM_TINY, "collector.action_noise=0.5"]  # exploring collections (env=trip's studies: 0.5, 1.0)
     result = subprocess.run(cmd, capture_output=True, text=True, timeout=900, env={**os.environ, "MPLBACKEND": "Agg"},
                             cwd=Path(__file__).resolve().parents[1])
     assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]

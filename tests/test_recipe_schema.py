@@ -1,10 +1,13 @@
 """crit-evolve validates a recipe's settings before it runs or writes anything (#22 item 2)."""
 
+import json
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
 from hydra import compose, initialize_config_dir
+from omegaconf import OmegaConf
 
 from torchrl_crit.evolve.cli import recipe_path, shipped_recipes
 from torchrl_crit.evolve.schema import RecipeConfigError, validate_recipe_config
@@ -23,6 +26,8 @@ def test_every_shipped_recipe_and_group_option_validates(recipe):
         for group in ("loop", "eval", "collector", "optim", "loss", "logger"):
             for option in _options(folder, group):
                 validate_recipe_config(compose(config_name="config", overrides=[f"{group}={option}"]), folder)
+        for option in _options(folder, "experiment"):  # presets over several groups (Hydra's @package _global_)
+            validate_recipe_config(compose(config_name="config", overrides=[f"+experiment={option}"]), folder)
 
 
 @pytest.mark.parametrize("override, message", [
@@ -105,6 +110,27 @@ def test_help_lists_recipes_groups_options_and_no_progress():
         assert f"  {recipe}:" in result.stdout, recipe
     assert "perturbation: bump_grid, flat_obstacles, obstacles, paper, rare" in result.stdout  # go2's options
     assert "--no-progress" in result.stdout and "no tqdm bars" in result.stdout
+    assert "experiment: trip" in result.stdout and "+experiment=option" in result.stdout  # the pendulum's preset
+
+
+TRIP_STUDY = Path(__file__).resolve().parents[1] / "benchmarks" / "results" / "evolve_effect_trip_experiment_3rounds_5seeds.json"
+
+
+def test_the_trip_experiment_is_the_study_benchmarks_readme_reports():
+    """``+experiment=trip`` composes to the config of the 5 x 3 study it cites (the overrides its results file
+    records), so the preset cannot drift from the measured settings; a changed default of the recipe would show
+    here too."""
+    results = json.loads(TRIP_STUDY.read_text())
+    assert results["seeds"] == 5 and results["rounds"] == 3 and "+experiment=trip" not in results["overrides"]
+    folder = recipe_path("pendulum")
+    study_keys = ["seed=0", "loop.rounds=3", "loop.stop_threshold=-inf"]  # what evolve_effect.py adds
+    with initialize_config_dir(config_dir=str(folder), version_base=None):
+        measured = compose(config_name="config", overrides=[*study_keys, *results["overrides"]])
+        preset = compose(config_name="config", overrides=[*study_keys, "+experiment=trip"])
+        default = compose(config_name="config", overrides=study_keys)
+    assert OmegaConf.to_container(preset) == OmegaConf.to_container(measured)
+    assert preset.env.trip_steps == 5 and preset.loop.finetune_candidates == 2 and preset.eval.evaluator
+    assert default.env.get("trip_steps") != 5 and default.loop.round0_episodes == 2000  # a preset, not a default
 
 
 # -- eval.reference: a stored MC reference belongs to a run only in the regime it was measured in ---------------

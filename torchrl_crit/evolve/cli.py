@@ -42,7 +42,8 @@ def recipe_path(recipe: str) -> Path:
 
 def _recipes_help() -> str:
     """The shipped recipes, their groups and each group's options (for ``--help``)."""
-    lines = ["shipped recipes (choose a group's option with group=option, a setting with group.key=value):"]
+    lines = ["shipped recipes (choose a group's option with group=option, a preset over several groups with "
+             "+experiment=option, a setting with group.key=value):"]
     shared = _recipes_root() / "shared"
     for name in shipped_recipes():
         lines.append(f"  {name}:")
