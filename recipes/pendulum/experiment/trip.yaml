@@ -14,7 +14,8 @@ loop:
   episodes_per_round: 4000  # round 0's 2:1 share of the merged data: 8,000 beside 1,000 per round diluted the
                             # guided data (seeds 0 / 1: -82% / -31% instead of -93% / -96%)
   finetune_candidates: 2    # the value evaluator's better of two finetunes, or the round's starting policy:
-                            # with 8,000 / 1,000 and one finetune seed 3's rounds 2-3 gave back round 1's -86%
+                            # guided ends the same with 1 (-95% to -97%); the control arm then ends x2.7-x7.3
+                            # worse, so 2 gives both arms the same guard (a harder comparison for guided)
   candidate_episodes: 3000  # selection episodes per candidate (the evaluator's IS, V of the baseline)
 collector:
   action_noise: 1.0         # the critic sees actions far from the policy's in every state (0.5: 3 of 5 seeds)
