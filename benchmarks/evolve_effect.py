@@ -42,9 +42,21 @@ from torchrl_crit.evolve.rundir import RunDir
 ARMS = ("guided", "control")
 
 
+def compose_study_config(seed: int, rounds: int, overrides: list[str]):
+    """The pendulum recipe's config for one fresh seed of the study: ``overrides`` on top of the study's own keys."""
+    from hydra import compose, initialize_config_dir
+
+    from torchrl_crit.evolve.cli import recipe_path
+
+    with initialize_config_dir(config_dir=str(recipe_path("pendulum")), version_base=None):
+        # stop_threshold -inf: every round runs (the study compares a fixed number of rounds; -1 still
+        # stopped the guided arm where the classifier IS estimate of a round more than doubled)
+        return compose(config_name="config", overrides=[f"seed={seed}", f"loop.rounds={rounds}",
+                                                       "loop.stop_threshold=-inf", *overrides])
+
+
 def run_seed(run_dir: Path, seed: int, rounds: int, overrides: list[str], progress: bool) -> RunDir:
     """The loop of one seed (resumed where a run directory holds one)."""
-    from hydra import compose, initialize_config_dir
     from omegaconf import OmegaConf
 
     from torchrl_crit.evolve.cli import recipe_path
@@ -61,11 +73,7 @@ def run_seed(run_dir: Path, seed: int, rounds: int, overrides: list[str], progre
         for override in OverridesParser.create().parse_overrides(dotted):  # Hydra's values: -inf is a float
             OmegaConf.update(cfg, override.key_or_group.lstrip("+"), override.value(), merge=True)
     else:
-        with initialize_config_dir(config_dir=str(recipe_dir), version_base=None):
-            # stop_threshold -inf: every round runs (the study compares a fixed number of rounds; -1 still
-            # stopped the guided arm where the classifier IS estimate of a round more than doubled)
-            cfg = compose(config_name="config", overrides=[f"seed={seed}", f"loop.rounds={rounds}",
-                                                           "loop.stop_threshold=-inf", *overrides])
+        cfg = compose_study_config(seed, rounds, overrides)
         if int(cfg.eval.get("exact_episodes", 0)) <= 0:
             raise ValueError("the study needs the exact evaluation: eval.exact_episodes must be > 0")
     from torchrl_crit.evolve.schema import validate_recipe_config

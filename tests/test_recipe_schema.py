@@ -114,6 +114,9 @@ def test_help_lists_recipes_groups_options_and_no_progress():
 
 
 TRIP_STUDY = Path(__file__).resolve().parents[1] / "benchmarks" / "results" / "evolve_effect_trip_experiment_3rounds_5seeds.json"
+sys.path.insert(0, str(TRIP_STUDY.parents[1]))
+
+from evolve_effect import compose_study_config  # noqa: E402  (benchmarks/evolve_effect.py: what the study composes)
 
 
 def test_the_trip_experiment_is_the_study_benchmarks_readme_reports():
@@ -122,12 +125,9 @@ def test_the_trip_experiment_is_the_study_benchmarks_readme_reports():
     here too."""
     results = json.loads(TRIP_STUDY.read_text())
     assert results["seeds"] == 5 and results["rounds"] == 3 and "+experiment=trip" not in results["overrides"]
-    folder = recipe_path("pendulum")
-    study_keys = ["seed=0", "loop.rounds=3", "loop.stop_threshold=-inf"]  # what evolve_effect.py adds
-    with initialize_config_dir(config_dir=str(folder), version_base=None):
-        measured = compose(config_name="config", overrides=[*study_keys, *results["overrides"]])
-        preset = compose(config_name="config", overrides=[*study_keys, "+experiment=trip"])
-        default = compose(config_name="config", overrides=study_keys)
+    measured = compose_study_config(0, 3, results["overrides"])
+    preset = compose_study_config(0, 3, ["+experiment=trip"])
+    default = compose_study_config(0, 3, [])
     assert OmegaConf.to_container(preset) == OmegaConf.to_container(measured)
     assert preset.env.trip_steps == 5 and preset.loop.finetune_candidates == 2 and preset.eval.evaluator
     assert default.env.get("trip_steps") != 5 and default.loop.round0_episodes == 2000  # a preset, not a default

@@ -1,6 +1,6 @@
 # @package _global_
-# The env=trip study (benchmarks/README.md, "env=trip with 4x the data of every collection and the better
-# of two finetunes"): the baseline blind to the motor's trip streak, and the finetuning settings measured
+# The env=trip study (benchmarks/README.md, "`+experiment=trip`: 4x the data of every collection and the
+# better of two finetunes"): the baseline blind to the motor's trip streak, and the finetuning settings measured
 # against it by exact MC over 5 seeds x 3 rounds. Every value below deviates from the recipe's defaults
 # (the decisive regime's, where these were not measured):
 #   crit-evolve --recipe pendulum +experiment=trip
