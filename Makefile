@@ -50,12 +50,15 @@ run: venv vulkan
 toy: venv
 	$(VENV)/bin/crit-toy-density --config recipes/toy_density/paper.yaml --output-dir runs/toy_density
 
-bench: venv
-	$(PY) benchmarks/scoring.py
-	$(PY) benchmarks/go2.py
+# The performance benchmarks (timings and ratios; benchmarks/README.md has one section per script).
+# The studies (studies/<name>/) are run by the commands in their READMEs, not here.
+BENCHMARKS := scoring sampler transform two_stage failure_critic_step go2 maniskill libero_rollouts
+bench: venv vulkan
+	@set -e; for b in $(BENCHMARKS); do echo "== benchmarks/$$b.py"; \
+	  if [ $$b = libero_rollouts ]; then MUJOCO_GL=egl $(PY) benchmarks/$$b.py; else $(PY) benchmarks/$$b.py; fi; done
 
 lint: venv
-	$(PY) -m ruff check torchrl_crit lerobot_ext tests benchmarks recipes plugins
+	$(PY) -m ruff check torchrl_crit lerobot_ext tests benchmarks studies recipes plugins
 
 clean-venv:
 	rm -rf $(VENV)

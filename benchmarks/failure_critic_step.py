@@ -58,8 +58,9 @@ def main(argv: list[str] | None = None) -> None:
 
     from hydra import compose, initialize_config_dir
 
-    from torchrl_crit.evolve.builders import make_domain, make_loss
-    from torchrl_crit.evolve.cli import recipe_path
+    from torchrl_crit.config.recipes import recipe_path
+    from torchrl_crit.config.registry import make_domain
+    from torchrl_crit.evolve.builders import make_loss
 
     with initialize_config_dir(config_dir=str(recipe_path(args.recipe)), version_base=None):
         cfg = compose(config_name="config", overrides=["loss=failure_critic_bc", "optim=critic", *args.overrides])

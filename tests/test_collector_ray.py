@@ -17,7 +17,7 @@ def local_ray():
 def _evolve(tmp_path, backend):
     from hydra import compose, initialize_config_dir
 
-    from torchrl_crit.evolve.cli import recipe_path
+    from torchrl_crit.config.recipes import recipe_path
     from torchrl_crit.evolve.loop import Evolve
 
     recipe = recipe_path("gym_force")

@@ -336,7 +336,7 @@ def test_one_deviation_through_the_transform_is_unbiased_on_the_exact_shock_chai
     """CriticalPerturbation + ApplyPerturbation + partial resets + run_episodes, against the exact rate."""
     from torchrl.envs import TransformedEnv
 
-    from torchrl_crit.evolve.evaluate import run_episodes
+    from torchrl_crit.evaluate.evaluator import run_episodes
 
     _, fail_at = shock_chain_value()
     mu = float(fail_at[0, START])

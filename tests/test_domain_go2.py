@@ -12,7 +12,7 @@ mujoco = pytest.importorskip("mujoco")
 
 from torchrl_crit import keys  # noqa: E402
 from torchrl_crit.domains.go2 import Go2Config, Go2Domain  # noqa: E402
-from torchrl_crit.domains.go2_terrain import FAILURES, Go2TerrainConfig, Go2TerrainEnv  # noqa: E402
+from torchrl_crit.domains.go2.terrain import FAILURES, Go2TerrainConfig, Go2TerrainEnv  # noqa: E402
 
 
 def rollout(env, steps=40, bump=None, before_step=None, action=None):
@@ -276,8 +276,8 @@ def test_actuators_apply_the_pd_law_and_sensors_report_the_largest_terrain_conta
 def test_height_tail_tilts_p_along_the_height_axis_only():
     from omegaconf import OmegaConf
 
+    from torchrl_crit.config.registry import make_domain
     from torchrl_crit.domains.go2 import go2_natural
-    from torchrl_crit.evolve.builders import make_domain
 
     assert go2_natural(10, 0.0).natural is None  # the paper's uniform P
     space = go2_natural(10, height_tail=3.0)
@@ -302,8 +302,8 @@ def test_height_tail_tilts_p_along_the_height_axis_only():
 def test_height_weights_set_p_height_marginal_and_reject_bad_input():
     from omegaconf import OmegaConf
 
+    from torchrl_crit.config.registry import make_domain
     from torchrl_crit.domains.go2 import go2_natural
-    from torchrl_crit.evolve.builders import make_domain
 
     weights = [1.0, 2.0, 1.0, 1.0, 100.0, 100.0, 3.0, 1.0, 1.0, 1.0]
     space = go2_natural(10, height_weights=weights)
@@ -342,8 +342,8 @@ def test_the_sub_envs_of_a_batched_go2_env_reset_to_different_states():
 def test_height_levels_add_a_flat_level_that_leaves_the_ground_flat():
     from omegaconf import OmegaConf
 
+    from torchrl_crit.config.registry import make_domain
     from torchrl_crit.domains.go2 import go2_natural
-    from torchrl_crit.evolve.builders import make_domain
 
     group = OmegaConf.load(Path(__file__).resolve().parents[1] / "recipes/go2/perturbation/flat_obstacles.yaml")
     domain = make_domain(OmegaConf.create({"domain": "go2"}), group,

@@ -228,7 +228,7 @@ def test_horizon_per_task_falls_back_to_the_registered_one():
 def test_scripted_expert_labels_solve_the_task_through_torchrl(domain, task, horizon, min_successes):
     """The expert's joint-delta labels, executed in the TorchRL env, solve the task (5 fixed seeds)."""
     from torchrl_crit.domains.maniskill import ManiSkillConfig, ManiSkillDomain
-    from torchrl_crit.domains.maniskill_experts import JointDeltaLabeler
+    from torchrl_crit.domains.maniskill.experts import JointDeltaLabeler
 
     no_force = ManiSkillDomain(ManiSkillConfig(task=task, horizon=horizon, force_scale=0.0))
     labeler = JointDeltaLabeler(task)
@@ -255,7 +255,7 @@ def test_expert_rotation_actions_turn_the_tcp_towards_the_target(domain):
     import gymnasium as gym
     from scipy.spatial.transform import Rotation
 
-    from torchrl_crit.domains.maniskill_experts import _ee_action, _rotation_vector
+    from torchrl_crit.domains.maniskill.experts import _ee_action, _rotation_vector
 
     env = gym.make("PegInsertionSide-v1", obs_mode="state", control_mode="pd_ee_delta_pose", sim_backend="cpu")
     env.reset(seed=0)
@@ -278,7 +278,7 @@ def test_batched_env_specs_resets_and_the_recipes_observation_layout(domain):
     from torchrl.envs.utils import check_env_specs
 
     from torchrl_crit.domains.maniskill import pad_observation
-    from torchrl_crit.domains.maniskill_batched import ManiSkillBatchedEnv
+    from torchrl_crit.domains.maniskill.batched import ManiSkillBatchedEnv
 
     tasks = ["StackCube-v1", "PegInsertionSide-v1"]
     env = ManiSkillBatchedEnv(tasks, 1, one_hot_tasks=tasks, horizon={"StackCube-v1": 3, "PegInsertionSide-v1": 4},
@@ -365,7 +365,7 @@ def test_baseline_script_bc_and_dagger_write_a_checkpoint_the_recipe_loads(tmp_p
 def test_insertion_standoff_presses_within_the_capture_band_and_backs_off_continuously():
     """The peg expert's standoff: pressed 3 mm into the entrance within 4 mm of the axis (the hole's
     clearance is 3 mm), then rising smoothly and monotonically with the lateral error; push through once in."""
-    from torchrl_crit.domains.maniskill_experts import insertion_standoff
+    from torchrl_crit.domains.maniskill.experts import insertion_standoff
 
     half_length = 0.1
     outside = -half_length - 0.01

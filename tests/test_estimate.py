@@ -261,7 +261,7 @@ def test_calibrated_gamma_midp_falls_back_where_the_failures_lie_where_c_does_no
     the eps share of q with weights ~10. The model check refuses C on the plans that saw a cold failure,
     which then get the uncalibrated interval. (On the 84% of plans that saw none, nothing in the data shows
     the cold region: the calibrated CI covers 0.38 of all plans, the uncalibrated 0.925 through its extra
-    event; the price of calibrating under C, benchmarks/README.md.)"""
+    event; the price of calibrating under C, studies/trials_coverage/README.md.)"""
     from torchrl_crit.core.estimate import calibrated_gamma_midp_interval
 
     scores, q, fail_prob = _level_shifted_problem()

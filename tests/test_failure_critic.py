@@ -159,7 +159,7 @@ def test_bootstrapped_value_is_unbiased_under_a_proposal():
 
 def test_inverting_gradients_scale_by_the_room_left_in_descents_direction():
     """Concrete values: at a = 0.9 a step that raises a gets (1 - a) / 2 = 0.05 of the gradient, one that lowers it 0.95."""
-    from torchrl_crit.objectives import _InvertingGradient
+    from torchrl_crit.objectives.failure_critic import _InvertingGradient
 
     loc = torch.tensor([3.0, 3.0, -3.0], requires_grad=True)
     action = torch.tensor([0.9, 0.9, -0.9])

@@ -55,8 +55,8 @@ def test_the_wheel_ships_the_recipes_and_crit_evolve_finds_them(wheel_venv, tmp_
     # the recipe composes from the wheel, shared groups (collector/ray, optim/adam) included
     compose = (
         "from hydra import compose, initialize_config_dir\n"
-        "from torchrl_crit.evolve.cli import recipe_path\n"
-        "from torchrl_crit.evolve.builders import make_domain\n"
+        "from torchrl_crit.config.recipes import recipe_path\n"
+        "from torchrl_crit.config.registry import make_domain\n"
         "with initialize_config_dir(config_dir=str(recipe_path('gym_force')), version_base=None):\n"
         "    cfg = compose(config_name='config', overrides=['collector=ray'])\n"
         "print(cfg.collector.backend, cfg.optim.batch_size, cfg.logger.backend, type(make_domain(\n"
@@ -64,5 +64,20 @@ def test_the_wheel_ships_the_recipes_and_crit_evolve_finds_them(wheel_venv, tmp_
     )
     assert _run(venv / "bin" / "python", "-c", compose, cwd=tmp_path, env=env).split() == [
         "ray", "256", "csv", "GymForceDomain"]
+    # the Monte Carlo references the go2 recipe reads (eval.reference: reference) ship beside it and are found
+    shipped = sorted(p.name for p in (site / "torchrl_crit" / "recipes" / "go2" / "reference").glob("*.json"))
+    assert shipped == sorted(p.name for p in (REPO / "recipes" / "go2" / "reference").glob("*.json")) and shipped
+    find = (
+        "from hydra import compose, initialize_config_dir\n"
+        "from torchrl_crit.config.recipes import recipe_path\n"
+        "from torchrl_crit.config.reference import load_reference\n"
+        "folder = recipe_path('go2')\n"
+        "with initialize_config_dir(config_dir=str(folder), version_base=None):\n"
+        "    cfg = compose(config_name='config')\n"
+        "found = load_reference(cfg.eval.reference, cfg, folder)\n"
+        "print(found['path'], found['episodes'])\n"
+    )
+    found_path, episodes = _run(venv / "bin" / "python", "-c", find, cwd=tmp_path, env=env).split()
+    assert found_path == "reference/go2_bump_grid.json" and int(episodes) > 0  # relative to the wheel's recipe folder
     libero = site / "torchrl_crit" / "recipes" / "libero"
     assert (libero / "tiny.yaml").exists() and (libero / "baseline" / "model.safetensors").exists()

@@ -9,8 +9,8 @@ import pytest
 from hydra import compose, initialize_config_dir
 from omegaconf import OmegaConf
 
-from torchrl_crit.evolve.cli import recipe_path, shipped_recipes
-from torchrl_crit.evolve.schema import RecipeConfigError, validate_recipe_config
+from torchrl_crit.config.recipes import recipe_path, shipped_recipes
+from torchrl_crit.config.schema import RecipeConfigError, validate_recipe_config
 
 
 def _options(folder, group):
@@ -77,8 +77,8 @@ def test_bad_settings_stop_before_anything_runs(tmp_path, capsys, override, mess
 def test_bad_evaluator_settings_stop_crit_evolve_and_crit_eval_before_anything_runs(tmp_path, capsys, override,
                                                                                       message):
     """The loop's evaluator units and crit-eval read the evaluation group: both check it first."""
+    from torchrl_crit.evaluate.cli import run as eval_main
     from torchrl_crit.evolve.cli import main
-    from torchrl_crit.evolve.eval_cli import main as eval_main
 
     run_dir = tmp_path / "run"
     extra = ["eval.reference=baseline.pt"] if override == "eval.evaluator=false" else []  # a file that exists
@@ -92,6 +92,19 @@ def test_bad_evaluator_settings_stop_crit_evolve_and_crit_eval_before_anything_r
         with pytest.raises(SystemExit, match=message.replace("[", r"\[").replace("]", r"\]")):
             eval_main(["--recipe", "pendulum", "--no-progress", "--out", str(out), override])
         assert not out.exists()
+
+
+def test_a_clip_epsilon_the_objective_refuses_stops_crit_evolve_before_round_0(tmp_path, capsys):
+    """``loss.clip_epsilon=1.5``: OfflinePPOLoss takes (0, 1); the schema says so before anything runs."""
+    from torchrl_crit.evolve.cli import main
+
+    run_dir = tmp_path / "run"
+    with pytest.raises(SystemExit) as stop:
+        main(["--recipe", "maniskill", "--run-dir", str(run_dir), "--no-progress", "loss=offline_ppo",
+              "loss.clip_epsilon=1.5"])
+    err = capsys.readouterr().err
+    assert stop.value.code == 2 and "loss.clip_epsilon=1.5: must lie in (0, 1)" in err, err[-2000:]
+    assert not run_dir.exists()
 
 
 def test_schema_messages_name_key_value_and_what_is_allowed():
@@ -113,13 +126,13 @@ def test_help_lists_recipes_groups_options_and_no_progress():
     assert "experiment: trip" in result.stdout and "+experiment=option" in result.stdout  # the pendulum's preset
 
 
-TRIP_STUDY = Path(__file__).resolve().parents[1] / "benchmarks" / "results" / "evolve_effect_trip_experiment_3rounds_5seeds.json"
+TRIP_STUDY = Path(__file__).resolve().parents[1] / "studies" / "evolve_effect" / "results" / "evolve_effect_trip_experiment_3rounds_5seeds.json"
 sys.path.insert(0, str(TRIP_STUDY.parents[1]))
 
-from evolve_effect import compose_study_config  # noqa: E402  (benchmarks/evolve_effect.py: what the study composes)
+from evolve_effect import compose_study_config  # noqa: E402  (studies/evolve_effect/evolve_effect.py: what the study composes)
 
 
-def test_the_trip_experiment_is_the_study_benchmarks_readme_reports():
+def test_the_trip_experiment_is_the_study_its_readme_reports():
     """``+experiment=trip`` composes to the config of the 5 x 3 study it cites (the overrides its results file
     records), so the preset cannot drift from the measured settings; a changed default of the recipe would show
     here too."""
@@ -143,18 +156,18 @@ def _go2_config(overrides=()):
 def test_a_reference_is_found_for_its_own_regime_only():
     """The quick recipe's default folder finds the bump_grid reference for the default regime, the obstacles one
     for perturbation=obstacles (the stratified flat_obstacles one for its regime), and none for a regime no reference was measured in (the report says so)."""
-    from torchrl_crit.evolve.reference import load_reference
+    from torchrl_crit.config.reference import load_reference
 
     cfg, folder = _go2_config()
-    found = load_reference("../../benchmarks/reference", cfg, folder)
+    found = load_reference("reference", cfg, folder)
     assert found["path"].endswith("go2_bump_grid.json") and found["episodes"] >= 5000
-    cfg, _ = _go2_config(["perturbation=obstacles", "eval.reference=../../benchmarks/reference"])
-    assert load_reference("../../benchmarks/reference", cfg, folder)["path"].endswith("go2_obstacles.json")
+    cfg, _ = _go2_config(["perturbation=obstacles", "eval.reference=reference"])
+    assert load_reference("reference", cfg, folder)["path"].endswith("go2_obstacles.json")
     cfg, _ = _go2_config(["perturbation=flat_obstacles"])  # the stratified reference reads the same way
-    found = load_reference("../../benchmarks/reference", cfg, folder)
+    found = load_reference("reference", cfg, folder)
     assert found["path"].endswith("go2_flat_obstacles.json") and found["low"] < found["rate"] < found["high"]
     cfg, _ = _go2_config(["perturbation.height_range=[-0.1,0.1]"])
-    assert load_reference("../../benchmarks/reference", cfg, folder) is None
+    assert load_reference("reference", cfg, folder) is None
     validate_recipe_config(cfg, folder)  # a folder without this regime's reference is not an error
 
 
@@ -191,12 +204,12 @@ def test_a_reference_file_of_another_regime_is_a_clear_error(tmp_path, capsys, o
     run_dir = tmp_path / "run"
     with pytest.raises(SystemExit) as stop:
         main(["--recipe", "go2", "--run-dir", str(run_dir), "--no-progress",
-              "eval.reference=../../benchmarks/reference/go2_bump_grid.json", *overrides])
+              "eval.reference=reference/go2_bump_grid.json", *overrides])
     err = capsys.readouterr().err
     assert stop.value.code == 2 and "was measured in another regime" in err and message in err, err[-2000:]
     assert "eval.reference=null" in err and "Traceback" not in err and not run_dir.exists()
     # the proposal steers q, not P: another proposal is the same regime
-    cfg, folder = _go2_config(["eval.reference=../../benchmarks/reference/go2_bump_grid.json",
+    cfg, folder = _go2_config(["eval.reference=reference/go2_bump_grid.json",
                                "perturbation.proposal.beta=5.0"])
     validate_recipe_config(cfg, folder)
 

@@ -1,4 +1,4 @@
-"""benchmarks/trip_failure_sides.py: failures of each collection by the side of upright, on a written run directory."""
+"""studies/evolve_effect/trip_failure_sides.py: failures of each collection by the side of upright, on a written run directory."""
 
 import json
 import sys
@@ -9,7 +9,7 @@ import torch
 from tensordict import TensorDict
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT / "benchmarks"))
+sys.path.insert(0, str(ROOT / "studies" / "evolve_effect"))
 
 import trip_failure_sides as sides  # noqa: E402
 

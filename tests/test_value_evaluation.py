@@ -280,7 +280,7 @@ def test_pendulum_env_specs_and_partial_reset(domain):
 
 def test_pendulum_torchrl_env_matches_the_monte_carlo_truth(domain):
     from torchrl_crit.domains.pendulum import monte_carlo_failure_rate
-    from torchrl_crit.evolve.evaluate import evaluate_failure_rate
+    from torchrl_crit.evaluate.evaluator import evaluate_failure_rate
 
     failures, n = monte_carlo_failure_rate(domain.config, 200_000, seed=3)
     truth = failures / n
@@ -321,7 +321,7 @@ def test_evaluator_rejects_bad_input(domain):
     from torch import nn
 
     from torchrl_crit.domains.pendulum import PendulumEnv
-    from torchrl_crit.evolve.evaluate import evaluate_failure_rate
+    from torchrl_crit.evaluate.evaluator import evaluate_failure_rate
 
     policy = domain.make_baseline_policy()
     make_env = lambda s: domain.make_base_env(s, num_envs=8)  # noqa: E731
@@ -343,7 +343,7 @@ def test_evaluator_rejects_bad_input(domain):
 def test_stressed_proxy_tilts_each_dimension_as_declared():
     """P' = P^T exp(tilt |a| / max|a| + sum_d (lin_d a_d + abs_d |a_d|) / max_k |a_kd|), normalised; checked values."""
     from torchrl_crit.core.space import PerturbationSpace
-    from torchrl_crit.evolve.evaluate import ValueFitConfig, _stressed
+    from torchrl_crit.evaluate.value_fit import ValueFitConfig, _stressed
 
     candidates = torch.tensor([[-2.0, 0.5], [0.0, -1.0], [2.0, 1.0]])
     natural = torch.tensor([0.5, 0.3, 0.2])
@@ -371,7 +371,7 @@ def test_proxy_relevance_is_an_unbiased_is_estimate_of_the_rate_under_p():
     from tensordict import TensorDict
 
     from torchrl_crit.core.space import PerturbationSpace
-    from torchrl_crit.evolve.evaluate import _proxy_relevance
+    from torchrl_crit.evaluate.value_fit import _proxy_relevance
 
     candidates = torch.tensor([[0.0], [1.0]])
     space = PerturbationSpace(candidates, natural=torch.tensor([0.5, 0.5]))
@@ -402,11 +402,8 @@ def test_value_fit_and_is_evaluation_cover_the_truth_at_tiny_scale():
         PendulumDomain,
         monte_carlo_failure_rate,
     )
-    from torchrl_crit.evolve.evaluate import (
-        ValueFitConfig,
-        evaluate_failure_rate,
-        fit_value_criticality,
-    )
+    from torchrl_crit.evaluate.evaluator import evaluate_failure_rate
+    from torchrl_crit.evaluate.value_fit import ValueFitConfig, fit_value_criticality
 
     domain = PendulumDomain(PendulumConfig(push_scale=20.0))
     failures, n = monte_carlo_failure_rate(domain.config, 2_000_000, seed=0)
@@ -420,7 +417,7 @@ def test_value_fit_and_is_evaluation_cover_the_truth_at_tiny_scale():
     result = evaluate_failure_rate(make_env, policy, fitted.model, in_keys=domain.crit_state_keys,
                                    rel_half_width=0.3, max_episodes=5000, seed=7, progress=False)
     est = result.estimate
-    # the pipeline, not the efficiency or the coverage (benchmarks/is_efficiency.py measures
+    # the pipeline, not the efficiency or the coverage (studies/is_efficiency/is_efficiency.py measures
     # those over 200 replications): the guided evaluation draws failing episodes far more often
     # than P does, and weights them below 1
     assert result.stopped_by in ("half_width", "max_episodes") and 0.0 < est.rate < 1.0
@@ -529,16 +526,16 @@ def test_value_iteration_rejects_transitions_without_a_failure():
 
 @pytest.mark.slow
 def test_is_efficiency_benchmark_small_version_beats_monte_carlo(tmp_path):
-    """``benchmarks/is_efficiency.py`` at mu ~ 1e-3, a few replications: the CI's small version."""
+    """``studies/is_efficiency/is_efficiency.py`` at mu ~ 1e-3, a few replications: the CI's small version."""
     import json
     import subprocess
     import sys
     from pathlib import Path
 
-    script = Path(__file__).resolve().parents[1] / "benchmarks" / "is_efficiency.py"
+    script = Path(__file__).resolve().parents[1] / "studies" / "is_efficiency" / "is_efficiency.py"
     out = tmp_path / "results.json"
     cmd = [sys.executable, str(script), "--failure-rate", "1e-3", "--push-scale", "18.92", "--truth-episodes",
-           "1000000", "--replications", "3", "--seed", "0", "--proxy-episodes", "200", "--rounds", "1",
+           "1000000", "--fits", "2", "--replications", "2", "--seed", "0", "--proxy-episodes", "200", "--rounds", "1",
            "--round-episodes", "200", "--bootstrap-iterations", "25", "--out", str(out)]
     result = subprocess.run(cmd, capture_output=True, text=True, timeout=600, env={**__import__("os").environ,
                                                                                   "OMP_NUM_THREADS": "1"})
@@ -548,9 +545,15 @@ def test_is_efficiency_benchmark_small_version_beats_monte_carlo(tmp_path):
                 "replications", "wall_s_mc_per_episode", "wall_s_is_per_episode"):
         assert key in results, key
     truth = results["truth_rate"]
-    assert 5e-4 < truth < 2e-3 and results["replications"] == 3
+    assert 5e-4 < truth < 2e-3 and results["replications"] == 4 and results["fits"] == 2
     assert results["gain"] > 10  # fit budget included
     assert all(truth / 2 < run["rate"] < 2 * truth for run in results["runs"])
+    # two independent fits (their own seeds and initial weights), each with its own evaluation streams
+    first, second = results["per_fit"]
+    assert first["seed"] != second["seed"] and first["fit_rounds"] != second["fit_rounds"]
+    assert [run["fit"] for run in results["runs"]] == [0, 0, 1, 1]
+    assert all(0.0 <= fit["coverage"] <= 1.0 and fit["gain"] > 10 for fit in results["per_fit"])
+    assert results["command"].startswith("studies/is_efficiency/is_efficiency.py --failure-rate 1e-3")
 
 
 @pytest.mark.slow
@@ -558,12 +561,12 @@ def test_crit_eval_cli_fits_evaluates_and_writes_the_result(tmp_path):
     """``crit-eval`` on the pendulum recipe: a fresh V fit (counted), IS to the half-width, JSON; and --mc."""
     import json
 
-    from torchrl_crit.evolve.eval_cli import main
+    from torchrl_crit.evaluate.cli import run
 
     small = ["evaluation.fit.proxy_episodes=100", "evaluation.fit.rounds=1", "evaluation.fit.round_episodes=100",
              "evaluation.fit.bootstrap_iterations=10", "evaluation.rel_half_width=0.5", "evaluation.max_episodes=2000",
              "+evaluation.hidden=[16,16]"]
-    out = main(["--recipe", "pendulum", "--out", str(tmp_path / "is.json"), "--no-progress",
+    out = run(["--recipe", "pendulum", "--out", str(tmp_path / "is.json"), "--no-progress",
                 "--save-criticality", str(tmp_path / "v.pt"), *small])
     saved = json.loads((tmp_path / "is.json").read_text())
     assert saved["method"] == "is" and saved["fit"]["episodes"] == 200
@@ -576,17 +579,34 @@ def test_crit_eval_cli_fits_evaluates_and_writes_the_result(tmp_path):
 
     widths = [m.out_features for m in load_criticality(tmp_path / "v.pt")[0].modules() if isinstance(m, torch.nn.Linear)]
     assert widths[:2] == [16, 16]  # evaluation.hidden: the value model's widths
-    again = main(["--recipe", "pendulum", "--criticality", str(tmp_path / "v.pt"), "--no-progress", *small])
+    again = run(["--recipe", "pendulum", "--criticality", str(tmp_path / "v.pt"), "--no-progress", *small])
     assert again["fit"]["episodes"] == 0 and again["method"] == "is"  # a saved V: nothing spent fitting
-    mc = main(["--recipe", "pendulum", "--mc", "--no-progress", "evaluation.max_episodes=300"])
+    mc = run(["--recipe", "pendulum", "--mc", "--no-progress", "evaluation.max_episodes=300"])
     assert mc["method"] == "mc" and mc["episodes"] == 300 and mc["stopped_by"] == "max_episodes"
     with pytest.raises(SystemExit):
-        main(["--recipe", "pendulum", "--mc", "--criticality", str(tmp_path / "v.pt")])
+        run(["--recipe", "pendulum", "--mc", "--criticality", str(tmp_path / "v.pt")])
+
+
+def test_crit_eval_exits_0_after_a_run_and_2_on_bad_input(tmp_path, capsys):
+    """The console script's status: a script checking it sees success as success; one summary line on stdout."""
+    import subprocess
+    import sys
+
+    from torchrl_crit.evaluate.cli import main
+
+    assert main(["--recipe", "pendulum", "--mc", "--no-progress", "evaluation.max_episodes=100"]) == 0
+    out = capsys.readouterr().out.strip().splitlines()
+    assert out[0].startswith("failure rate ") and len(out) == 2 and "--out FILE" in out[1]
+    assert main(["--recipe", "pendulum", "--mc", "--policy", str(tmp_path / "missing.pt")]) == 2
+    assert "no policy checkpoint" in capsys.readouterr().err
+    bad = subprocess.run([sys.executable, "-m", "torchrl_crit.evaluate.cli", "--recipe", "pendulum", "--mc",
+                          "--policy", str(tmp_path / "missing.pt")], capture_output=True, text=True, timeout=300)
+    assert bad.returncode == 2 and "no policy checkpoint" in bad.stderr and "Traceback" not in bad.stderr
 
 
 def test_crit_eval_one_deviation_with_its_own_fitting_proposal(tmp_path):
     """``crit-eval`` with a one-deviation evaluation proposal and per-step fitting rounds (as go2's one_deviation.yaml)."""
-    from torchrl_crit.evolve.eval_cli import main
+    from torchrl_crit.evaluate.cli import run as main
 
     small = ["evaluation.fit.proxy_episodes=100", "evaluation.fit.rounds=1", "evaluation.fit.round_episodes=100",
              "evaluation.fit.bootstrap_iterations=10", "evaluation.rel_half_width=0.5", "evaluation.max_episodes=1000",
@@ -606,9 +626,9 @@ def test_crit_eval_one_deviation_with_its_own_fitting_proposal(tmp_path):
 def test_crit_eval_rejects_a_policy_of_another_recipe(tmp_path):
     import torch
 
-    from torchrl_crit.evolve.eval_cli import main
+    from torchrl_crit.evaluate.cli import run as main
 
-    torch.save({"actor": {"weight": torch.zeros(3)}}, tmp_path / "other.pt")
+    torch.save({"actor": {"weight": torch.zeros(3)}}, tmp_path / "other.pt")  # (main -> status 2; run raises)
     with pytest.raises(SystemExit, match="not an actor of this recipe"):
         main(["--recipe", "pendulum", "--policy", str(tmp_path / "other.pt"), "--mc", "--no-progress"])
     with pytest.raises(SystemExit, match="no policy checkpoint"):
@@ -623,9 +643,9 @@ def _shipped_pendulum_baseline(env_choice):
     """``(recipe folder, PendulumConfig, baseline actor)`` of the pendulum recipe's ``env=<env_choice>`` (validated)."""
     from hydra import compose, initialize_config_dir
 
+    from torchrl_crit.config.recipes import recipe_path
+    from torchrl_crit.config.schema import validate_recipe_config
     from torchrl_crit.domains.pendulum import PendulumConfig, PendulumDomain
-    from torchrl_crit.evolve.cli import recipe_path
-    from torchrl_crit.evolve.schema import validate_recipe_config
 
     folder = recipe_path("pendulum")
     with initialize_config_dir(config_dir=str(folder), version_base=None):
@@ -697,7 +717,7 @@ def test_pendulum_trip_env_matches_the_monte_carlo_truth():
         PendulumDomain,
         monte_carlo_failure_rate,
     )
-    from torchrl_crit.evolve.evaluate import evaluate_failure_rate
+    from torchrl_crit.evaluate.evaluator import evaluate_failure_rate
 
     domain = PendulumDomain(PendulumConfig(push_scale=20.0, trip_steps=3))
     failures, n = monte_carlo_failure_rate(domain.config, 200_000, seed=3)

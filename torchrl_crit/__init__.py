@@ -3,7 +3,7 @@
 The environment-free core (``torchrl_crit.core``: torch + tensordict only) is imported eagerly;
 the TorchRL adapters load on first use so that ``import torchrl_crit`` stays light. Namespaces
 mirror TorchRL's: ``torchrl_crit.envs`` (transforms, appliers), ``.data`` (replay sampler,
-episode collection), ``.objectives``, ``.modules``, ``.domains``, ``.evolve``; docs/API.md lists
+episode collection), ``.objectives``, ``.modules``, ``.domains``, ``.config``, ``.evaluate``, ``.evolve``; docs/API.md lists
 every public name.
 """
 
@@ -22,5 +22,7 @@ lazy_exports(globals(), {
     "torchrl_crit.objectives": ["AWRBCLoss", "CrashHingeRepulsion", "OfflinePPOLoss", "monte_carlo_return",
                                 "task_weights_from_failures"],
     "torchrl_crit.modules": ["RoutedPolicy"],
-    "torchrl_crit.evolve.evaluate": ["evaluate_failure_rate", "fit_value_criticality", "ValueFitConfig"],
+    "torchrl_crit.evaluate.evaluator": ["evaluate_failure_rate"],
+    "torchrl_crit.evaluate.value_fit": ["fit_value_criticality"],
+    "torchrl_crit.core.criticality.value": ["ValueFitConfig"],
 })

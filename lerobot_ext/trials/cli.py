@@ -127,7 +127,7 @@ def _plan(args: argparse.Namespace) -> int:
         model, metadata = load_criticality(args.model)
         fit_failures = metadata.get("failures")
         if fit_failures is not None and fit_failures < args.min_fit_failures:
-            # measured on the simulated operator (benchmarks/README.md, "Real-robot trials"): C fitted on 6 / 24
+            # measured on the simulated operator (studies/trials_coverage/README.md): C fitted on 6 / 24
             # failures made the guided estimate's spread 2.4x / 1.15x uniform trials'; 54 failures: 0.79x
             print(f"crit-trials plan: warning: {args.model} was fitted on {fit_failures} failures (fewer than "
                   f"--min-fit-failures {args.min_fit_failures}); with so few, guided trials can estimate the failure "

@@ -11,7 +11,7 @@ every answer and resumes where it stopped).
 
 with a mid-p gamma CI whose tails are calibrated by simulation under the plan's ``C`` by default
 (:func:`torchrl_crit.core.estimate.calibrated_gamma_midp_interval`; with 50-100 trials the percentile
-bootstrap under-covers, 0.73-0.87 in benchmarks/trials_coverage.py, and the uncalibrated mid-p gamma
+bootstrap under-covers, 0.73-0.87 in studies/trials_coverage/trials_coverage.py, and the uncalibrated mid-p gamma
 interval over-covers, 0.98-0.99; a uniform plan, every ``w = 1``: the failure share with its
 Clopper-Pearson interval), and for two
 policies on the same plan the paired failure->success / success->failure counts with McNemar's
@@ -157,7 +157,7 @@ def estimate_trials(plan: TrialPlan, outcomes: pd.DataFrame, *, confidence: floa
     :func:`~torchrl_crit.core.estimate.calibrated_gamma_midp_interval`; needs the plan's candidates,
     written by ``crit-trials plan``), ``"gamma_midp"`` (uncalibrated; conservative where ``q`` steers to
     the failures) or ``"bootstrap"`` (percentile; under-covers with tens of trials). The coverage of each
-    on a simulated operator is in benchmarks/README.md (``trials_coverage.py``). The calibrated interval
+    on a simulated operator is in studies/trials_coverage/README.md. The calibrated interval
     trusts ``C``'s shape, so a plan whose ``C`` was fitted on fewer than ``calibrate_min_fit_failures``
     failures (the plan's ``fit_failures``, where known) gets ``"gamma_midp"`` instead (on the simulated
     operator: ``C`` from 6 failures, the calibrated CI covered 0.64, the uncalibrated 0.90; from 24, 0.96),

@@ -1,6 +1,6 @@
 # crit-evolve recipe: Unitree Go2 walking over terrain bumps in MuJoCo (the paper's headline domain).
 # Groups by concern; each builder receives only its group.
-# Scales: quick (default; CPU, baseline failures 1.72% [1.40, 2.08] over 6,000 MC episodes: benchmarks/reference/go2_bump_grid.json)
+# Scales: quick (default; CPU, baseline failures 1.72% [1.40, 2.08] over 6,000 MC episodes: recipes/go2/reference/go2_bump_grid.json)
 # and paper:
 #   crit-evolve --recipe recipes/go2 env=go2 perturbation=paper loop=paper eval=paper collector=ray
 defaults:

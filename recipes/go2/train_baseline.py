@@ -23,8 +23,8 @@ from torchrl.objectives import ClipPPOLoss
 from torchrl.objectives.value import GAE
 from tqdm.auto import tqdm
 
+from torchrl_crit.config.registry import make_domain
 from torchrl_crit.core.io import atomic_torch_save
-from torchrl_crit.evolve.builders import make_domain
 
 HERE = Path(__file__).parent
 

@@ -2,9 +2,9 @@
 
 PPO from scratch is too slow on a CPU (~200 StackCube steps/s) and ManiSkill's motion-planning
 solutions need mplib 0.1.1, whose planner segfaults on this stack, so the labels come from the
-scripted experts of :mod:`torchrl_crit.domains.maniskill_experts` (functions of the current state
+scripted experts of :mod:`torchrl_crit.domains.maniskill.experts` (functions of the current state
 only, in end-effector space), turned into the policy's ``pd_joint_delta_pos`` actions by the ee
-controller's own IK (:class:`~torchrl_crit.domains.maniskill_experts.JointDeltaLabeler`). Round 0
+controller's own IK (:class:`~torchrl_crit.domains.maniskill.experts.JointDeltaLabeler`). Round 0
 rolls each task's expert out; each DAgger round rolls the current policy out on every task (its
 mode: the states the evaluated policy visits) and labels the states it visits; the actor (one
 multi-task TanhNormal MLP over the padded obs + task one-hot) is refitted on everything. It is evaluated deterministically
@@ -33,7 +33,7 @@ tasks clones StackCube worse than a StackCube-only one (DAgger rollouts 0%, 54%,
 
 The StackCube-only ``baseline.pt`` of ``env=stackcube``: ``--tasks StackCube-v1 --hidden 256 256
 --dagger-rounds 4 --epochs 100 --eval-episodes 100 --out recipes/maniskill/baseline.pt`` (637 s; 89% of
-100 evaluation episodes, 90% of 200 held-out ones in ``benchmarks/maniskill_baselines.py``). With the
+100 evaluation episodes, 90% of 200 held-out ones in ``studies/maniskill_baselines/maniskill_baselines.py``). With the
 top-down expert, DAgger rollouts must act with the policy's mode: sampled rollouts
 (``--dagger-exploration random``, 3 rounds) gave 66%, 6 rounds of the mode 88%, and at 512 x 512
 79%.
@@ -55,7 +55,7 @@ from tqdm.auto import tqdm
 from torchrl_crit.core.io import atomic_torch_save
 from torchrl_crit.domains.base import InputStandardizer, TaskHeads
 from torchrl_crit.domains.maniskill import ManiSkillConfig, ManiSkillDomain
-from torchrl_crit.domains.maniskill_experts import JointDeltaLabeler
+from torchrl_crit.domains.maniskill.experts import JointDeltaLabeler
 
 HERE = Path(__file__).parent
 _BOTH = OmegaConf.load(HERE / "env" / "both.yaml")

@@ -1,7 +1,7 @@
 """Train the maniskill recipe's multi-task policy with PPO on ManiSkill's GPU simulation, through TorchRL.
 
 The GPU path of the baseline: ``--envs-per-task`` parallel simulations of each task in one
-:class:`~torchrl_crit.domains.maniskill_batched.ManiSkillBatchedEnv` (the recipe's 50-D
+:class:`~torchrl_crit.domains.maniskill.batched.ManiSkillBatchedEnv` (the recipe's 50-D
 observation: padded state + task one-hot; ManiSkill's normalised dense reward; success
 terminates), collected by TorchRL's ``Collector``, advantages by ``GAE``, updates by
 ``ClipPPOLoss`` over a ``ReplayBuffer`` sampled without replacement. The actor is the recipe's own
@@ -46,7 +46,7 @@ from train_baseline import (  # env/both.yaml's, read once beside this script (i
 from torchrl_crit.core.io import atomic_torch_save
 from torchrl_crit.domains.base import InputStandardizer
 from torchrl_crit.domains.maniskill import ManiSkillConfig, ManiSkillDomain
-from torchrl_crit.domains.maniskill_batched import ManiSkillBatchedEnv
+from torchrl_crit.domains.maniskill.batched import ManiSkillBatchedEnv
 
 HERE = Path(__file__).parent
 

@@ -6,7 +6,7 @@ defaults:
   - perturbation: grid
   - criticality: value
   - collector: batched
-  - loss: failure_critic_bc   # measured: AWR + BC leaves the pendulum as it is (benchmarks/README.md)
+  - loss: failure_critic_bc   # measured: AWR + BC leaves the pendulum as it is (studies/evolve_effect/README.md)
   - optim: critic
   - loop: quick
   - eval: quick

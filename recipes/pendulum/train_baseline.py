@@ -6,7 +6,7 @@ policy is the residual.
 - ``--kind pd`` (``baseline.pt``, the default): the stabilising PD controller by itself, so nothing
   is trained: the TanhNormal actor of ``PendulumDomain.make_actor`` starts with a zero last layer
   (``actor_init_gain = 0``), whose deterministic action is 0. Its weakness is global (its gains
-  are too low everywhere), so uniform data fix it as well as guided data (benchmarks/README.md).
+  are too low everywhere), so uniform data fix it as well as guided data (studies/evolve_effect/README.md).
 - ``--kind fast_reversed`` (``weak_baseline.pt``, ``env=weak``): a residual that is right almost
   everywhere and wrong where only the rarer pushes lead: the best linear residual
   ``a = clip(-10 theta - 4 omega, -1, 1)`` (grid-searched), reversed once ``|omega| > fast_omega``

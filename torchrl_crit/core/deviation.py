@@ -25,7 +25,7 @@ carried it (this is the Rao-Blackwellised form of picking the slot: every step's
 
 .. note::
     Checked unbiased through :class:`~torchrl_crit.envs.transforms.CriticalPerturbation` with a
-    learned ``V`` on the ground-truth pendulum (benchmarks/one_deviation_unbiasedness.py: -2.1% +- 2.2%
+    learned ``V`` on the ground-truth pendulum (studies/one_deviation/one_deviation_unbiasedness.py: -2.1% +- 2.2%
     over 300,000 episodes at mu = 1.8e-3, +0.2% / -0.2% +- 0.8% over 140,000 at mu = 4.7e-2). An
     earlier "6-11% low" reading came from runs whose replications shared env seeds (correlated, not
     four independent results). Its gain over Monte Carlo is modest where one perturbation seldom

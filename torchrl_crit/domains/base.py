@@ -127,6 +127,8 @@ class PerturbationDomain(abc.ABC):
     #: standardise the actor's input with fitted buffers (:class:`InputStandardizer`).
     actor_input_standardizer: bool = False
     parallel: bool = False
+    #: the actor has one network per task (:class:`TaskHeads`; a multi-task domain's setting).
+    task_heads: bool = False
 
     @property
     def action_dim(self) -> int:

@@ -11,7 +11,7 @@ Built in:
   is held for the whole control step (all ``frame_skip`` substeps);
 - :class:`ActionNoise`: additive noise ``a + scale * p`` on the action;
 - :class:`TerrainBump`: a terrain bump realised by an env that edits its height field
-  (:class:`~torchrl_crit.domains.go2_terrain.Go2TerrainEnv`).
+  (:class:`~torchrl_crit.domains.go2.terrain.Go2TerrainEnv`).
 """
 
 from __future__ import annotations
@@ -147,7 +147,7 @@ class TerrainBump:
     """A terrain bump ``p = (forward, lateral, radius, height) in [-1, 1]^4`` for the coming step.
 
     The env behind the TorchRL wrapper must offer ``add_bump(p)`` and ``flatten_terrain()``
-    (:class:`~torchrl_crit.domains.go2_terrain.Go2TerrainEnv` maps ``p`` to metres and edits its
+    (:class:`~torchrl_crit.domains.go2.terrain.Go2TerrainEnv` maps ``p`` to metres and edits its
     MuJoCo height field in place).
     """
 

@@ -13,52 +13,14 @@ import argparse
 from pathlib import Path
 from typing import Any
 
-__all__ = ["main", "recipe_path", "shipped_recipes"]
+from torchrl_crit.config.recipes import recipe_path, recipes_help, recipes_root, shipped_recipes
 
-
-def _recipes_root() -> Path:
-    """The recipes the package ships (``torchrl_crit.recipes``: the repo's ``recipes/`` or a wheel's copy)."""
-    from importlib.resources import files
-
-    return Path(str(files("torchrl_crit.recipes")))
-
-
-def shipped_recipes() -> list[str]:
-    """Names of the shipped ``crit-evolve`` recipes (folders with a ``config.yaml``)."""
-    return sorted(p.parent.name for p in _recipes_root().glob("*/config.yaml"))
-
-
-def recipe_path(recipe: str) -> Path:
-    """A recipe folder: a path, or the name of a shipped recipe (:func:`shipped_recipes`)."""
-    candidate = Path(recipe)
-    if (candidate / "config.yaml").exists():
-        return candidate.resolve()
-    shipped = _recipes_root() / recipe
-    if (shipped / "config.yaml").exists():
-        return shipped.resolve()
-    raise SystemExit(f"crit-evolve: no recipe {recipe!r}: pass a folder with a config.yaml or one of the shipped "
-                     f"recipes {shipped_recipes()} (crit-evolve --list)")
-
-
-def _recipes_help() -> str:
-    """The shipped recipes, their groups and each group's options (for ``--help``)."""
-    lines = ["shipped recipes (choose a group's option with group=option, a preset over several groups with "
-             "+experiment=option, a setting with group.key=value):"]
-    shared = _recipes_root() / "shared"
-    for name in shipped_recipes():
-        lines.append(f"  {name}:")
-        folder = _recipes_root() / name
-        groups = sorted({p.name for p in folder.iterdir() if p.is_dir() and any(p.glob("*.yaml"))}
-                        | {p.name for p in shared.iterdir() if p.is_dir()})
-        for group in groups:
-            options = sorted({f.stem for base in (folder, shared) for f in (base / group).glob("*.yaml")})
-            lines.append(f"    {group}: {', '.join(options)}")
-    return "\n".join(lines)
+__all__ = ["main"]
 
 
 def main(argv: list[str] | None = None) -> None:
     """Console entry point."""
-    parser = argparse.ArgumentParser(prog="crit-evolve", description=__doc__, epilog=_recipes_help(),
+    parser = argparse.ArgumentParser(prog="crit-evolve", description=__doc__, epilog=recipes_help(),
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--recipe", default=None,
                         help="recipe folder or shipped recipe name (--list; default go2; --resume: the run's own)")
@@ -71,7 +33,7 @@ def main(argv: list[str] | None = None) -> None:
     args = parser.parse_args(argv)
     if args.list:
         for name in shipped_recipes():
-            print(f"{name}\t{_recipes_root() / name}")
+            print(f"{name}\t{recipes_root() / name}")
         return
     from hydra import compose, initialize_config_dir
     from omegaconf import OmegaConf
@@ -104,13 +66,13 @@ def main(argv: list[str] | None = None) -> None:
         except (HydraException, OmegaConfBaseException) as err:
             parser.exit(2, f"crit-evolve: the overrides {args.overrides} do not compose with recipe "
                            f"{recipe_dir.name}: {str(err).splitlines()[0]} (crit-evolve --help lists its groups)\n")
-    from torchrl_crit.evolve.schema import RecipeConfigError, validate_recipe_config
+    from torchrl_crit.config.schema import RecipeConfigError, validate_recipe_config
 
     try:
         validate_recipe_config(cfg, recipe_dir)
     except RecipeConfigError as err:  # before anything runs or is written
         parser.exit(2, f"crit-evolve: {err}\n")
-    from torchrl_crit.evolve.loop import OneClassRollouts
+    from torchrl_crit.evolve.round0 import OneClassRollouts
     from torchrl_crit.evolve.rundir import CorruptRunState
 
     try:

@@ -2,9 +2,8 @@ r"""Offline finetuning of a policy on merged rollouts, transitions drawn by epis
 
 The data are time-ordered episodes (all rounds of an arm merged). The sparse reward is
 ``r_t = failure_reward * 1[t is a failure]``; the value target is its discounted return-to-go
-(:func:`~torchrl_crit.objectives.episode_returns`), the ``crash`` flag marks the last
-``crash_steps`` transitions of each failure (:func:`~torchrl_crit.objectives.crash_steps`).
-Minibatches come from a TorchRL replay buffer whose
+(:func:`~torchrl_crit.objectives.episode_returns`); the objective adds the keys it reads
+(:func:`~torchrl_crit.evolve.builders.make_loss`: e.g. AWR's ``crash`` flags). Minibatches come from a TorchRL replay buffer whose
 :class:`~torchrl_crit.data.samplers.EpisodeWeightSampler` draws transition ``i`` with probability
 ``w_e(i) / sum_j w_e(j)`` (``w_e = exp(episode_final_log_weight)``), so the loss itself is unweighted.
 """
@@ -17,22 +16,22 @@ from pathlib import Path
 from typing import Any
 
 import torch
-from omegaconf import DictConfig
 from tensordict import TensorDictBase
 from torch import nn
 from torchrl.data import LazyMemmapStorage, RandomSampler, TensorDictReplayBuffer
 from tqdm.auto import tqdm
 
+from torchrl_crit.config.schema import OptimSchema, group_config
 from torchrl_crit.data.samplers import EpisodeWeightSampler
 from torchrl_crit.domains.base import PerturbationDomain
 from torchrl_crit.evolve.builders import make_loss
-from torchrl_crit.objectives import crash_steps, episode_returns
+from torchrl_crit.objectives import episode_returns
 
 __all__ = ["finetune"]
 
 
 def finetune(start: nn.Module, data: TensorDictBase, *, episode_id: torch.Tensor, domain: PerturbationDomain,
-             loss: DictConfig, optim: DictConfig, value_hidden: tuple[int, ...], seed: int, scratch_dir: Path,
+             loss: Any, optim: OptimSchema | Any, value_hidden: tuple[int, ...], seed: int, scratch_dir: Path,
              logger: Any = None, tag: str = "finetune", progress: bool = False) -> tuple[nn.Module, dict[str, Any]]:
     """Finetune a copy of ``start`` on ``data`` with the objective of the ``loss`` group.
 
@@ -44,8 +43,9 @@ def finetune(start: nn.Module, data: TensorDictBase, *, episode_id: torch.Tensor
     Keyword Args:
         episode_id: a distinct id per episode of ``data``, ``[N]``.
         domain: gives the value network, the action bounds and (offline PPO) the task ids.
-        loss: the ``loss`` group (``failure_reward``, ``gamma``, ``crash_steps`` and the objective's own).
-        optim: the ``optim`` group (``lr``, ``steps``, ``batch_size``).
+        loss: the ``loss`` group (``failure_reward``, ``gamma`` and the objective's own; its schema's
+            dataclass or a config it is built from, :func:`~torchrl_crit.config.schema.group_config`).
+        optim: the ``optim`` group (``lr``, ``steps``, ``batch_size``, ``critic_warmup``).
         value_hidden: hidden widths of the value network.
         seed: seeds the value network's initialisation and the minibatch draws.
         scratch_dir: the replay buffer's memory-mapped storage (removed before and after).
@@ -56,10 +56,10 @@ def finetune(start: nn.Module, data: TensorDictBase, *, episode_id: torch.Tensor
     Returns:
         The finetuned policy and ``{"transitions", "history", **loss metadata}``.
     """
+    loss, optim = group_config("loss", loss), group_config("optim", optim)
     data = data.copy()
     terminated = data["next", "terminated"].reshape(-1).float()
     data["value_target"] = episode_returns(episode_id, terminated * loss.failure_reward, loss.gamma).unsqueeze(-1)
-    data["crash"] = crash_steps(episode_id, terminated, int(loss.get("crash_steps", 0)))
     low, high = domain.action_low, domain.action_high  # TanhNormal log-prob is -inf at the bounds
     data["action"] = data["action"].clamp(low + 1e-3 * (high - low), high - 1e-3 * (high - low))
     torch.manual_seed(seed)
@@ -76,7 +76,7 @@ def finetune(start: nn.Module, data: TensorDictBase, *, episode_id: torch.Tensor
     rb.extend(data)
     optimizer = torch.optim.Adam(loss_fn.parameters(), lr=optim.lr)
     history = []
-    warmup = int(optim.get("critic_warmup", 0))  # steps that train everything but the policy term
+    warmup = optim.critic_warmup  # steps that train everything but the policy term
     # a loss with a critic sub-loss computes only that one in the warmup (TorchRL's TD3 scripts call
     # value_loss alone between actor updates): the policy term's pass over every candidate is not wasted
     critic_loss = getattr(loss_fn, "qvalue_loss", None)

@@ -1,9 +1,17 @@
-"""The loop's report: a table in ``report.md`` and four plots, drawn from the run directory only.
+"""The loop's report: a headline, tables in ``report.md`` and four plots, drawn from the run directory only.
 
-Rows: baseline, each round of the random-collection control and of the criticality-guided arm,
-and the routed policy at the chosen tau; columns: IS failure rate with its 95% CI, the uniform
-(Monte Carlo) estimate on the shared evaluation seeds, the change relative to the baseline,
-episodes collected so far, and the paired F->S / S->F counts against the baseline.
+The headline and the per-round plot use, per policy, the estimate the report trusts
+(:func:`trusted_estimate`): the domain's exact Monte Carlo where the run has it, else the value
+evaluator's (``eval.evaluator``) where its weight check passes, else the classifier IS estimate
+where its weight check passes, else the Monte Carlo on the shared seeds; a change is computed
+between two policies' estimates of the same kind. The headline's last line compares the guided
+arm's final round with the control arm's same round, and says whether the CI of the change
+excludes 0.
+
+The full table's rows: baseline, each round of the random-collection control and of the
+criticality-guided arm, and the routed policy at the chosen tau; columns: IS failure rate with its
+95% CI, the uniform (Monte Carlo) estimate on the shared evaluation seeds, the change relative to
+the baseline, episodes collected so far, and the paired F->S / S->F counts against the baseline.
 """
 
 from __future__ import annotations
@@ -14,11 +22,11 @@ from typing import Any
 
 import numpy as np
 
-from torchrl_crit.core.estimate import FailureRateEstimate, rate_ratio_interval
+from torchrl_crit.core.estimate import FailureRateEstimate, paired_outcomes, rate_ratio_interval
 from torchrl_crit.core.io import atomic_path, atomic_write_text
 from torchrl_crit.evolve.rundir import RunDir
 
-__all__ = ["MIN_ESS", "PLOTS", "report_rows", "write_report"]
+__all__ = ["ESTIMATE_SOURCES", "MIN_ESS", "PLOTS", "report_rows", "trusted_estimate", "write_report"]
 
 PLOTS = ("failure_rate_per_round.png", "criticality_pr_reliability.png", "routing_tau.png", "is_vs_mc.png")
 
@@ -93,6 +101,112 @@ def _weight_warning(named: list[tuple[str, dict[str, Any]]]) -> list[str]:
                   "deviation per episode (eval.is_proposal={deviation_steps: <horizon>, guard_threshold: null} for "
                   "these IS episodes, evaluation=one_deviation for the value evaluator where the recipe has it)."]
     return lines
+
+
+#: The estimates of a policy in the order the headline trusts them, with how the report names each.
+ESTIMATE_SOURCES = {
+    "exact": "the domain's exact Monte Carlo (shared seeds)",
+    "evaluator": "the value evaluator (crit-eval's IS with V)",
+    "is": "the classifier IS estimate",
+    "mc": "Monte Carlo on the shared evaluation seeds",
+}
+
+
+def _flagged(est: dict[str, Any]) -> bool:
+    """Whether the report flags an IS estimate (weights off 1, or an ESS below :data:`MIN_ESS`)."""
+    if "mean_weight" not in est:  # a record from before the check: nothing to flag it by
+        return False
+    check = _estimate(est)
+    return check.mean_weight_off_one() or check.ess < MIN_ESS
+
+
+def _estimates(done: dict[str, Any], unit: str) -> dict[str, dict[str, Any]]:
+    """The estimates of ``<policy>_eval`` the report does not flag, by source, in :data:`ESTIMATE_SOURCES` order."""
+    record, evaluator = done[unit], done.get(f"{unit.removesuffix('_eval')}_evaluator")
+    found = {"exact": record.get("exact"), "evaluator": evaluator["estimate"] if evaluator else None,
+             "is": record["is"], "mc": record["mc"]}
+    return {source: est for source, est in found.items()
+            if est is not None and not (source in ("evaluator", "is") and _flagged(est))}
+
+
+def trusted_estimate(done: dict[str, Any], unit: str, *others: str) -> tuple[str, dict[str, Any]]:
+    """The estimate of ``unit`` the report trusts, and its source (a key of :data:`ESTIMATE_SOURCES`).
+
+    With ``others`` (more ``<policy>_eval`` units), the first source that all have unflagged, so that a
+    change between them compares estimates of one kind (the shared-seed MC always qualifies).
+
+    Examples:
+        >>> import torch
+        >>> from torchrl_crit.core.estimate import failure_rate
+        >>> mc = failure_rate(torch.tensor([1.0] + [0.0] * 99)).as_dict()
+        >>> few = failure_rate(torch.tensor([1.0] + [0.0] * 7), log_weight=torch.zeros(8)).as_dict()  # ESS 8
+        >>> trusted_estimate({"baseline_eval": {"is": few, "mc": mc}}, "baseline_eval")[0]
+        'mc'
+        >>> many = failure_rate(torch.tensor([1.0] + [0.0] * 99), log_weight=torch.zeros(100)).as_dict()
+        >>> trusted_estimate({"baseline_eval": {"is": many, "mc": mc}}, "baseline_eval")[0]
+        'is'
+    """
+    found = [_estimates(done, u) for u in (unit, *others)]
+    source = next(s for s in ESTIMATE_SOURCES if all(s in f for f in found))
+    return source, found[0][source]
+
+
+def _change(done: dict[str, Any], unit: str, reference: str) -> tuple[str, str]:
+    """``(source, "+x% [lo, hi]")``: ``unit``'s rate relative to ``reference``'s, with the CI of the ratio."""
+    source, est = trusted_estimate(done, unit, reference)
+    ratio, low, high = rate_ratio_interval(est, _estimates(done, reference)[source])
+    if math.isnan(ratio):
+        return source, "-"
+    return source, f"{ratio - 1:+.0%} [{low - 1:+.0%}, {high - 1:+.0%}]"
+
+
+def _paired_line(run: RunDir, unit_a: str, unit_b: str, done: dict[str, Any], names: tuple[str, str]) -> str:
+    """``unit_a`` vs ``unit_b`` on their shared seeds: F->S / S->F and McNemar's p (exact MC where the run has it)."""
+    exact = "exact" in done[unit_a] and "exact" in done[unit_b]
+    try:
+        a = run.load_tensors(f"{unit_a}_exact" if exact else unit_a)
+        b = run.load_tensors(f"{unit_b}_exact" if exact else unit_b)
+    except FileNotFoundError:
+        return ""
+    key = "failed" if exact else "mc_failed"
+    n = min(a[key].numel(), b[key].numel())  # episode i is the same episode for both (common random numbers)
+    paired = paired_outcomes(a[key][:n], b[key][:n])
+    return (f" On {n:,} shared-seed {'exact MC' if exact else 'MC'} episodes: {paired.fail_to_success} fail only "
+            f"under {names[0]}, {paired.success_to_fail} only under {names[1]} (McNemar p {paired.p_value:.2g}).")
+
+
+def _headline_lines(run: RunDir, rows: list[dict[str, Any]], done: dict[str, Any]) -> list[str]:
+    """The headline: each policy's trusted estimate and change vs baseline, then guided vs control."""
+    lines = ["## Headline", "",
+             "Per policy, the estimate this report trusts (exact MC, else the value evaluator, else the classifier IS "
+             "estimate, each only where its weight check passes, else Monte Carlo on the shared seeds); a change "
+             "compares two estimates of one kind, its CI combining theirs (MOVER; conservative on shared seeds).", "",
+             "| policy | failure rate [95% CI] | estimate | change vs baseline [95% CI] |", "|---|---|---|---|"]
+    for row in rows:
+        source, est = trusted_estimate(done, row["unit"])
+        change = "-"
+        if row["unit"] != "baseline_eval":
+            change_source, change = _change(done, row["unit"], "baseline_eval")
+            change += f" ({change_source})" if change_source != source else ""
+        lines.append(f"| {row['name']} | {_fmt(est)} | {source} | {change} |")
+    guided = max((int(u.split("_r")[1].removesuffix("_eval")) for u in done
+                  if u.startswith("guided_r") and u.endswith("_eval")), default=0)
+    if guided and f"control_r{guided}_eval" in done:
+        unit_g, unit_c = f"guided_r{guided}_eval", f"control_r{guided}_eval"
+        source, est_g = trusted_estimate(done, unit_g, unit_c)
+        ratio, low, high = rate_ratio_interval(est_g, _estimates(done, unit_c)[source])
+        if math.isnan(ratio):
+            verdict = "not resolved (no failure in either)"
+        elif high < 1:
+            verdict = "resolved: guided fails less"
+        elif low > 1:
+            verdict = "resolved: guided fails more"
+        else:
+            verdict = "not resolved (the CI of the change includes 0)"
+        change = "-" if math.isnan(ratio) else f"{ratio - 1:+.0%} [{low - 1:+.0%}, {high - 1:+.0%}]"
+        lines += ["", f"**Guided r{guided} vs control r{guided}: {change} by {ESTIMATE_SOURCES[source]}, "
+                  f"{verdict}.**{_paired_line(run, unit_g, unit_c, done, (f'guided r{guided}', f'control r{guided}'))}"]
+    return lines + [""]
 
 
 def _save(fig, path: Path) -> None:
@@ -183,12 +297,13 @@ def write_report(run: RunDir) -> Path:
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    import matplotlib.ticker
     from sklearn.metrics import precision_recall_curve
 
     rows = report_rows(run)
     done = {r["unit"]: r for r in run.metrics()}
-    lines = [
-        "# Self-evolving finetuning report", "",
+    lines = ["# Self-evolving finetuning report", "", *_headline_lines(run, rows, done), "## All estimates", ""]
+    lines += [
         "Failure rates with 95% CIs: importance-sampled (guided proposal, bootstrap CI) and plain Monte "
         "Carlo on shared uniform evaluation seeds (exact binomial CI). Paired counts are against the "
         "baseline on the same seeds.", "",
@@ -240,18 +355,20 @@ def write_report(run: RunDir) -> Path:
     plots = run.path / "plots"
     # 1. failure rate per round, ours vs control
     fig, ax = plt.subplots(figsize=(6, 4))
-    base = done["baseline_eval"]["is"]
+    sources = set()
     for arm, color in (("guided", "tab:red"), ("control", "tab:blue")):
-        pts = [base]
-        rnd = 1
-        while f"{arm}_r{rnd}_eval" in done:
-            pts.append(done[f"{arm}_r{rnd}_eval"]["is"])
-            rnd += 1
+        units = ["baseline_eval"]
+        while f"{arm}_r{len(units)}_eval" in done:
+            units.append(f"{arm}_r{len(units)}_eval")
+        picked = [trusted_estimate(done, unit, *units) for unit in units]  # one kind along the arm
+        sources.update(source for source, _ in picked)
+        pts = [est for _, est in picked]
         x = np.arange(len(pts))
         ax.plot(x, [p["rate"] for p in pts], "o-", color=color, label=arm)
         ax.fill_between(x, [p["low"] for p in pts], [p["high"] for p in pts], color=color, alpha=0.2)
+    ax.xaxis.set_major_locator(matplotlib.ticker.MaxNLocator(integer=True))  # rounds are integers
     ax.set_xlabel("round")
-    ax.set_ylabel("IS failure rate (95% CI)")
+    ax.set_ylabel(f"failure rate (95% CI; {', '.join(sorted(sources))})")
     ax.legend()
     _save(fig, plots / PLOTS[0])
     plt.close(fig)

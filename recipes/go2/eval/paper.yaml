@@ -7,4 +7,4 @@ evaluator: false            # crit-eval's IS with the value criticality beside e
                             # V's fit (~900 episodes) and each policy's sequential run do not fit the quick 30 min
 evaluator_refit: false      # one V, the baseline's, for every policy
 evaluator_max_episodes: null # the evaluator's episode cap per policy (null: evaluation.max_episodes)
-reference: null             # e.g. ../../benchmarks/reference/go2_obstacles.json with perturbation=obstacles
+reference: null             # e.g. reference/go2_obstacles.json with perturbation=obstacles

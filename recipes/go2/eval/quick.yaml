@@ -9,5 +9,5 @@ evaluator_refit: false      # one V, the baseline's (900 fitting episodes), for 
 evaluator_max_episodes: 150 # DEVIATION (quick scale): each policy's sequential run stops here (crit-eval's
                             # evaluation.max_episodes is 20,000; ~0.3 s per episode) so that the main job stays
                             # within 30 min; at 1.7% failures that is a few failures per policy, as Monte Carlo
-reference: ../../benchmarks/reference   # the stored Monte Carlo reference of the run's regime, where one is there
-                            # (benchmarks/reference/go2_bump_grid.json for this recipe's defaults)
+reference: reference        # the stored Monte Carlo reference of the run's regime, where one is there: a folder
+                            # beside this recipe (reference/go2_bump_grid.json for this recipe's defaults)

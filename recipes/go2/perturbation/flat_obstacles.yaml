@@ -2,9 +2,9 @@
 # regime (obstacles.yaml) with its +-0.022 m ground replaced by flat steps, so that nearly all of the
 # failure rate follows a rare, decisive bump that a proposal can steer. In obstacles.yaml the ground's
 # own ~8e-4 was a fifth of the rate and no proposal reached it; on flat ground the baseline fails 0 of
-# 5,000 episodes (benchmarks/results/go2_flat_mc.json). Not in the paper.
-# Reference: benchmarks/go2_stratified_reference.py (exact stratification by the number of obstacles):
-# 4.31e-3 [4.03e-3, 4.84e-3] from 12,550 episodes (benchmarks/reference/go2_flat_obstacles.json).
+# 5,000 episodes (studies/go2_reference/results/go2_flat_mc.json). Not in the paper.
+# Reference: studies/go2_reference/go2_stratified_reference.py (exact stratification by the number of obstacles):
+# 4.31e-3 [4.03e-3, 4.84e-3] from 12,550 episodes (recipes/go2/reference/go2_flat_obstacles.json).
 # Evaluate with the one-deviation proposal and its defensive share (~5% of the obstacle failures
 # follow obstacles V scores no worse than flat ground; without it they weigh 1 / eps = 20):
 #   crit-eval --recipe go2 perturbation=flat_obstacles evaluation=one_deviation \
@@ -12,7 +12,7 @@
 #       evaluation.proposal.defensive_temperature=0.1 [evaluation.min_episodes=1200]
 # It stops at 20% after 1,280-1,700 episodes with its 900-episode fit (13-17x fewer than Monte Carlo's
 # ~22,200) and 4 of 5 CIs cover; with min_episodes=1200 (2,100 with the fit, 10.6x) 5 of 5 cover.
-# Without the defensive share (excess_ratio=3) 3 of 5 covered (benchmarks/README.md, "Flat ground
+# Without the defensive share (excess_ratio=3) 3 of 5 covered (studies/go2_evaluator/README.md, "Flat ground
 # with rare obstacles").
 points_per_dim: 10          # forward, lateral, radius: 10 points each, as the paper
 height_levels: 11           # DEVIATION: 11 height levels (the paper: 10), -0.2 .. 0.2 m by 0.04; level 5 is 0 m

@@ -1,11 +1,11 @@
 # The rare-obstacle regime of the Go2 recipe: flat-ish ground (+-0.022 m bumps) with rare tall bumps
 # (crit-eval --recipe go2 perturbation=obstacles). Chosen so that the failure rate is carried by one
-# rare, decisive bump (benchmarks/go2_single_bump_hazard.py: one +0.11 / +0.16 / +0.2 m bump fails
+# rare, decisive bump (studies/go2_reference/README.md, single-bump hazard: one +0.11 / +0.16 / +0.2 m bump fails
 # ~15-30% of episodes, a +-0.067 m one ~1-2%, +-0.022 m ~0), the case the one-deviation proposal is for;
-# in the tail regime the rate was carried by common mid-height bumps (benchmarks/README.md, Go2).
-# Measured: Monte Carlo 3.63e-3 [2.98e-3, 4.38e-3] over 30,000 episodes (benchmarks/reference/go2_obstacles.json); the ground alone
+# in the tail regime the rate was carried by common mid-height bumps (studies/go2_evaluator/README.md).
+# Measured: Monte Carlo 3.63e-3 [2.98e-3, 4.38e-3] over 30,000 episodes (recipes/go2/reference/go2_obstacles.json); the ground alone
 # (+-0.022 m only) 2 of 2,400. The one-deviation IS (evaluation.proposal.excess_ratio=3) stops at 20% in
-# 380-560 episodes but none of its 3 CIs covers the reference (benchmarks/README.md, "The rare-obstacle regime").
+# 380-560 episodes but none of its 3 CIs covers the reference (studies/go2_evaluator/README.md).
 points_per_dim: 10          # 10^4 = 10,000 bumps (cx, cy, radius, height) over [-1, 1]^4, as the paper
 forward_range: [0.1, 0.8]   # metres ahead of the base (the paper's ranges)
 lateral_range: [-0.30, 0.30]

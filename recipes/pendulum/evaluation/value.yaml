@@ -1,5 +1,5 @@
 # crit-eval: importance-sampled failure rate with a value criticality V(s, a)
-# (torchrl_crit.evolve.evaluate.ValueFitConfig; measured in benchmarks/README.md)
+# (torchrl_crit.evaluate.ValueFitConfig; measured in studies/is_efficiency/README.md)
 rel_half_width: 0.2         # stop at a 20% relative CI half-width
 confidence: 0.95
 min_failures: 10
@@ -15,6 +15,6 @@ fit:                        # a fresh fit when no --criticality checkpoint is gi
   proxy_temperature: 0.5    # stressed P' ~ P^0.5: failures common, same dynamics
   proxy_tilt: 0.0           # env=accumulating (uniform P, which tempering leaves as it is): 5
   rounds: 2                 # mu ~ 1e-2: 600 episodes in all (14.9x vs MC); mu ~ 1e-4: rounds=3,
-  round_episodes: 200       # round_episodes=300 (1,100; 553x, CIs cover 95.5%): benchmarks/README.md
+  round_episodes: 200       # round_episodes=300 (1,100; 553x, CIs cover 95.5%): studies/is_efficiency/README.md
   targets: bootstrap        # fitted value iteration on every round, unweighted
   bootstrap_iterations: 40

@@ -1,10 +1,10 @@
 # @package _global_
-# The env=trip study (benchmarks/README.md, "`+experiment=trip`: 4x the data of every collection and the
-# better of two finetunes"): the baseline blind to the motor's trip streak, and the finetuning settings measured
+# The env=trip study (studies/evolve_effect/README.md; chosen on seeds 0-4, the seeds it reports: in sample):
+# the baseline blind to the motor's trip streak, and the finetuning settings measured
 # against it by exact MC over 5 seeds x 3 rounds. Every value below deviates from the recipe's defaults
 # (the decisive regime's, where these were not measured):
 #   crit-evolve --recipe pendulum +experiment=trip
-#   python benchmarks/evolve_effect.py --seeds 5 --rounds 3 --seed 0 --out results.json +experiment=trip
+#   python studies/evolve_effect/evolve_effect.py --seeds 5 --rounds 3 --seed 0 --out results.json +experiment=trip
 defaults:
   - override /env: trip
 loop:

@@ -3,7 +3,7 @@ lambda_q: 1.0
 lambda_bc: 0.001            # anchor to the starting policy's action (measured at mu 9e-3: 0.1 -> 16%, 0.01 -> 26%, 0.001 -> 57% fewer failures)
 log_failure: false          # minimise E[U] / sg(E[U]) (log U: 41% at the same settings)
 inverting_gradients: false  # the policy term's gradient through tanh (true: inverting gradients, Hausknecht and Stone 2016)
-normalize: true             # scale-free step (false: E[U] itself; both arms then gain alike on the pendulum, benchmarks/README.md)
+normalize: true             # scale-free step (false: E[U] itself; both arms then gain alike on the pendulum, studies/evolve_effect/README.md)
 candidate_samples: null     # U = E_P[Q] summed over every candidate (a number m: m draws per state from
                             # (1 - rho) P + rho uniform, weighted P / q: unbiased, m instead of K evaluations)
 candidate_uniform_share: 0.5  # rho (read where candidate_samples is set)

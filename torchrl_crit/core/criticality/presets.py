@@ -103,7 +103,7 @@ PRESETS: dict[str, CriticalityPreset] = {
         CriticalityPreset(
             name="pendulum",
             # not a paper domain: the ground-truth pendulum's value criticality V(s, a), measured
-            # in benchmarks/README.md (SiLU for a smooth V; a logit head: V is used in absolute terms)
+            # in studies/is_efficiency/README.md (SiLU for a smooth V; a logit head: V is used in absolute terms)
             model=dict(architecture="mlp", in_features=5, hidden=[64, 64], head="logit", activation="silu"),
             state_dim=3,  # theta, omega, time_left
             perturbation_dim=2,  # push, motor weakness

@@ -38,7 +38,7 @@ guided episodes are used as they are, unweighted; only their coverage of the sta
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import NamedTuple
 
 import numpy as np
@@ -47,10 +47,12 @@ from torch import nn
 from tqdm.auto import tqdm
 
 from torchrl_crit.core.criticality.scoring import score_candidates_naive
-from torchrl_crit.core.proposal import draw_expectation_candidates
+from torchrl_crit.core.fit import FitConfig
+from torchrl_crit.core.proposal import ProposalConfig, draw_expectation_candidates
 
 __all__ = [
     "BootstrapTransitions",
+    "ValueFitConfig",
     "ValueTrainingSet",
     "bootstrapped_value_targets",
     "calibration_table",
@@ -322,3 +324,76 @@ def fit_value_by_bootstrapping(model: nn.Module, candidates: torch.Tensor, natur
         history.append({"mean_target": float(targets.mean()), "bce": total / n})
     model.eval()
     return history
+
+
+@dataclass
+class ValueFitConfig:
+    r"""The budget and settings of :func:`fit_value_criticality` (defaults: the pendulum's, measured).
+
+    Args:
+        proxy_episodes: episodes of the stressed proxy round.
+        proxy_temperature: ``P' \propto P^T`` (``T < 1`` flattens ``P``: rare perturbations common).
+        proxy_tilt: ``P' \propto P^T e^{\lambda |a| / \max |a|}``: favours large perturbations
+            (what stresses a uniform ``P``, the accumulating regime; 0: none).
+        proxy_linear_tilt: per-dimension tilts ``\lambda_d`` of ``P'`` on the signed coordinate,
+            ``e^{\sum_d \lambda_d a_d / \max_k |a_{kd}|}`` (None: none): stresses a direction of one
+            dimension (e.g. a bump close ahead, a wide bump).
+        proxy_abs_tilt: per-dimension tilts ``\nu_d`` on the magnitude,
+            ``e^{\sum_d \nu_d |a_d| / \max_k |a_{kd}|}`` (None: none): both extremes of one
+            dimension (e.g. deep holes and high bumps).
+        rounds: guided collect -> refit rounds.
+        round_episodes: episodes per guided round.
+        max_log_weight: clip of the future log likelihood ratio in the labels' weights.
+        proposal: the value proposal of the guided rounds (and of the evaluation).
+        fit: BCE settings (epochs per refit; the epoch kept has the best validation log loss).
+        targets: ``"outcome"`` (episode outcomes, future-ratio weights) or ``"bootstrap"``
+            (fitted value iteration on all rounds, proxy included, unweighted: targets
+            ``U(s_{t+1})`` under ``P``).
+        bootstrap_iterations: value-iteration sweeps per refit (``"bootstrap"``; reach the horizon).
+        bootstrap_epochs: BCE epochs per sweep.
+        candidate_samples: per step, estimate the target's expectation under ``P`` from this many
+            draws instead of summing over every candidate (``None``: exact; large candidate sets).
+    """
+
+    proxy_episodes: int = 200
+    proxy_temperature: float = 0.5
+    proxy_tilt: float = 0.0
+    proxy_linear_tilt: list[float] | None = None
+    proxy_abs_tilt: list[float] | None = None
+    rounds: int = 2
+    round_episodes: int = 200
+    max_log_weight: float = 5.0
+    proposal: ProposalConfig = field(default_factory=ProposalConfig.value)
+    fit: FitConfig = field(default_factory=lambda: FitConfig(
+        epochs=60, batch_size=256, lr=3e-3, select_by="log_loss", val_fraction=0.2, progress=False))
+    targets: str = "bootstrap"  # measured: relative variance 0.7 vs 39 per episode at 1e-2 (studies/is_efficiency/README.md)
+    bootstrap_iterations: int = 40
+    bootstrap_epochs: int = 2
+    candidate_samples: int | None = None
+
+    def __post_init__(self) -> None:
+        if self.proxy_episodes < 1 or self.rounds < 0 or (self.rounds and self.round_episodes < 1):
+            raise ValueError("proxy_episodes must be >= 1, rounds >= 0 and round_episodes >= 1")
+        if not math.isfinite(self.proxy_tilt) or self.proxy_tilt < 0:
+            raise ValueError(f"proxy_tilt must be a finite number >= 0, got {self.proxy_tilt}")
+        for name in ("proxy_linear_tilt", "proxy_abs_tilt"):
+            tilts = getattr(self, name)
+            if tilts is not None:
+                tilts = [float(t) for t in tilts]
+                if not tilts or not all(math.isfinite(t) for t in tilts):
+                    raise ValueError(f"{name} must be a non-empty list of finite numbers (one per perturbation "
+                                     f"dimension) or None, got {getattr(self, name)}")
+                setattr(self, name, tilts)
+        if not 0.0 < self.proxy_temperature <= 1.0:
+            raise ValueError(f"proxy_temperature must lie in (0, 1], got {self.proxy_temperature}")
+        if self.targets not in ("outcome", "bootstrap"):
+            raise ValueError(f"targets must be 'outcome' or 'bootstrap', got {self.targets!r}")
+        if self.candidate_samples is not None and self.candidate_samples < 1:
+            raise ValueError(f"candidate_samples must be >= 1 or None, got {self.candidate_samples}")
+        if self.fit.select_by != "log_loss":
+            raise ValueError("a value model is used in absolute terms: fit.select_by must be 'log_loss'")
+
+    @property
+    def budget(self) -> int:
+        """Episodes spent fitting: ``proxy_episodes + rounds * round_episodes``."""
+        return self.proxy_episodes + self.rounds * self.round_episodes
