@@ -112,10 +112,19 @@ class WeightedEpisodeSampler(EpisodeAwareSampler):
         if episode_weights is None:
             w = torch.ones(len(self.used_episodes), dtype=torch.float64)
         else:
-            unknown = sorted(set(int(k) for k in episode_weights) - set(range(len(from_i))))
+            by_episode = {}
+            for key, value in episode_weights.items():  # "3" (a JSON key) and 3 name the same episode
+                try:
+                    episode = int(key)
+                except (TypeError, ValueError):
+                    raise ValueError(f"episode_weights key {key!r} is not an episode index") from None
+                if episode in by_episode:
+                    raise ValueError(f"episode_weights names episode {episode} twice ({key!r} and another key)")
+                by_episode[episode] = value
+            unknown = sorted(set(by_episode) - set(range(len(from_i))))
             if unknown:
                 raise ValueError(f"episode_weights name episodes {unknown[:10]} the dataset does not have")
-            w = torch.as_tensor([float(episode_weights.get(int(e), 0.0)) for e in self.used_episodes],
+            w = torch.as_tensor([float(by_episode.get(int(e), 0.0)) for e in self.used_episodes],
                                 dtype=torch.float64)
         if not bool(torch.isfinite(w).all()) or bool((w < 0).any()):
             bad = {int(e): float(v) for e, v in zip(self.used_episodes, w, strict=True)
@@ -129,6 +138,9 @@ class WeightedEpisodeSampler(EpisodeAwareSampler):
         weighted_mass = float((w * lengths_f).sum())
         #: frame copies per epoch on average, M = sum_f m'_{e(f)} (pure replay: the frame count)
         self.epoch_mass = weighted_mass if weighted_mass > 0 else float(lengths_f.sum())
+        if self.epoch_mass < 1.0:  # the weights are copies per epoch: below one frame an epoch is empty
+            raise ValueError(f"episode weights give an epoch of {self.epoch_mass:.3g} frames (a weight is the copies "
+                             "of the episode's frames per epoch): scale them up, e.g. divide them by their mean")
         frame_mass = (self.episode_probs * self.epoch_mass / lengths_f).numpy()  # m'_e = p_e M / L_e
         nearest = np.rint(frame_mass)
         #: copies of each frame of each episode per epoch, m'_e (integers kept exact against rounding)

@@ -468,3 +468,28 @@ def test_stratified_rate_concrete_values_and_bad_input():
         stratified_failure_rate([0, 101], [5000, 100], [0.95, 0.05])
     with pytest.raises(ValueError, match="confidence"):
         stratified_failure_rate([0], [10], [1.0], confidence=1.0)
+
+
+def test_failure_rate_refuses_what_it_would_have_got_wrong_silently():
+    """Issue #51: an overflowing weight (rate inf), n_boot=0 (IndexError), outcomes not one per episode."""
+    import torch
+
+    from torchrl_crit.core.estimate import failure_rate
+
+    failed = torch.tensor([1.0, 0.0, 0.0, 0.0])
+    with pytest.raises(ValueError, match="overflows"):
+        failure_rate(failed, torch.tensor([800.0, 0.0, 0.0, 0.0]))
+    with pytest.raises(ValueError, match="n_boot must be >= 1"):
+        failure_rate(failed, torch.zeros(4), n_boot=0)
+    with pytest.raises(ValueError, match=r"one outcome per episode \(shape \[N\] or \[N, 1\]\), got shape \[2, 2\]"):
+        failure_rate(failed.reshape(2, 2))
+    assert failure_rate(failed.reshape(4, 1)).rate == 0.25  # a column of outcomes is one per episode
+
+
+def test_grid_says_what_points_per_dim_must_be():
+    from torchrl_crit.core.space import PerturbationSpace
+
+    for bad in (2.5, [10, 2.5], "11", True):
+        with pytest.raises(TypeError, match="points_per_dim must be a whole number"):
+            PerturbationSpace.grid(bad, dims=2)
+    assert PerturbationSpace.grid(3, dims=2).num_candidates == 9

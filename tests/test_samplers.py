@@ -108,3 +108,20 @@ def test_assign_episode_log_weight_uses_last_step():
     )
     out = assign_episode_log_weight(rollout)
     assert out[EPISODE_FINAL_LOG_WEIGHT].tolist() == [[-3.0, -3.0, -3.0, -0.5], [0.2, 0.2, 6.0, 6.0]]
+
+
+def test_weighted_episode_sampler_reads_string_keys_and_refuses_an_empty_epoch():
+    """Issue #51: a JSON manifest's "1" names episode 1 (it weighed 0 silently); weights summing below one
+    frame per epoch are refused (they gave a 0-frame epoch)."""
+    pytest.importorskip("lerobot")
+    from lerobot_ext.sampler import WeightedEpisodeSampler
+
+    by_str = WeightedEpisodeSampler([0, 10], [10, 20], episode_weights={"1": 2.0})
+    by_int = WeightedEpisodeSampler([0, 10], [10, 20], episode_weights={1: 2.0})
+    assert list(by_str) == list(by_int) and len(by_str) == 20
+    with pytest.raises(ValueError, match="not an episode index"):
+        WeightedEpisodeSampler([0, 10], [10, 20], episode_weights={"one": 2.0})
+    with pytest.raises(ValueError, match="names episode 1 twice"):
+        WeightedEpisodeSampler([0, 10], [10, 20], episode_weights={1: 1.0, "1": 2.0})
+    with pytest.raises(ValueError, match=r"an epoch of 0.8 frames.*divide them by their mean"):
+        WeightedEpisodeSampler([0, 10], [10, 20], episode_weights={0: 0.04, 1: 0.04})

@@ -358,6 +358,9 @@ def validate_recipe_config(cfg: Any, recipe_dir: str | Path, *, build_domain: bo
     if unknown:
         raise RecipeConfigError(f"{unknown}: no such group or setting in recipe {Path(recipe_dir).name} "
                                 f"(it has {sorted(allowed)}); a group is chosen with group=option")
+    seed = cfg.get("seed", 0)
+    if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:  # the seed table adds offsets to it
+        raise RecipeConfigError(f"seed={seed!r}: must be a whole number >= 0 (e.g. seed=1)")
     for group in (*SCHEMAS, "loss"):
         if group in cfg:
             group_config(group, cfg[group])

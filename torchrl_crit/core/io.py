@@ -18,7 +18,7 @@ from typing import Any
 
 import torch
 
-__all__ = ["atomic_path", "atomic_torch_save", "atomic_write_json", "atomic_write_text"]
+__all__ = ["atomic_path", "atomic_torch_save", "atomic_write_json", "atomic_write_text", "unwritable_reason"]
 
 
 @contextlib.contextmanager
@@ -74,3 +74,28 @@ def atomic_torch_save(obj: Any, path: str | os.PathLike) -> Path:
     with atomic_path(path) as tmp:
         torch.save(obj, tmp)
     return Path(path)
+
+
+def unwritable_reason(path: str | os.PathLike) -> str | None:
+    """Why ``path`` cannot be written as a file by :func:`atomic_path` (``None``: it can), checked before work.
+
+    Examples:
+        >>> import tempfile
+        >>> folder = tempfile.mkdtemp()
+        >>> unwritable_reason(Path(folder) / "new" / "result.json") is None  # missing folders are created
+        True
+        >>> unwritable_reason(folder).endswith("is a folder: name a file in it")
+        True
+    """
+    path = Path(path)
+    if path.is_dir():
+        return f"{path} is a folder: name a file in it"
+    parent = path.parent
+    while not parent.exists() and parent != parent.parent:
+        parent = parent.parent
+    if not parent.is_dir():
+        return f"{parent} is a file, not a folder"
+    if not os.access(parent, os.W_OK | os.X_OK):
+        return f"no permission to write in {parent}"
+    return None
+

@@ -100,10 +100,14 @@ class PerturbationSpace:
         Returns:
             The space.
         """
-        if isinstance(points_per_dim, int):
+        if isinstance(points_per_dim, int) and not isinstance(points_per_dim, bool):
             if dims is None:
                 raise ValueError("give dims when points_per_dim is a single int")
             points_per_dim = [points_per_dim] * dims
+        if not isinstance(points_per_dim, Sequence) or not all(
+                isinstance(p, int) and not isinstance(p, bool) for p in points_per_dim):
+            raise TypeError(f"points_per_dim must be a whole number of points (or one per dimension), got "
+                            f"{points_per_dim!r}: e.g. grid(11, dims=3) or grid([10, 10, 10, 11])")
         dims = len(points_per_dim)
         low = [float(low)] * dims if isinstance(low, (int, float)) else list(low)
         high = [float(high)] * dims if isinstance(high, (int, float)) else list(high)

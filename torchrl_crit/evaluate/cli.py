@@ -27,21 +27,39 @@ __all__ = ["main"]
 
 def _policy(domain: Any, cfg: Any, recipe_dir: Path, path: Path | None) -> Any:
     """The actor of ``path`` (a run's ``policy_*.pt`` or a recipe's ``{"actor": ...}``), else the baseline."""
-    import torch
-
     path = path or recipe_dir / cfg.env.baseline
-    if not path.exists():
-        raise SystemExit(f"crit-eval: no policy checkpoint at {path}")
-    state = torch.load(path, weights_only=True)
+    state = _checkpoint(path, "policy")
     state = state.get("actor", state)
     actor = domain.make_actor(tuple(cfg.env.actor_hidden))
     try:
         actor.load_state_dict(state)
-    except RuntimeError as err:
+    except (RuntimeError, TypeError, AttributeError) as err:
         raise SystemExit(f"crit-eval: {path} is not an actor of this recipe (env.actor_hidden="
                          f"{list(cfg.env.actor_hidden)}, env.task_heads={bool(cfg.env.get('task_heads', False))}): "
                          f"{err}") from err
     return actor
+
+
+def _checkpoint(path: Path, what: str) -> dict[str, Any]:
+    """The dict a checkpoint file holds, loaded with ``weights_only=True`` (safe for a file from elsewhere).
+
+    Raises:
+        SystemExit: the file is missing, is not a torch checkpoint, or holds no dict (saying what it holds).
+    """
+    import torch
+
+    if not path.is_file():
+        raise SystemExit(f"crit-eval: no {what} checkpoint at {path}")
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as err:  # noqa: BLE001 - any unreadable file: what it is, never "try weights_only=False"
+        raise SystemExit(f"crit-eval: {path} is not a torch checkpoint a {what} can be read from "
+                         f"({type(err).__name__}: {str(err).splitlines()[0][:200] if str(err) else 'no detail'})"
+                         ) from None
+    if not isinstance(state, dict):
+        raise SystemExit(f"crit-eval: {path} holds a {type(state).__name__}, not a {what} checkpoint (a dict of "
+                         "tensors, as torch.save(module.state_dict()) or the loop's checkpoints write)")
+    return state
 
 
 def _shown(path: Path) -> str:
@@ -74,6 +92,17 @@ def run(argv: list[str] | None = None) -> dict[str, Any]:
     args = parser.parse_args(argv)
     if args.mc and args.criticality is not None:
         parser.error("--mc evaluates without a criticality model: drop --criticality")
+    from torchrl_crit.core.io import unwritable_reason
+
+    for flag, path in (("--out", args.out), ("--save-criticality", args.save_criticality)):
+        reason = unwritable_reason(path) if path is not None else None
+        if reason:  # before the work, not after it
+            parser.error(f"{flag} {path}: {reason}")
+    if args.criticality is not None:  # the right kind of file, before the recipe and domain are built
+        payload = _checkpoint(args.criticality, "criticality")
+        if not {"config", "state_dict"} <= payload.keys():
+            raise SystemExit(f"crit-eval: {args.criticality} is not a criticality checkpoint (torchrl_crit's "
+                             f"save_criticality writes 'config' and 'state_dict'); it holds {sorted(payload)[:6]}")
 
     import torch
     from hydra import compose, initialize_config_dir
@@ -116,7 +145,11 @@ def run(argv: list[str] | None = None) -> dict[str, Any]:
     with set_exploration_type(ExplorationType.DETERMINISTIC), torch.no_grad():
         criticality = None
         if args.criticality is not None:
-            criticality = load_criticality(args.criticality)[0]
+            try:
+                criticality = load_criticality(args.criticality)[0]
+            except (RuntimeError, KeyError, TypeError, ValueError) as err:
+                raise SystemExit(f"crit-eval: the criticality in {args.criticality} cannot be built: "
+                                 f"{str(err).splitlines()[0][:300]}") from None
             fit_info["checkpoint"] = str(args.criticality)
         elif not args.mc:
             with torch.enable_grad():
@@ -166,7 +199,10 @@ def main(argv: list[str] | None = None) -> int:
         if isinstance(stop.code, str):  # a message of ours: what was wrong and how to fix it
             print(stop.code, file=sys.stderr)
             return 2
-        raise
+        return 0 if stop.code is None else int(stop.code)  # argparse's own: 2 on a usage error, 0 for --help
+    except KeyboardInterrupt:  # --out is written only at the end (atomically): nothing half-written
+        print("crit-eval: interrupted; nothing written", file=sys.stderr)
+        return 130
     return 0
 
 

@@ -10,6 +10,7 @@ Examples:
 from __future__ import annotations
 
 import argparse
+import sys
 from pathlib import Path
 from typing import Any
 
@@ -19,7 +20,21 @@ __all__ = ["main"]
 
 
 def main(argv: list[str] | None = None) -> None:
-    """Console entry point."""
+    """Console entry point: exit status 0 after a run, 2 on a user's error (the message, no traceback), 130 on Ctrl-C.
+
+    Raises:
+        SystemExit: with that status.
+    """
+    try:
+        _main(argv)
+    except SystemExit as stop:
+        if isinstance(stop.code, str):  # a message of ours (e.g. no such recipe): a user's error
+            print(stop.code, file=sys.stderr)
+            raise SystemExit(2) from None
+        raise
+
+
+def _main(argv: list[str] | None) -> None:
     parser = argparse.ArgumentParser(prog="crit-evolve", description=__doc__, epilog=recipes_help(),
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--recipe", default=None,
@@ -44,8 +59,18 @@ def main(argv: list[str] | None = None) -> None:
         parser.error("--resume needs the --run-dir of the run to continue")
     if args.resume and not (args.run_dir / "config.yaml").exists():
         parser.error(f"--resume: no run in {args.run_dir}: start one with --recipe NAME --run-dir {args.run_dir}")
-    if args.resume and args.recipe is None:
-        recipe_dir = Evolve.saved_recipe_dir(args.run_dir)
+    if args.run_dir is not None and args.run_dir.exists() and not args.run_dir.is_dir():
+        parser.error(f"--run-dir {args.run_dir} is a file, not a folder: name a folder (it is created)")
+    if args.resume:
+        try:
+            recipe_dir = Evolve.saved_recipe_dir(args.run_dir)
+        except FileNotFoundError as err:  # a run from before recipe.json: the recipe given now
+            if args.recipe is None:
+                parser.error(str(err))
+            recipe_dir = recipe_path(args.recipe)
+        if args.recipe is not None and recipe_path(args.recipe).resolve() != recipe_dir.resolve():
+            parser.error(f"--resume: {args.run_dir} was started from recipe {recipe_dir}, not {args.recipe}: "
+                         "drop --recipe (a run continues with its own recipe)")
     else:
         recipe_dir = recipe_path(args.recipe or "go2")
     run_dir = args.run_dir or Path("runs") / recipe_dir.name
@@ -73,12 +98,17 @@ def main(argv: list[str] | None = None) -> None:
     except RecipeConfigError as err:  # before anything runs or is written
         parser.exit(2, f"crit-evolve: {err}\n")
     from torchrl_crit.evolve.round0 import OneClassRollouts
-    from torchrl_crit.evolve.rundir import CorruptRunState
+    from torchrl_crit.evolve.rundir import CorruptRunState, RunDir, RunDirInUse
 
     try:
-        report = Evolve(cfg, run_dir, recipe_dir=recipe_dir, progress=not args.no_progress).run_all()
-    except (OneClassRollouts, CorruptRunState) as err:  # user-fixable: the message, no traceback
+        with RunDir(run_dir).lock():  # one process per run dir: a second one stops here, naming the first
+            if not args.resume and (run_dir / "state.json").exists():  # started meanwhile by another process
+                parser.error(f"{run_dir} already holds a run: pass --resume to continue it, or a new --run-dir")
+            report = Evolve(cfg, run_dir, recipe_dir=recipe_dir, progress=not args.no_progress).run_all()
+    except (OneClassRollouts, CorruptRunState, RunDirInUse) as err:  # user-fixable: the message, no traceback
         parser.exit(2, f"crit-evolve: {err}\n")
+    except KeyboardInterrupt:  # every completed unit is on disk; the one interrupted runs again on --resume
+        parser.exit(130, f"crit-evolve: interrupted; continue with crit-evolve --run-dir {run_dir} --resume\n")
     print(report.read_text())
     print(f"run directory: {run_dir}")
 

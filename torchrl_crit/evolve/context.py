@@ -28,7 +28,7 @@ from torchrl_crit.config.reference import load_reference
 from torchrl_crit.config.registry import make_domain
 from torchrl_crit.config.schema import group_config
 from torchrl_crit.core import keys
-from torchrl_crit.core.io import atomic_write_json
+from torchrl_crit.core.io import atomic_write_json, atomic_write_text
 from torchrl_crit.core.proposal import ProposalConfig
 from torchrl_crit.data.rollouts import EpisodeRecords, collect_episodes
 from torchrl_crit.evolve.artifacts import Artifacts
@@ -83,12 +83,20 @@ class RunContext:
         self.is_proposal = make_proposal(cfg.perturbation, self.eval.is_proposal)
         self.logger = make_logger(cfg.logger, self.run.path)
         self.artifacts = Artifacts(self.run, self.domain, cfg.env, self.recipe_dir)
-        config_path = self.run.path / "config.yaml"
-        if not config_path.exists():
-            OmegaConf.save(cfg, config_path)
-        recipe_file = self.run.path / "recipe.json"
-        if not recipe_file.exists():  # --resume finds the baseline and recipe files through it
-            atomic_write_json(recipe_file, {"recipe_dir": str(self.recipe_dir.resolve())})
+        self._save_config(cfg)
+
+    def _save_config(self, cfg: DictConfig) -> None:
+        """A run without completed units (re)writes ``config.yaml`` and ``recipe.json`` atomically before its
+        first unit, so that they describe the units about to run (a failed start leaves no stale config).
+
+        A run with completed units keeps what it saved (``crit-evolve --resume`` reads it; scripts that
+        change a finished run's settings, e.g. ``studies/evolve_effect/finetune_variants.py``, own that).
+        """
+        config_path, recipe_file = self.run.path / "config.yaml", self.run.path / "recipe.json"
+        if self.run.completed() and config_path.exists():
+            return
+        atomic_write_text(config_path, OmegaConf.to_yaml(cfg))  # what --resume reads: the units about to run
+        atomic_write_json(recipe_file, {"recipe_dir": str(self.recipe_dir.resolve())})  # its baseline and groups
 
     def seed(self, name: str, rnd: int = 0) -> int:
         """The seed of unit ``name`` in round ``rnd`` (:data:`~torchrl_crit.evolve.seeds.SEEDS`)."""

@@ -11,9 +11,12 @@ or duplicating data; units are seeded, so a resumed run reproduces an uninterrup
 
 from __future__ import annotations
 
+import contextlib
+import fcntl
 import json
 import os
 import shutil
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -22,11 +25,15 @@ from tensordict import TensorDict, TensorDictBase
 
 from torchrl_crit.core.io import atomic_torch_save, atomic_write_json, atomic_write_text
 
-__all__ = ["CorruptRunState", "RunDir"]
+__all__ = ["CorruptRunState", "RunDir", "RunDirInUse"]
 
 
 class CorruptRunState(RuntimeError):
     """``state.json`` of a run directory cannot be read."""
+
+
+class RunDirInUse(RuntimeError):
+    """Another process holds the run directory's lock."""
 
 
 class RunDir:
@@ -40,6 +47,31 @@ class RunDir:
         self.path = Path(path)
         for sub in ("checkpoints", "rollouts", "eval", "plots"):
             (self.path / sub).mkdir(parents=True, exist_ok=True)
+
+    @contextlib.contextmanager
+    def lock(self) -> Iterator[None]:
+        """Hold the run directory exclusively (``fcntl.flock`` on ``.lock``, which records the holder's PID).
+
+        The lock goes with the process (a killed run leaves no stale lock); the file stays.
+
+        Raises:
+            RunDirInUse: another process holds it (the message names its PID).
+        """
+        fd = os.open(self.path / ".lock", os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            holder = os.pread(fd, 32, 0).decode(errors="replace").strip() or "unknown"
+            os.close(fd)
+            raise RunDirInUse(f"{self.path} is in use by another process (PID {holder}): wait for it to finish, "
+                              f"stop it, or pass another --run-dir") from None
+        try:
+            os.ftruncate(fd, 0)
+            os.pwrite(fd, str(os.getpid()).encode(), 0)
+            yield
+        finally:
+            fcntl.flock(fd, fcntl.LOCK_UN)
+            os.close(fd)
 
     # -- units ------------------------------------------------------------------------------
     @property

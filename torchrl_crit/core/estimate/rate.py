@@ -125,6 +125,9 @@ class FailureRateEstimate:
 
 
 
+_MAX_LOG_WEIGHT = 700.0  # exp(700) ~ 1e304, below float64's largest (exp(709.8))
+
+
 def failure_rate(
     failed: Any,
     log_weight: Any = None,
@@ -155,8 +158,8 @@ def failure_rate(
         A :class:`FailureRateEstimate`.
 
     Raises:
-        ValueError: on an empty input, outcomes outside ``{0, 1}``, non-finite log weights,
-            mismatched lengths, or ``confidence`` outside ``(0, 1)``.
+        ValueError: on an empty input, outcomes outside ``{0, 1}`` or not one per episode, non-finite or
+            overflowing log weights, mismatched lengths, ``n_boot < 1``, or ``confidence`` outside ``(0, 1)``.
 
     Examples:
         >>> est = failure_rate(torch.tensor([0, 0, 0, 1]))
@@ -167,7 +170,13 @@ def failure_rate(
         raise ValueError(f"confidence must lie in (0, 1), got {confidence}")
     if interval not in ("bootstrap", "gamma_midp"):
         raise ValueError(f"interval must be 'bootstrap' or 'gamma_midp', got {interval!r}")
-    failed_np = np.asarray(torch.as_tensor(failed).cpu(), dtype=np.float64).reshape(-1)
+    if n_boot < 1:
+        raise ValueError(f"n_boot must be >= 1 bootstrap resamples, got {n_boot}")
+    failed_np = np.asarray(torch.as_tensor(failed).cpu(), dtype=np.float64)
+    if failed_np.ndim > 2 or (failed_np.ndim == 2 and failed_np.shape[1] != 1):
+        raise ValueError(f"failed must hold one outcome per episode (shape [N] or [N, 1]), got shape "
+                         f"{list(failed_np.shape)}: flatten it yourself if its entries are episodes")
+    failed_np = failed_np.reshape(-1)
     n = failed_np.size
     if n == 0:
         raise ValueError("failure_rate needs at least one episode outcome")
@@ -187,6 +196,9 @@ def failure_rate(
         raise ValueError(f"log_weight has {log_w.size} entries but failed has {n}: one per episode")
     if not np.isfinite(log_w).all():
         raise ValueError("log_weight must be finite (a -inf/NaN weight means q was 0 or broken)")
+    if log_w.max() > _MAX_LOG_WEIGHT:  # exp overflows float64: q ~ 0 where P is not
+        raise ValueError(f"log_weight {log_w.max():.4g} overflows (W = exp(log W) > 1e304): an episode drawn where "
+                         "q is ~0 and P is not; the proposal's eps share of P bounds W by 1 / eps per step")
     weights = np.exp(log_w)
     values = weights * failed_np  # W_i 1_f(s_i)
     rate = float(values.mean())
