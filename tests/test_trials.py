@@ -90,8 +90,8 @@ def test_hsv_ranges_are_validated():
         HSVRange((50, 0, 0), (40, 255, 255))
     config = FeatureConfig(plate={"low": [43, 28, 35], "high": [88, 185, 205]})
     assert config.plate == FeatureConfig().plate
-    with pytest.raises(ValueError, match="stem_max_value"):
-        FeatureConfig(stem_max_value=300)
+    with pytest.raises(ValueError, match="stem_value_ratio"):
+        FeatureConfig(stem_value_ratio=1.5)
 
 
 def test_cli_features_of_a_lerobot_dataset(tmp_path):
@@ -427,3 +427,37 @@ def test_curated_trial_episodes_hold_successes_only(tmp_path):
         curate_trial_episodes(dataset, plan, outcomes, episodes.assign(episode_index=[0, 0, 1, 2, 3, 4]),
                               tmp_path / "cur3", repo_id="local/banana_crit3")
     assert not (tmp_path / "cur2").exists() and not (tmp_path / "cur3").exists()
+
+
+@pytest.mark.parametrize("stem_rgb", [(22.0, 16.0, 8.0), (80.0, 55.0, 20.0)], ids=["black_stem", "brown_stem"])
+def test_the_stem_is_found_by_relative_darkness_under_half_to_one_and_a_half_times_the_light(stem_rgb):
+    """Issue #51: a brown stem (V 80) inside the banana's HSV box, on a V 230 banana, at 0.5x-1.5x brightness:
+    found, at the right end, on every frame; the found/not-found contract kept (a stemless banana is not found)."""
+    import cv2
+
+    from lerobot_ext.trials.features import FeatureConfig, extract_features
+    from lerobot_ext.trials.synthetic import SceneSpec, render_scene
+
+    hsv = cv2.cvtColor(np.uint8([[stem_rgb]]), cv2.COLOR_RGB2HSV)[0, 0]
+    if stem_rgb[0] == 80.0:
+        assert FeatureConfig().banana.mask(hsv[None, None])[0, 0] == 255  # the brown stem is inside the banana box
+    rng = np.random.default_rng(3)
+    found = 0
+    for brightness in (0.5, 0.75, 1.0, 1.25, 1.5):
+        for _ in range(4):
+            spec = SceneSpec(plate=(70.0, 80.0), banana=(210.0, 150.0), banana_yaw=float(rng.uniform(-np.pi, np.pi)),
+                             brightness=brightness, noise=2.0, stem_rgb=stem_rgb)
+            frame, truth = render_scene(spec, rng=rng)
+            features = extract_features(frame)
+            # (the plate's paper box stops at V 205: at 1.5x the plate may leave it; the stem is what is tested)
+            assert features.banana_found and features.stem_found, (brightness, features.error)
+            stem, opposite = features.values[4:6], features.values[6:8]
+            # the stem end is the one nearer the true stem end (a stem inside the banana box lengthens that end)
+            assert np.hypot(*(stem - truth[4:6])) < np.hypot(*(stem - truth[6:8])), brightness
+            assert np.hypot(*(opposite - truth[6:8])) < 3.0
+            found += 1
+    assert found == 20
+    frame, _ = render_scene(SceneSpec(plate=(70.0, 80.0), banana=(210.0, 150.0), banana_yaw=0.4,
+                                      stem_rgb=(230.0, 200.0, 40.0)))  # a stem of the banana's own colour: none dark
+    missing = extract_features(frame)
+    assert not missing.stem_found and "no dark stem patch" in missing.error and np.isnan(missing.values[4:]).all()

@@ -51,9 +51,12 @@ def _features(args: argparse.Namespace) -> int:
                 overrides[name] = HSVRange(tuple(values[:3]), tuple(values[3:]))
             except ValueError as err:
                 raise SystemExit(f"crit-trials features: --{name}-hsv: {err}") from err
-    if args.stem_max_value is not None:
-        overrides["stem_max_value"] = args.stem_max_value
-    config = FeatureConfig(**overrides)
+    if args.stem_value_ratio is not None:
+        overrides["stem_value_ratio"] = args.stem_value_ratio
+    try:
+        config = FeatureConfig(**overrides)
+    except ValueError as err:
+        raise SystemExit(f"crit-trials features: {err}") from None
     if args.images is not None:
         frames = folder_frames(args.images)
     else:
@@ -262,7 +265,8 @@ def main(argv: list[str] | None = None) -> int:
                        help="the plate's HSV box, low then high (default: the paper's 43 28 35 88 185 205)")
     feats.add_argument("--banana-hsv", type=int, nargs=6, metavar=("H", "S", "V", "H", "S", "V"),
                        help="the banana's HSV box (default: 8 65 45 38 255 255)")
-    feats.add_argument("--stem-max-value", type=int, default=None, help="V at most this: the stem's dark patch")
+    feats.add_argument("--stem-value-ratio", type=float, default=None,
+                       help="the stem's dark patch: V at most this share of the banana's median V (default 0.5)")
     feats.add_argument("--force", action="store_true", help="replace an existing --out")
     feats.add_argument("--no-progress", action="store_true")
     fit = sub.add_parser("fit", help="fit the real_robot criticality preset on features + labels")

@@ -12,8 +12,10 @@ and its largest connected component is kept. The plate's centre is the centre of
 to the convex hull of its outline (``cv2.fitEllipse``: a notch that the gripper cuts into the rim is
 bridged, and moves the centre less than it moves the pixel centroid). The banana's ends are the extremes of its pixels along their first principal axis
 (PCA): the mean of the pixels within ``end_depth_px`` of each extreme projection. The stem is the
-darker end: the dark patch (pixels with ``V <= stem_max_value`` within ``stem_search_px`` of the
-banana mask, outside it) decides which end, by the distance of its centroid to each.
+darker end, dark *relative to the banana* so that it holds under any light: the patch of pixels with
+``V <= stem_value_ratio * median(V of the banana)`` on the banana or within ``stem_search_px`` of it
+(a brown stem inside the banana's HSV box included) decides which end, by the distance of its centroid
+to each.
 
 An object that is not found is an error of that frame (:class:`FrameFeatures` ``error``; the
 features are NaN), never a zero.
@@ -69,7 +71,8 @@ class FeatureConfig:
 
     Args:
         plate, banana: HSV boxes of the two objects.
-        stem_max_value: pixels at most this bright (V) near the banana form the stem's dark patch.
+        stem_value_ratio: pixels on or near the banana at most this share of the banana's median brightness
+            (V) form the stem's dark patch (relative: the same under 0.5x-1.5x light).
         stem_search_px: how far around the banana mask the dark patch is looked for.
         min_area_px: smallest component that counts as found.
         end_depth_px: a banana end is the mean of its pixels within this depth of the extreme projection.
@@ -77,7 +80,7 @@ class FeatureConfig:
 
     plate: HSVRange = field(default_factory=lambda: HSVRange((43, 28, 35), (88, 185, 205)))
     banana: HSVRange = field(default_factory=lambda: HSVRange((8, 65, 45), (38, 255, 255)))
-    stem_max_value: int = 60
+    stem_value_ratio: float = 0.5
     stem_search_px: int = 8
     min_area_px: int = 40
     end_depth_px: float = 2.0
@@ -90,8 +93,9 @@ class FeatureConfig:
                 setattr(self, name, value)
             if not isinstance(value, HSVRange):
                 raise TypeError(f"FeatureConfig.{name} must be an HSVRange or {{'low': [h, s, v], 'high': [...]}}")
-        if not 0 <= self.stem_max_value <= 255:
-            raise ValueError(f"stem_max_value must be a V value in [0, 255], got {self.stem_max_value}")
+        if not 0.0 < self.stem_value_ratio < 1.0:
+            raise ValueError(f"stem_value_ratio must lie in (0, 1) (a share of the banana's median V), got "
+                             f"{self.stem_value_ratio}")
         if self.stem_search_px < 1 or self.min_area_px < 1 or self.end_depth_px <= 0:
             raise ValueError("stem_search_px and min_area_px must be >= 1 and end_depth_px > 0")
 
@@ -210,9 +214,10 @@ def extract_features(image: Any, config: FeatureConfig | None = None) -> FrameFe
         projection = (points - centroid) @ vt[0]
         ends = [points[projection <= projection.min() + config.end_depth_px].mean(0),
                 points[projection >= projection.max() - config.end_depth_px].mean(0)]
-        # the stem's dark patch: dark pixels next to the banana, outside it
-        ring = cv2.dilate(banana, np.ones((2 * config.stem_search_px + 1,) * 2, np.uint8)) & ~banana
-        dark = np.where((hsv[..., 2] <= config.stem_max_value) & (ring > 0), 255, 0).astype(np.uint8)
+        # the stem's dark patch: pixels on the banana or next to it, dark relative to the banana's median V
+        near = cv2.dilate(banana, np.ones((2 * config.stem_search_px + 1,) * 2, np.uint8))
+        threshold = config.stem_value_ratio * float(np.median(hsv[..., 2][banana > 0]))
+        dark = np.where((hsv[..., 2] <= threshold) & (near > 0), 255, 0).astype(np.uint8)
         patch = _largest_component(dark, 3)
         if patch is not None:
             masks["stem"] = patch
@@ -227,8 +232,8 @@ def extract_features(image: Any, config: FeatureConfig | None = None) -> FrameFe
                 values[4:6] = ends[stem]
                 values[6:8] = ends[1 - stem]
         else:
-            errors.append(f"no dark stem patch (V <= {config.stem_max_value}) within {config.stem_search_px} px "
-                          "of the banana")
+            errors.append(f"no dark stem patch (V <= {config.stem_value_ratio:g} x the banana's median, "
+                          f"{threshold:.0f}) on the banana or within {config.stem_search_px} px of it")
     else:
         errors.append(f"no banana (no component of >= {config.min_area_px} px in {config.banana})")
     return FrameFeatures(values=values, plate_found=plate_found, banana_found=banana_found, stem_found=stem_found,

@@ -26,7 +26,6 @@ __all__ = ["SceneSpec", "random_scene", "render_scene", "write_synthetic_dataset
 _TABLE = np.array([150.0, 145.0, 135.0])
 _PLATE = np.array([80.0, 150.0, 95.0])
 _BANANA = np.array([230.0, 200.0, 40.0])
-_STEM = np.array([22.0, 16.0, 8.0])  # dark enough to stay below the banana's V >= 45 in any light
 _FINGER = np.array([200.0, 200.0, 205.0])
 
 
@@ -44,6 +43,8 @@ class SceneSpec:
         banana_bend: the centre line's sagitta over its chord (0: straight); the sign picks the side.
         banana_width: the body's largest half-width.
         stem_length: the dark stem cap beyond the stem end.
+        stem_rgb: the stem cap's colour (default near-black; e.g. ``(80, 55, 20)``, a brown inside the banana's
+            HSV box).
         brightness: global light scale; gradient: relative light change across the image (along
             ``gradient_angle``); noise: pixel noise (std, RGB units); occlusion: cover part of the plate.
         size: image ``(height, width)``.
@@ -58,6 +59,7 @@ class SceneSpec:
     banana_bend: float = 0.18
     banana_width: float = 8.0
     stem_length: float = 7.0
+    stem_rgb: tuple[float, float, float] = (22.0, 16.0, 8.0)
     brightness: float = 1.0
     gradient: float = 0.0
     gradient_angle: float = 0.0
@@ -141,7 +143,7 @@ def render_scene(spec: SceneSpec, rng: np.random.Generator | None = None) -> tup
              max(2, round(spec.banana_width * 0.45)), cv2.LINE_8, shift)
     stem &= ~body
     canvas[body > 0] = _BANANA
-    canvas[stem > 0] = _STEM
+    canvas[stem > 0] = np.asarray(spec.stem_rgb, dtype=np.float64)
     ys, xs = np.nonzero(body)
     truth = np.array([spec.plate[0], spec.plate[1], xs.mean(), ys.mean(), *stem_end, *opposite_end])
     if spec.occlusion:  # a finger from the image's top edge over part of the plate's rim
