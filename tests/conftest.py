@@ -6,6 +6,21 @@ os.environ.setdefault("MUJOCO_GL", "egl")  # LIBERO renders offscreen (software 
 import pytest
 import torch
 
+if os.environ.get("CRIT_REQUIRE_EXTRAS") == "1":  # CI installs every extra: a module that cannot import is a failure
+    _importorskip = pytest.importorskip
+
+    def _import_or_fail(modname, *args, **kwargs):
+        import importlib
+
+        try:
+            importlib.import_module(modname)
+        except ImportError as err:
+            raise ImportError(f"CRIT_REQUIRE_EXTRAS=1: {modname} must import here, where every extra is installed "
+                              f"({type(err).__name__}: {err})") from err
+        return _importorskip(modname, *args, **kwargs)  # its minversion check, as before
+
+    pytest.importorskip = _import_or_fail
+
 
 @pytest.fixture
 def generator():

@@ -58,3 +58,22 @@ def test_lerobot_ext_never_imports_the_torchrl_adapters():
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     assert out.returncode == 0, out.stdout[-2000:] + out.stderr[-2000:]
+
+
+def test_in_ci_a_missing_extra_fails_instead_of_skipping(tmp_path):
+    """``CRIT_REQUIRE_EXTRAS=1`` (set by .ci/run, where every extra is installed) turns importorskip into a failure."""
+    import os
+    import shutil
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    shutil.copy(Path(__file__).with_name("conftest.py"), tmp_path / "conftest.py")
+    (tmp_path / "test_probe.py").write_text('import pytest\n\ndef test_probe():\n    pytest.importorskip("no_such_extra_xyz")\n')
+    cmd = [sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", str(tmp_path / "test_probe.py")]
+    env = {k: v for k, v in os.environ.items() if k != "CRIT_REQUIRE_EXTRAS"}
+    skipped = subprocess.run(cmd, capture_output=True, text=True, cwd=tmp_path, env=env, timeout=300)
+    failed = subprocess.run(cmd, capture_output=True, text=True, cwd=tmp_path, timeout=300,
+                            env={**env, "CRIT_REQUIRE_EXTRAS": "1"})
+    assert skipped.returncode == 0 and "1 skipped" in skipped.stdout, skipped.stdout[-1000:]
+    assert failed.returncode == 1 and "CRIT_REQUIRE_EXTRAS=1: no_such_extra_xyz must import" in failed.stdout
