@@ -94,7 +94,7 @@ def test_hsv_ranges_are_validated():
         FeatureConfig(stem_value_ratio=1.5)
 
 
-def test_cli_features_of_a_lerobot_dataset(tmp_path):
+def test_cli_features_of_a_lerobot_dataset(tmp_path, capsys):
     rng = np.random.default_rng(1)
     scenes = [random_scene(rng, occlusion_prob=0.0) for _ in range(8)]
     _, truths = write_synthetic_dataset(tmp_path / "banana", scenes, seed=1)
@@ -112,11 +112,11 @@ def test_cli_features_of_a_lerobot_dataset(tmp_path):
     assert len(overlays) == 8 and cv2.imread(str(overlays[0])).shape == (240, 320, 3)
     # nothing overwritten without --force; a wrong image key names the keys the dataset has
     before = out.read_bytes()
-    with pytest.raises(SystemExit, match="exists; pass --force"):
-        crit_trials(["features", "--dataset", str(tmp_path / "banana"), "--out", str(out)])
-    with pytest.raises(SystemExit, match="observation.images.front"):
-        crit_trials(["features", "--dataset", str(tmp_path / "banana"), "--out", str(tmp_path / "b.csv"),
-                     "--image-key", "observation.images.wrist"])
+    assert crit_trials(["features", "--dataset", str(tmp_path / "banana"), "--out", str(out)]) == 2
+    assert "exists; pass --force" in capsys.readouterr().err
+    assert crit_trials(["features", "--dataset", str(tmp_path / "banana"), "--out", str(tmp_path / "b.csv"),
+                     "--image-key", "observation.images.wrist"]) == 2
+    assert "observation.images.front" in capsys.readouterr().err
     assert out.read_bytes() == before and not (tmp_path / "b.csv").exists()
 
 
@@ -386,12 +386,12 @@ def test_crit_trials_cycle_features_fit_plan_record_estimate(tmp_path, monkeypat
     # bad input: a workspace with low > high, outcomes for an unknown trial -> clear errors, nothing written
     (tmp_path / "bad.yaml").write_text("plate_x: [280, 40]\nplate_y: [40, 200]\nbanana_x: [40, 280]\n"
                                        "banana_y: [40, 200]\n")
-    with pytest.raises(SystemExit, match="plate_x must be a finite"):
-        crit_trials(["plan", "--uniform", "--workspace", str(tmp_path / "bad.yaml"), "--out", str(tmp_path / "p2")])
+    assert crit_trials(["plan", "--uniform", "--workspace", str(tmp_path / "bad.yaml"), "--out", str(tmp_path / "p2")]) == 2
+    assert "plate_x must be a finite" in capsys.readouterr().err
     (tmp_path / "bad.csv").write_text("trial_id,policy,outcome\n31,base,success\n")
-    with pytest.raises(SystemExit, match="row 2: trial 31 is not in the plan"):
-        crit_trials(["estimate", "--plan", str(plan_dir), "--outcomes", str(tmp_path / "bad.csv"),
-                     "--out", str(tmp_path / "r2")])
+    assert crit_trials(["estimate", "--plan", str(plan_dir), "--outcomes", str(tmp_path / "bad.csv"),
+                     "--out", str(tmp_path / "r2")]) == 2
+    assert "row 2: trial 31 is not in the plan" in capsys.readouterr().err
     assert not (tmp_path / "p2").exists() and not (tmp_path / "r2").exists()
 
 
@@ -461,3 +461,26 @@ def test_the_stem_is_found_by_relative_darkness_under_half_to_one_and_a_half_tim
                                       stem_rgb=(230.0, 200.0, 40.0)))  # a stem of the banana's own colour: none dark
     missing = extract_features(frame)
     assert not missing.stem_found and "no dark stem patch" in missing.error and np.isnan(missing.values[4:]).all()
+
+
+def test_crit_trials_user_errors_exit_2_with_the_message_and_write_nothing(tmp_path, capsys):
+    """Issue #51: an empty / missing images folder, --trials 0, --epsilon 2 / 0 / nan, a workspace of unknown
+    fields: status 2, the message, no traceback, nothing written."""
+    (tmp_path / "empty").mkdir()
+    (tmp_path / "ws.yaml").write_text("no_such_field: 1\n")
+    cases = [
+        (["features", "--images", str(tmp_path / "empty"), "--out", str(tmp_path / "f.csv")], "holds no .png"),
+        (["features", "--images", str(tmp_path / "missing"), "--out", str(tmp_path / "f.csv")], "is not a folder"),
+        (["plan", "--uniform", "--workspace", str(tmp_path / "ws.yaml"), "--out", str(tmp_path / "p"), "--trials",
+          "0"], "--trials (0)"),
+        (["plan", "--uniform", "--workspace", str(tmp_path / "ws.yaml"), "--out", str(tmp_path / "p")], "no_such_field"),
+    ] + [(["plan", "--uniform", "--workspace", str(tmp_path / "ws.yaml"), "--out", str(tmp_path / "p"), "--epsilon",
+           eps], "must lie in (0, 1]") for eps in ("2", "0", "nan")]
+    for argv, says in cases:
+        try:
+            status = crit_trials(argv)
+        except SystemExit as stop:  # argparse's own usage errors
+            status = stop.code
+        err = capsys.readouterr().err
+        assert status == 2 and says in err and "Traceback" not in err, (argv, err)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["empty", "ws.yaml"]

@@ -312,11 +312,34 @@ def main(argv: list[str] | None = None) -> int:
     curate.add_argument("--repo-id", required=True, help="the curated dataset's repo id")
     curate.add_argument("--policy", default=None)
     args = parser.parse_args(argv)
+    if args.command == "plan":  # before anything is drawn or written
+        if args.trials < 1 or args.candidates < 1:
+            parser.error(f"plan: --trials ({args.trials}) and --candidates ({args.candidates}) must be >= 1")
+        if not 0.0 < args.epsilon <= 1.0:  # nan fails this too
+            parser.error(f"plan: --epsilon {args.epsilon} must lie in (0, 1] (the uniform share of q; 1: uniform)")
     commands = {"features": _features, "fit": _fit, "plan": _plan, "record": _record, "estimate": _estimate,
                 "curate": _curate}
-    if args.command in commands:
+    if args.command not in commands:
+        raise AssertionError(args.command)  # argparse rejects other commands
+    try:
         return commands[args.command](args)
-    raise AssertionError(args.command)  # argparse rejects other commands
+    except SystemExit as stop:
+        if isinstance(stop.code, str):  # a message of ours: what was wrong and how to fix it
+            print(stop.code, file=sys.stderr)
+            return 2
+        raise
+    except (FileNotFoundError, NotADirectoryError, IsADirectoryError, PermissionError) as err:  # a path of the user's
+        print(f"crit-trials {args.command}: {err}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:  # every file is written atomically; record saves after each trial
+        print(f"crit-trials {args.command}: interrupted"
+              + ("; the outcomes entered so far are saved: run record again to go on" if args.command == "record"
+                 else "; nothing half-written"), file=sys.stderr)
+        return 130
+    except EOFError:  # record's input ended (a closed terminal or pipe)
+        print(f"crit-trials {args.command}: the input ended; the outcomes entered so far are saved: run record "
+              "again to go on", file=sys.stderr)
+        return 2
 
 
 if __name__ == "__main__":
