@@ -431,14 +431,12 @@ def test_shipped_task_heads_baseline_acts_as_its_sources_on_their_tasks():
     # a recipe whose env.task_heads does not match the checkpoint says what to set
     from omegaconf import OmegaConf
 
-    from torchrl_crit.evolve.loop import Evolve
+    from torchrl_crit.evolve.artifacts import Artifacts
 
-    fake = Evolve.__new__(Evolve)
-    fake.cfg = OmegaConf.create({"env": {"baseline": "baseline_heads.pt", "actor_hidden": [256, 256],
-                                         "task_heads": False}})
-    fake.recipe_dir, fake.domain = recipe, ManiSkillDomain()
+    env = OmegaConf.create({"baseline": "baseline_heads.pt", "actor_hidden": [256, 256], "task_heads": False})
+    artifacts = Artifacts(None, ManiSkillDomain(), env, recipe)  # the baseline needs no run directory
     with pytest.raises(ValueError, match="set env.task_heads=true"):
-        fake.baseline()
+        artifacts.baseline()
 
 
 def test_baseline_script_composes_task_heads_and_fits_each_heads_standardizer_on_its_task(tmp_path):

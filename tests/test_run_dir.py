@@ -127,12 +127,20 @@ def _interrupt_once_working(cmd, tmp_path):
     import select
     import signal
 
-    proc = subprocess.Popen(cmd, stderr=subprocess.PIPE, stdout=subprocess.DEVNULL, cwd=tmp_path)
-    ready, _, _ = select.select([proc.stderr], [], [], 300)
-    assert ready, "no progress output within 300 s"
-    first = proc.stderr.read1(4096)
-    proc.send_signal(signal.SIGINT)
-    rest = proc.communicate(timeout=120)[1]
+    # a job started in the background by a shell (as CI may run) inherits SIGINT ignored, and Python keeps it so:
+    # the child gets the default disposition back, as a terminal's Ctrl-C would find it
+    proc = subprocess.Popen(cmd, stderr=subprocess.PIPE, stdout=subprocess.DEVNULL, cwd=tmp_path,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+    try:
+        ready, _, _ = select.select([proc.stderr], [], [], 300)
+        assert ready, "no progress output within 300 s"
+        first = proc.stderr.read1(4096)
+        proc.send_signal(signal.SIGINT)
+        rest = proc.communicate(timeout=120)[1]
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
     return proc.returncode, (first + rest).decode(errors="replace")
 
 
