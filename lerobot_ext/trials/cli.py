@@ -29,6 +29,8 @@ import argparse
 import sys
 from pathlib import Path
 
+from torchrl_crit.core.console import exit_status
+
 __all__ = ["main"]
 
 
@@ -324,10 +326,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         return commands[args.command](args)
     except SystemExit as stop:
-        if isinstance(stop.code, str):  # a message of ours: what was wrong and how to fix it
-            print(stop.code, file=sys.stderr)
-            return 2
-        raise
+        return exit_status(stop)
     except (FileNotFoundError, NotADirectoryError, IsADirectoryError, PermissionError) as err:  # a path of the user's
         print(f"crit-trials {args.command}: {err}", file=sys.stderr)
         return 2

@@ -171,6 +171,13 @@ def _gamma(value: float) -> None:
         raise RecipeConfigError(f"loss.gamma={value!r}: must lie in (0, 1]")
 
 
+def _non_negative(schema: Any, *names: str) -> None:
+    """``loss.<name> >= 0`` for each name: the weights of a loss's terms (the objectives' own bound)."""
+    for name in names:
+        if getattr(schema, name) < 0:
+            raise RecipeConfigError(f"loss.{name}={getattr(schema, name)!r}: must be >= 0")
+
+
 @dataclass
 class AWRBCLossSchema:
     """``loss`` with ``type: awr_bc`` (:class:`~torchrl_crit.AWRBCLoss`)."""
@@ -191,9 +198,7 @@ class AWRBCLossSchema:
         _gamma(self.gamma)
         if not self.beta > 0:
             raise RecipeConfigError(f"loss.beta={self.beta!r}: the advantage temperature must be > 0")
-        for name in ("lambda_aw", "lambda_bc", "lambda_v", "lambda_aux"):
-            if getattr(self, name) < 0:
-                raise RecipeConfigError(f"loss.{name}={getattr(self, name)!r}: must be >= 0")
+        _non_negative(self, "lambda_aw", "lambda_bc", "lambda_v", "lambda_aux")
         if not self.hinge_margin > 0:  # CrashHingeRepulsion's own bound (a zero margin repels nothing)
             raise RecipeConfigError(f"loss.hinge_margin={self.hinge_margin!r}: must be > 0")
         _whole("loss.crash_steps", self.crash_steps, 0)
@@ -252,9 +257,7 @@ class OfflinePPOLossSchema:
             raise RecipeConfigError(f"loss.clip_epsilon={self.clip_epsilon!r}: must lie in (0, 1)")
         if not 0.0 <= self.task_weight_floor <= 1.0:
             raise RecipeConfigError(f"loss.task_weight_floor={self.task_weight_floor!r}: must lie in [0, 1]")
-        for name in ("lambda_bc", "lambda_v"):  # OfflinePPOLoss's own bound: weights of added terms, >= 0
-            if getattr(self, name) < 0:
-                raise RecipeConfigError(f"loss.{name}={getattr(self, name)!r}: must be >= 0")
+        _non_negative(self, "lambda_bc", "lambda_v")
 
 
 LOSS_SCHEMAS: dict[str, type] = {"awr_bc": AWRBCLossSchema, "failure_critic_bc": FailureCriticBCLossSchema,

@@ -32,6 +32,7 @@ from torchrl_crit.core.io import atomic_torch_save
 __all__ = [
     "FitConfig",
     "FitResult",
+    "criticality_from_checkpoint",
     "criticality_metrics",
     "expected_calibration_error",
     "fit_criticality",
@@ -346,7 +347,15 @@ def load_criticality(path: str | os.PathLike) -> tuple[nn.Module, dict[str, Any]
     Returns:
         ``(model, metadata)`` with the model in eval mode.
     """
-    payload = torch.load(path, map_location="cpu", weights_only=True)
+    return criticality_from_checkpoint(torch.load(path, map_location="cpu", weights_only=True))
+
+
+def criticality_from_checkpoint(payload: dict[str, Any]) -> tuple[nn.Module, dict[str, Any]]:
+    """The model and metadata of a loaded :func:`save_criticality` payload (``config``, ``state_dict``, ``metadata``).
+
+    Returns:
+        ``(model, metadata)`` with the model in eval mode.
+    """
     model = build_criticality_model(payload["config"])
     model.load_state_dict(payload["state_dict"])
     model.eval()

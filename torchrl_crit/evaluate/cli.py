@@ -98,6 +98,7 @@ def run(argv: list[str] | None = None) -> dict[str, Any]:
         reason = unwritable_reason(path) if path is not None else None
         if reason:  # before the work, not after it
             parser.error(f"{flag} {path}: {reason}")
+    payload = None
     if args.criticality is not None:  # the right kind of file, before the recipe and domain are built
         payload = _checkpoint(args.criticality, "criticality")
         if not {"config", "state_dict"} <= payload.keys():
@@ -112,7 +113,7 @@ def run(argv: list[str] | None = None) -> dict[str, Any]:
     from torchrl_crit.config.recipes import recipe_path
     from torchrl_crit.config.registry import make_domain
     from torchrl_crit.config.schema import RecipeConfigError, validate_recipe_config
-    from torchrl_crit.core.fit import load_criticality, save_criticality
+    from torchrl_crit.core.fit import criticality_from_checkpoint, save_criticality
     from torchrl_crit.core.io import atomic_write_json
     from torchrl_crit.evaluate.evaluator import evaluate_failure_rate
     from torchrl_crit.evaluate.value_fit import fit_value_criticality
@@ -146,7 +147,7 @@ def run(argv: list[str] | None = None) -> dict[str, Any]:
         criticality = None
         if args.criticality is not None:
             try:
-                criticality = load_criticality(args.criticality)[0]
+                criticality = criticality_from_checkpoint(payload)[0]  # the file read once, above
             except (RuntimeError, KeyError, TypeError, ValueError) as err:
                 raise SystemExit(f"crit-eval: the criticality in {args.criticality} cannot be built: "
                                  f"{str(err).splitlines()[0][:300]}") from None
@@ -193,13 +194,12 @@ def run(argv: list[str] | None = None) -> dict[str, Any]:
 
 def main(argv: list[str] | None = None) -> int:
     """Console entry point: exit status 0 after a run, 2 on bad input (the result goes to ``--out``)."""
+    from torchrl_crit.core.console import exit_status
+
     try:
         run(argv)
     except SystemExit as stop:
-        if isinstance(stop.code, str):  # a message of ours: what was wrong and how to fix it
-            print(stop.code, file=sys.stderr)
-            return 2
-        return 0 if stop.code is None else int(stop.code)  # argparse's own: 2 on a usage error, 0 for --help
+        return exit_status(stop)
     except KeyboardInterrupt:  # --out is written only at the end (atomically): nothing half-written
         print("crit-eval: interrupted; nothing written", file=sys.stderr)
         return 130

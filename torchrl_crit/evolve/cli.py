@@ -10,7 +10,6 @@ Examples:
 from __future__ import annotations
 
 import argparse
-import sys
 from pathlib import Path
 from typing import Any
 
@@ -25,13 +24,12 @@ def main(argv: list[str] | None = None) -> None:
     Raises:
         SystemExit: with that status.
     """
+    from torchrl_crit.core.console import exit_status
+
     try:
         _main(argv)
     except SystemExit as stop:
-        if isinstance(stop.code, str):  # a message of ours (e.g. no such recipe): a user's error
-            print(stop.code, file=sys.stderr)
-            raise SystemExit(2) from None
-        raise
+        raise SystemExit(exit_status(stop)) from None
 
 
 def _main(argv: list[str] | None) -> None:
