@@ -52,3 +52,59 @@ def test_ray_backend_gives_the_local_episodes_and_more(local_ray, tmp_path):
         torch.testing.assert_close(episode["log_step_weight"].sum(), on_ray.log_weight[e])
         ends = episode["next", "done"].reshape(-1)
         assert ends[-1] and not ends[:-1].any()
+
+
+def _ray_collector_pids(state: str) -> list[int]:
+    """PIDs of the Ray worker processes whose title is ``ray::Collector.<state>`` (Ray names its workers so)."""
+    import glob
+
+    pids = []
+    for path in glob.glob("/proc/[0-9]*/cmdline"):
+        try:
+            title = open(path, "rb").read().split(b"\0")[0].decode(errors="replace")
+        except OSError:
+            continue
+        if title.startswith(f"ray::Collector.{state}"):
+            pids.append(int(path.split("/")[2]))
+    return pids
+
+
+@pytest.mark.slow
+def test_a_collector_worker_killed_mid_round_loses_or_duplicates_no_episode(local_ray, tmp_path):
+    """Issue #51: SIGKILL one Ray collector worker while it collects round 0. The unit collects again from
+    its seeds (a warning says so) and ends with exactly the episodes of an undisturbed run: the same episode
+    ids, lengths, failures and weights, none missing, none twice."""
+    import functools
+    import os
+    import signal
+    import threading
+    import time
+
+    from torchrl_crit.evolve.round0 import round0_collect
+
+    clean, hit = _evolve(tmp_path / "clean", "ray").context, _evolve(tmp_path / "hit", "ray").context
+    for ctx in (clean, hit):
+        ctx.loop.round0_episodes = 40
+    clean.unit("round0_collect", functools.partial(round0_collect, clean))
+    killed: list[int] = []
+
+    def kill_one_mid_round() -> None:
+        deadline = time.monotonic() + 240
+        while not killed and time.monotonic() < deadline:
+            running = _ray_collector_pids("next")  # collecting batches, not starting up
+            if running:
+                os.kill(running[0], signal.SIGKILL)
+                killed.append(running[0])
+            time.sleep(0.02)
+
+    killer = threading.Thread(target=kill_one_mid_round, daemon=True)
+    killer.start()
+    with pytest.warns(RuntimeWarning, match="a Ray collector worker died mid-collection"):
+        hit.unit("round0_collect", functools.partial(round0_collect, hit))
+    killer.join(timeout=5)
+    assert killed and hit.run.is_done("round0_collect")
+    assert hit.run.metric("round0_collect")["episodes"] == clean.run.metric("round0_collect")["episodes"] == 40
+    ours, theirs = hit.run.load_rollouts("round0"), clean.run.load_rollouts("round0")
+    assert sorted(set(ours["episode"].tolist())) == list(range(40))
+    for key in ("episode", "step", "log_step_weight", "action"):
+        torch.testing.assert_close(ours[key], theirs[key])

@@ -127,3 +127,33 @@ def test_variance_audit_ratios_are_the_mixture_proposal_over_p():
     assert (at_obstacle, flat) == pytest.approx((6.6026, 0.34933), abs=1e-4)
     # V flat everywhere: no excess, q = P
     assert audit.ratios(torch.full((4,), 0.1, dtype=torch.float64), natural, 2, flats, eps=0.1, rho=1.0) == (1.0, 1.0)
+
+
+@pytest.mark.slow
+def test_sigterm_keeps_the_finished_blocks_and_the_same_command_resumes(tmp_path):
+    """Issue #51: a reference stopped by SIGTERM (kill, timeout, a batch system) exits 143 with its finished
+    blocks saved (the JSON whole), its worker stopped; the same command then runs only the other blocks."""
+    import os
+    import signal
+    import subprocess
+    import time
+
+    out = tmp_path / "reference.json"
+    argv = ["--strata", "0=1", "1=6", "--block", "1", "--workers", "1", "--out", str(out), "--no-progress"]
+    child = subprocess.Popen([sys.executable, str(ROOT / "studies" / "go2_reference" / "go2_stratified_reference.py"),
+                              *argv], stderr=subprocess.PIPE, text=True, env={**os.environ, "PYTHONWARNINGS": "ignore"})
+    try:
+        deadline = time.monotonic() + 300
+        while not (out.exists() and json.loads(out.read_text())["blocks"]) and time.monotonic() < deadline:
+            time.sleep(0.2)
+        child.send_signal(signal.SIGTERM)
+        _, err = child.communicate(timeout=120)
+    finally:
+        if child.poll() is None:
+            child.kill()
+    assert child.returncode == 143 and "Traceback" not in err, err[-2000:]
+    saved = json.loads(out.read_text())["blocks"]
+    assert f"terminated: {len(saved)} of 7 blocks done and saved; the same command resumes from {out}" in err, err
+    assert 1 <= len(saved) < 7 and not list(tmp_path.glob("*.tmp*"))
+    record = ref.main(argv)
+    assert len(record["blocks"]) == 7 and all(block in record["blocks"] for block in saved)

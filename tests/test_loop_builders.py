@@ -22,11 +22,25 @@ def test_domains_are_found_by_name_and_a_name_registers_once():
     assert {"gym_force", "go2", "maniskill"} <= set(DOMAINS)
     with pytest.raises(ValueError, match="already registered"):
         register_domain("go2")(lambda env, perturbation, criticality: None)
-    register_domain("test_only_domain")(lambda env, perturbation, criticality: ("built", env.x))
+    from dataclasses import dataclass
+
+    from torchrl_crit.config.domain_schema import EnvSchema
+    from torchrl_crit.config.registry import DOMAIN_SCHEMAS
+
+    @dataclass
+    class XEnv(EnvSchema):
+        x: int = 0
+
+    register_domain("test_only_domain", env_schema=XEnv)(lambda env, perturbation, criticality: ("built", env.x))
     try:
         assert make_domain(OmegaConf.create({"domain": "test_only_domain", "x": 3}), None, None) == ("built", 3)
+        with pytest.raises(ValueError, match=r"env.y: .*env takes \[.*'x'\]"):  # its schema, not the default's
+            make_domain(OmegaConf.create({"domain": "test_only_domain", "y": 3}), None, None)
+        with pytest.raises(ValueError, match="env.x: Value 'abc'"):
+            make_domain(OmegaConf.create({"domain": "test_only_domain", "x": "abc"}), None, None)
     finally:
         DOMAINS.pop("test_only_domain")
+        DOMAIN_SCHEMAS.pop("test_only_domain")
 
 
 def test_make_collector_rejects_an_unknown_backend():

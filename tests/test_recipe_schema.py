@@ -63,6 +63,39 @@ def test_bad_settings_stop_before_anything_runs(tmp_path, capsys, override, mess
     assert not run_dir.exists()  # nothing written
 
 
+@pytest.mark.parametrize("recipe, override, message", [
+    ("pendulum", "env.actor_hidden=[]", "baseline.pt is not an actor of this env with env.actor_hidden=[]"),
+    ("gym_force", "env.actor_hidden=[8]", "baseline.pt is not an actor of this env with env.actor_hidden=[8]"),
+    ("pendulum", "env.baseline=nosuch.pt", "env.baseline=nosuch.pt: no policy checkpoint at"),
+    ("pendulum", "env.baseline=train_baseline.py", "is not a torch checkpoint a policy can be read from"),
+    ("pendulum", "criticality.hidden=[0]", "criticality.hidden=[0]: layer widths must be whole numbers >= 1"),
+    ("go2", "criticality.hidden=[-4]", "criticality.hidden=[-4]: layer widths must be whole numbers >= 1"),
+    ("pendulum", "criticality.hidden=[]", "a non-empty list, or null for the domain's preset"),
+    ("pendulum", "criticality.fit.class_balanced=maybe", "criticality.fit.class_balanced: Value 'maybe' is not a valid bool"),
+    ("pendulum", "criticality.fit.lr=-1", "criticality.fit: lr must be > 0, got -1.0"),
+    ("pendulum", "+criticality.fit.typo=1", "criticality.fit.typo: Key 'typo' not in 'FitConfig'"),
+    ("pendulum", "+env.no_such=1", "env.no_such: Key 'no_such' not in 'PendulumEnvSchema'"),
+    ("pendulum", "+env.push_scal=16", "env.push_scal: Key 'push_scal' not in 'PendulumEnvSchema'"),
+    ("go2", "+env.terrain.max_step=30", "env.terrain.max_step: Key 'max_step' not in 'Go2TerrainConfig'"),
+    ("go2", "+perturbation.height_rang=[0,1]", "perturbation.height_rang: Key 'height_rang' not in 'Go2PerturbationSchema'"),
+    ("gym_force", "+env.horizn=3", "env.horizn: Key 'horizn' not in 'GymForceEnvSchema'"),
+    ("gym_force", "+criticality.last=3", "criticality.last: Key 'last' not in 'CriticalitySchema'"),
+    ("gym_force", "criticality.negative_keep=0", "negative_keep must lie in (0, 1], got 0.0"),
+])
+def test_bad_domain_group_settings_stop_before_anything_runs(tmp_path, capsys, recipe, override, message):
+    """The env / perturbation / criticality groups are typed per domain (#51): a typo, a wrong type, a bound the
+    consumer enforces, a baseline of another layout: exit 2 with the key, no traceback, nothing written."""
+    from torchrl_crit.evolve.cli import main
+
+    run_dir = tmp_path / "run"
+    with pytest.raises(SystemExit) as stop:
+        main(["--recipe", recipe, "--run-dir", str(run_dir), "--no-progress", override])
+    err = capsys.readouterr().err
+    assert stop.value.code == 2 and message in err and "Traceback" not in err, err[-2000:]
+    assert "weights_only=False" not in err and "set to `False`" not in err  # no advice to unpickle a stranger's file
+    assert not run_dir.exists()
+
+
 @pytest.mark.parametrize("override, message", [
     ("+evaluation.typo=1", "evaluation.typo: Key 'typo' not in 'EvaluationSchema'"),
     ("evaluation.batch=0", "evaluation.batch=0: must be a whole number >= 1"),
@@ -195,12 +228,18 @@ def test_a_proposal_the_two_stage_draw_refuses_fails_before_anything_runs(tmp_pa
 @pytest.mark.parametrize("overrides, message", [
     (["perturbation.height_range=[-0.1,0.1]"], "perturbation.height_range: reference [-0.05, 0.05], run [-0.1, 0.1]"),
     (["env.terrain.max_steps=30"], "env.terrain.max_steps: reference 40, run 30"),
-    (["env.baseline=train_baseline.py"], "env.baseline: reference sha256"),
+    (["env.baseline={other}"], "env.baseline: reference sha256"),
 ])
 def test_a_reference_file_of_another_regime_is_a_clear_error(tmp_path, capsys, overrides, message):
     """A reference file named outright must be the run's regime: crit-evolve stops before writing anything."""
+    import torch
+
     from torchrl_crit.evolve.cli import main
 
+    state = torch.load(recipe_path("go2") / "baseline.pt", weights_only=True)  # another actor of the same layout
+    state["actor"] = {k: v + 0.01 for k, v in state["actor"].items()}
+    torch.save(state, tmp_path / "other.pt")
+    overrides = [o.format(other=tmp_path / "other.pt") for o in overrides]
     run_dir = tmp_path / "run"
     with pytest.raises(SystemExit) as stop:
         main(["--recipe", "go2", "--run-dir", str(run_dir), "--no-progress",
@@ -229,3 +268,63 @@ def test_bad_failure_critic_candidate_draws_stop_before_anything_runs(tmp_path, 
     err = capsys.readouterr().err
     assert stop.value.code == 2 and message in err and "Traceback" not in err, err[-2000:]
     assert not run_dir.exists()
+
+
+# Each domain group field -> another valid value (one override each): a field the schema takes but no
+# consumer reads would be a silently ignored setting (as `+env.push_scal=16` was).
+_ALTERNATIVES = {
+    "pendulum": {"env.push_scale": 10.0, "env.tail": 2.0, "env.horizon": 30, "env.dt": 0.04, "env.gravity": 9.0,
+                 "env.kp": 15.0, "env.kd": 3.0, "env.max_torque": 5.0, "env.weakness": 0.5,
+                 "env.residual_scale": 1.0, "env.fail_angle": 0.7, "env.init_angle": "[0.05,0.1]",
+                 "env.trip_steps": 3, "perturbation.points_per_dim": 9},
+    "gym_force": {"env.env_id": "InvertedDoublePendulum-v5", "env.body": "pole2", "env.horizon": 40,
+                  "perturbation.points_per_dim": 9, "perturbation.force_scale": 10.0,
+                  "perturbation.cells_per_dim": 11},
+    "go2": {"env.parallel": True, "env.terrain": "{max_steps:30}", "perturbation.points_per_dim": 20,
+            "perturbation.forward_range": "[0.2,0.8]", "perturbation.lateral_range": "[-0.2,0.2]",
+            "perturbation.radius_range": "[0.2,0.5]", "perturbation.height_range": "[-0.04,0.04]",
+            "perturbation.cells_per_dim": 2, "perturbation.height_tail": 3.0,
+            "perturbation.height_weights": "[1,1,1,1,1,1,1,1,1,2]", "perturbation.height_levels": 20},
+    "maniskill": {"env.tasks": "[PegInsertionSide-v1]", "env.one_hot_tasks": "[PegInsertionSide-v1,StackCube-v1]",
+                  "env.horizon": 60, "env.sim_backend": "gpu", "env.task_heads": False,
+                  "perturbation.points_per_dim": 9, "perturbation.force_scale": 0.3, "perturbation.target": "peg"},
+}
+_CRITICALITY = {"criticality.hidden": "[16]", "criticality.last_k": 2, "criticality.negative_keep": 0.5,
+                "criticality.fit": "{epochs:3}"}
+_ELSEWHERE = {"domain", "baseline", "actor_hidden", "proposal"}  # the registry, load_actor, make_proposal
+
+
+def _fingerprint(cfg):
+    from torchrl_crit.config.groups import hidden_widths, make_fit_config
+    from torchrl_crit.config.registry import make_domain
+
+    domain = make_domain(cfg.env, cfg.perturbation, cfg.criticality)
+    model = domain.make_criticality_model(hidden_widths(cfg.criticality))
+    return (repr(getattr(domain, "config", None)), repr(domain.labeling), sum(p.numel() for p in model.parameters()),
+            repr(make_fit_config(cfg.criticality, 0)))
+
+
+@pytest.mark.parametrize("recipe", sorted(_ALTERNATIVES))
+def test_every_domain_group_field_has_a_consumer(recipe):
+    """Walk every field of the recipe's env / perturbation / criticality schemas: the table names each, and
+    changing it changes what its consumer built (the domain's config, its labels, the network, the fit)."""
+    import dataclasses
+
+    from torchrl_crit.config.domain_schema import CriticalitySchema
+    from torchrl_crit.config.registry import DOMAIN_SCHEMAS
+
+    if recipe == "maniskill":
+        pytest.importorskip("mani_skill")
+    env_schema, perturbation_schema = DOMAIN_SCHEMAS[recipe]
+    fields = ({f"env.{f.name}" for f in dataclasses.fields(env_schema)}
+              | {f"perturbation.{f.name}" for f in dataclasses.fields(perturbation_schema)}
+              | {f"criticality.{f.name}" for f in dataclasses.fields(CriticalitySchema)})
+    fields = {f for f in fields if f.split(".")[1] not in _ELSEWHERE}
+    table = {**_ALTERNATIVES[recipe], **_CRITICALITY}
+    assert fields == set(table), f"schema fields without an alternative here: {sorted(fields - set(table))}"
+    folder = recipe_path(recipe)
+    with initialize_config_dir(config_dir=str(folder), version_base=None):
+        base = _fingerprint(compose(config_name="config"))
+        for key, value in table.items():
+            cfg = compose(config_name="config", overrides=[f"++{key}={value}"])
+            assert _fingerprint(cfg) != base, f"{recipe}: {key}={value} changed nothing its consumer built"

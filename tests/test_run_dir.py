@@ -79,6 +79,41 @@ def test_a_run_without_completed_units_rewrites_its_config_and_one_with_units_ke
     assert OmegaConf.load(run_dir / "config.yaml").seed == 1
 
 
+def _damage_metrics(run_dir):
+    RunDir(run_dir).mark_done("baseline_mc", {"rate": 0.1})
+    RunDir(run_dir).mark_done("round0_collect", {"episodes": 10})
+    text = (run_dir / "metrics.jsonl").read_text()
+    (run_dir / "metrics.jsonl").write_text(text[:-12])  # the last record cut mid-line
+
+
+@pytest.mark.parametrize("damage, says", [
+    (lambda run_dir: (run_dir / "config.yaml").write_text("loop: [unclosed\n  rounds: 2"),
+     "config.yaml is not the run's config (ParserError"),
+    (lambda run_dir: (run_dir / "config.yaml").write_text("- a\n- list\n"), "not a mapping of groups"),
+    (lambda run_dir: (run_dir / "recipe.json").write_text('{"recipe_dir": '), "recipe.json is damaged (JSONDecodeError"),
+    (lambda run_dir: (run_dir / "recipe.json").write_text('{"recipe": 1}'), "recipe.json is damaged (KeyError"),
+    (_damage_metrics, "metrics.jsonl line 2 is not a unit's record (JSONDecodeError"),
+])
+def test_resume_of_a_damaged_run_dir_exits_2_with_the_file_and_changes_nothing(tmp_path, capsys, damage, says):
+    """A run's files damaged from outside (a truncated metrics.jsonl line, an unparsable config.yaml or
+    recipe.json): --resume names the file and the way on; no traceback, nothing on disk changed."""
+    from torchrl_crit.evolve.cli import main
+    from torchrl_crit.evolve.context import RunContext
+
+    run_dir = tmp_path / "run"
+    cfg, folder = _gym_force_cfg()
+    RunContext(cfg, run_dir, recipe_dir=folder, progress=False)
+    damage(run_dir)
+    before = _snapshot(run_dir)
+    with pytest.raises(SystemExit) as stop:
+        main(["--run-dir", str(run_dir), "--resume", "--recipe", "gym_force", "--no-progress"])
+    err = capsys.readouterr().err
+    assert stop.value.code == 2 and says in err and "Traceback" not in err, err[-2000:]
+    after = _snapshot(run_dir)
+    after.pop(".lock", None)  # the lock's file (its flock went with the process; removing the file would race)
+    assert after == before
+
+
 @pytest.mark.parametrize("override", ["seed=abc", "seed=1.5", "seed=-1", "seed=true"])
 def test_a_seed_that_is_not_a_whole_number_stops_crit_evolve_before_anything_is_written(tmp_path, capsys, override):
     from torchrl_crit.evolve.cli import main

@@ -276,6 +276,7 @@ def test_outcomes_are_validated_row_by_row(tmp_path):
         "trial_id,outcome\n1,success\n2,\n": "row 3: outcome '' of trial 2 must be one of",
         "trial_id,outcome\n1,maybe\n": "row 2: outcome 'maybe'",
         "trial,outcome\n1,success\n": "no 'trial_id' column",
+        "trial_id,outcome\n1.5,success\n": "row 2: trial_id 1.5 is not a whole number",  # read as 1 before #51
     }
     for text, message in cases.items():
         path = tmp_path / "outcomes.csv"
@@ -484,3 +485,31 @@ def test_crit_trials_user_errors_exit_2_with_the_message_and_write_nothing(tmp_p
         err = capsys.readouterr().err
         assert status == 2 and says in err and "Traceback" not in err, (argv, err)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["empty", "ws.yaml"]
+
+
+def test_labels_naming_a_frame_twice_are_refused_and_a_damaged_plan_json_names_its_path(tmp_path, capsys):
+    """Issue #51: fit refuses a frame labelled both success and failure (or twice); a plan.json that is no
+    JSON object is an error naming the file (exit 2, nothing written)."""
+    import pandas as pd
+
+    from lerobot_ext.trials.criticality import fit_trial_criticality
+    from lerobot_ext.trials.features import FEATURE_NAMES
+
+    features = pd.DataFrame({"frame": [f"f{i}" for i in range(8)], "found": True,
+                             **{name: np.linspace(0, 1, 8) for name in FEATURE_NAMES}})
+    both = pd.DataFrame({"frame": ["f0", "f0", *[f"f{i}" for i in range(1, 8)]],
+                         "outcome": ["success", "failure", *["success", "failure"] * 3, "success"]})
+    with pytest.raises(ValueError, match=r"labels that name a frame more than once: \['f0'\] labelled both"):
+        fit_trial_criticality(features, both, key="frame")
+    with pytest.raises(ValueError, match=r"\['f0'\] repeated"):
+        fit_trial_criticality(features, pd.concat([both.iloc[1:], both.iloc[1:2]]), key="frame")
+    plan = draw_plan(DistanceModel(), WORKSPACE, num_trials=5, num_candidates=1_000, seed=4)
+    write_plan(plan, tmp_path / "plan")
+    for damaged in ("{not json", "[1, 2]"):
+        (tmp_path / "plan" / "plan.json").write_text(damaged)
+        before = sorted(p.name for p in tmp_path.rglob("*"))
+        status = crit_trials(["estimate", "--plan", str(tmp_path / "plan"), "--outcomes", str(tmp_path / "o.csv"),
+                              "--out", str(tmp_path / "report")])
+        err = capsys.readouterr().err
+        assert status == 2 and f"{tmp_path / 'plan' / 'plan.json'} is not a plan's settings" in err, err
+        assert "Traceback" not in err and sorted(p.name for p in tmp_path.rglob("*")) == before

@@ -629,7 +629,7 @@ def test_crit_eval_rejects_a_policy_of_another_recipe(tmp_path):
     from torchrl_crit.evaluate.cli import run as main
 
     torch.save({"actor": {"weight": torch.zeros(3)}}, tmp_path / "other.pt")  # (main -> status 2; run raises)
-    with pytest.raises(SystemExit, match="not an actor of this recipe"):
+    with pytest.raises(SystemExit, match=r"is not an actor of this env with env.actor_hidden=\[32, 32\]"):
         main(["--recipe", "pendulum", "--policy", str(tmp_path / "other.pt"), "--mc", "--no-progress"])
     with pytest.raises(SystemExit, match="no policy checkpoint"):
         main(["--recipe", "pendulum", "--policy", str(tmp_path / "missing.pt"), "--mc", "--no-progress"])

@@ -52,10 +52,18 @@ def fit_trial_criticality(features: pd.DataFrame, labels: pd.DataFrame, *, key: 
         missing = [c for c in columns if c not in table]
         if missing:
             raise ValueError(f"the {name} table lacks the columns {missing} (it has {list(table.columns)})")
+    labels = labels.reset_index(drop=True)  # rows by position (a concatenated table repeats its index)
     outcome = labels["outcome"].astype(str).str.strip().str.lower()
     bad = labels.loc[~outcome.isin(list(OUTCOMES)), key].tolist()
     if bad:
         raise ValueError(f"labels with an outcome other than {sorted(OUTCOMES)}: {key} {bad[:10]}")
+    twice = labels.loc[labels[key].duplicated(keep=False)].assign(outcome=outcome)
+    if len(twice):  # one frame, one outcome: a second label would count it twice, or as both
+        both = sorted(str(k) for k, group in twice.groupby(key) if group["outcome"].map(OUTCOMES).nunique() > 1)
+        raise ValueError(f"labels that name a {key} more than once: "
+                         + (f"{both[:10]} labelled both success and failure" if both
+                            else f"{sorted(map(str, twice[key].unique()))[:10]} repeated")
+                         + "; keep one row per frame")
     joined = features.merge(labels.assign(failed=outcome.map(OUTCOMES))[[key, "failed"]], on=key, how="inner")
     unusable = joined.loc[~joined["found"].astype(bool), key].tolist()
     joined = joined[joined["found"].astype(bool)]

@@ -56,8 +56,10 @@ def _check(table: pd.DataFrame, plan: TrialPlan, source: str) -> pd.DataFrame:
             raise ValueError(f"{source}, row {line}: no trial_id")
         try:
             trial = int(row.trial_id)
+            if float(row.trial_id) != trial:  # 1.5 is no trial (int() would read it as 1)
+                raise ValueError
         except (TypeError, ValueError):
-            raise ValueError(f"{source}, row {line}: trial_id {row.trial_id!r} is not an integer") from None
+            raise ValueError(f"{source}, row {line}: trial_id {row.trial_id!r} is not a whole number") from None
         if trial not in known:
             raise ValueError(f"{source}, row {line}: trial {trial} is not in the plan (trials 1..{len(known)})")
         key = (str(row.policy), trial)

@@ -257,7 +257,13 @@ def load_plan(folder: str | Path) -> TrialPlan:
     csv, meta = folder / "plan.csv", folder / "plan.json"
     if not csv.exists() or not meta.exists():
         raise FileNotFoundError(f"{folder} holds no plan (plan.csv and plan.json); run crit-trials plan first")
-    settings = json.loads(meta.read_text())
+    try:
+        settings = json.loads(meta.read_text())
+        if not isinstance(settings, dict):
+            raise TypeError(f"it holds a {type(settings).__name__}, not the plan's settings")
+    except (ValueError, TypeError) as err:
+        raise ValueError(f"{meta} is not a plan's settings ({type(err).__name__}: {err}): "
+                         "draw a new plan with crit-trials plan") from None
     text = csv.read_text()
     if hashlib.sha256(text.encode()).hexdigest() != settings.get("table_sha256"):
         raise ValueError(f"{csv} does not match the plan it was written with (edited by hand?): "

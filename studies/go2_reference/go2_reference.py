@@ -28,8 +28,6 @@ import json
 import subprocess
 import sys
 import time
-from concurrent.futures import ProcessPoolExecutor, as_completed
-from multiprocessing import get_context
 from pathlib import Path
 from typing import Any
 
@@ -191,6 +189,7 @@ def main() -> None:
     args = parser.parse_args()
     if args.episodes < 1 or args.block < 1 or args.workers < 1:
         raise SystemExit("--episodes, --block and --workers must be >= 1")
+    from torchrl_crit.core.blocks import run_blocks
     from torchrl_crit.core.io import atomic_write_json
 
     settings = recipe_settings(args.perturbation, args.set, args.env_set)
@@ -225,13 +224,15 @@ def main() -> None:
     start = time.perf_counter()
     bar = tqdm(total=n_blocks * args.block, initial=len(blocks) * args.block, desc="Go2 MC reference",
                disable=args.no_progress)
-    with ProcessPoolExecutor(args.workers, mp_context=get_context("spawn")) as pool:
-        futures = [pool.submit(run_block, settings, b, args.seed + b, args.block, proxy) for b in todo]
-        for future in as_completed(futures):
-            blocks.append(future.result())
-            record = write()
-            bar.update(args.block)
-            bar.set_postfix(rate=f"{record['rate']:.3g}", ci=f"[{record['low']:.3g}, {record['high']:.3g}]")
+
+    def keep(block: dict[str, Any]) -> None:  # every finished block is on disk before the next one is awaited
+        blocks.append(block)
+        record = write()
+        bar.update(args.block)
+        bar.set_postfix(rate=f"{record['rate']:.3g}", ci=f"[{record['low']:.3g}, {record['high']:.3g}]")
+
+    run_blocks(run_block, [(settings, b, args.seed + b, args.block, proxy) for b in todo], workers=args.workers,
+               on_result=keep, resume_hint=f"the same command resumes from {args.out}")
     bar.close()
     record = write()
     print(json.dumps({k: record[k] for k in ("episodes", "failures", "rate", "low", "high", "rel_half_width")}),

@@ -41,8 +41,6 @@ import hashlib
 import json
 import sys
 import time
-from concurrent.futures import ProcessPoolExecutor, as_completed
-from multiprocessing import get_context
 from pathlib import Path
 from typing import Any
 
@@ -205,6 +203,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     args = parser.parse_args(argv)
     if args.block < 1 or args.workers < 1:
         raise SystemExit("--block and --workers must be >= 1")
+    from torchrl_crit.core.blocks import run_blocks
     from torchrl_crit.core.io import atomic_write_json
 
     strata = parse_strata(args.strata)
@@ -238,16 +237,17 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
 
     start = time.perf_counter()
     bar = tqdm(total=sum(n for *_, n in todo), desc="Go2 stratified reference", disable=args.no_progress)
-    with ProcessPoolExecutor(args.workers, mp_context=get_context("spawn")) as pool:
-        # the costly obstacle strata first: a stopped run has the strata that carry the rate
-        futures = [pool.submit(run_block, settings, k, b, block_seed(args.seed, k, b), n)
-                   for k, b, n in sorted(todo, key=lambda t: -t[0])]
-        for future in as_completed(futures):
-            blocks.append(future.result())
-            record = write()
-            bar.update(blocks[-1]["episodes"])
-            ref = record["reference"]
-            bar.set_postfix(rate=f"{ref['rate']:.3g}", ci=f"[{ref['low']:.3g}, {ref['high']:.3g}]")
+
+    def keep(block: dict[str, Any]) -> None:  # every finished block is on disk before the next one is awaited
+        blocks.append(block)
+        ref = write()["reference"]
+        bar.update(block["episodes"])
+        bar.set_postfix(rate=f"{ref['rate']:.3g}", ci=f"[{ref['low']:.3g}, {ref['high']:.3g}]")
+
+    # the costly obstacle strata first: a stopped run has the strata that carry the rate
+    run_blocks(run_block, [(settings, k, b, block_seed(args.seed, k, b), n)
+                           for k, b, n in sorted(todo, key=lambda t: -t[0])], workers=args.workers,
+               on_result=keep, resume_hint=f"the same command resumes from {args.out}")
     bar.close()
     record = write() if blocks else {}
     if record:

@@ -59,12 +59,19 @@ def make_value_fit_config(evaluation: EvaluationSchema | Any) -> ValueFitConfig:
     return _dataclass_from(ValueFitConfig, {**given, "proposal": proposal}, "evaluation.fit")
 
 
-def make_fit_config(criticality: DictConfig, seed: int) -> FitConfig:
-    """Criticality training settings of the ``criticality`` group."""
-    return FitConfig(**OmegaConf.to_container(criticality.fit), seed=seed, progress=False)
+def make_fit_config(criticality: Any, seed: int) -> FitConfig:
+    """Criticality training settings of the ``criticality`` group (``fit`` typed by ``FitConfig``, which checks the
+    ranges; ``seed`` from the seed table, no progress bar).
+    """
+    from torchrl_crit.config.domain_schema import CriticalitySchema, domain_group
+
+    fit = dict(domain_group("criticality", CriticalitySchema, criticality).fit)
+    return domain_group("criticality.fit", FitConfig, {**fit, "seed": seed, "progress": False})
 
 
-def hidden_widths(criticality: DictConfig) -> tuple[int, ...] | None:
+def hidden_widths(criticality: Any) -> tuple[int, ...] | None:
     """Hidden widths of the ``criticality`` group (``null``: the domain's preset)."""
-    hidden = criticality.get("hidden", None)
+    from torchrl_crit.config.domain_schema import CriticalitySchema, domain_group
+
+    hidden = domain_group("criticality", CriticalitySchema, criticality).hidden
     return tuple(hidden) if hidden is not None else None

@@ -368,6 +368,7 @@ def validate_recipe_config(cfg: Any, recipe_dir: str | Path, *, build_domain: bo
         if group in cfg:
             group_config(group, cfg[group])
     from torchrl_crit.config.groups import (
+        hidden_widths,
         make_evaluation_proposal,
         make_fit_config,
         make_proposal,
@@ -387,11 +388,21 @@ def validate_recipe_config(cfg: Any, recipe_dir: str | Path, *, build_domain: bo
 
                     for proposal in proposals:
                         check_two_stage_config(proposal)
-            if "fit" in cfg.criticality:
-                make_fit_config(cfg.criticality, 0)
+            make_fit_config(cfg.criticality, 0)
+            domain.make_criticality_model(hidden_widths(cfg.criticality))  # the network's own width rule
         except (ValueError, TypeError, KeyError, AttributeError, OmegaConfBaseException) as err:
             raise RecipeConfigError(f"the env / perturbation / criticality groups do not make a "
                                     f"{cfg.env.get('domain', 'gym_force')} domain: {str(err).splitlines()[0]}") from None
+        if "baseline" in cfg.env:  # the actor every unit starts from: read now, not after the baseline's MC
+            from torchrl_crit.config.actors import load_actor
+            from torchrl_crit.config.registry import domain_groups
+
+            try:
+                load_actor(domain, domain_groups(cfg.env, cfg.perturbation, cfg.criticality)[0],
+                           Path(recipe_dir) / str(cfg.env.baseline))
+            except ValueError as err:
+                raise RecipeConfigError(f"env.baseline={cfg.env.baseline}: {err} (the path is relative to "
+                                        f"{recipe_dir}; train one with its train_baseline.py)") from None
     if "eval" in cfg and cfg.eval.get("evaluator", False) and "evaluation" not in cfg:
         raise RecipeConfigError("eval.evaluator=true needs the recipe's evaluation group (crit-eval's settings; see "
                                 "recipes/pendulum/evaluation/value.yaml), or eval.evaluator=false")

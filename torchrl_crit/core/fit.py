@@ -17,7 +17,7 @@ import math
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any
 
 import numpy as np
 import torch
@@ -66,17 +66,21 @@ class FitConfig:
     batch_size: int = 512
     lr: float = 1e-3
     weight_decay: float = 0.0
-    optimizer: Literal["adam", "adamw"] = "adam"
+    optimizer: str = "adam"  # "adam" | "adamw" (str, not Literal: OmegaConf types the recipe's criticality.fit by it)
     class_balanced: bool = False
     val_fraction: float = 0.15
     patience: int | None = None
     seed: int = 0
     progress: bool = True
-    select_by: Literal["average_precision", "log_loss"] = "average_precision"
+    select_by: str = "average_precision"  # "average_precision" | "log_loss"
 
     def __post_init__(self) -> None:
         if self.epochs < 1 or self.batch_size < 1:
-            raise ValueError("epochs and batch_size must be >= 1")
+            raise ValueError(f"epochs and batch_size must be >= 1, got {self.epochs} and {self.batch_size}")
+        if not self.lr > 0.0:
+            raise ValueError(f"lr must be > 0, got {self.lr}")
+        if not self.weight_decay >= 0.0:
+            raise ValueError(f"weight_decay must be >= 0, got {self.weight_decay}")
         if self.select_by not in ("average_precision", "log_loss"):
             raise ValueError(f"select_by must be 'average_precision' or 'log_loss', got {self.select_by!r}")
         if not 0.0 < self.val_fraction < 1.0:

@@ -27,39 +27,26 @@ __all__ = ["main"]
 
 def _policy(domain: Any, cfg: Any, recipe_dir: Path, path: Path | None) -> Any:
     """The actor of ``path`` (a run's ``policy_*.pt`` or a recipe's ``{"actor": ...}``), else the baseline."""
-    path = path or recipe_dir / cfg.env.baseline
-    state = _checkpoint(path, "policy")
-    state = state.get("actor", state)
-    actor = domain.make_actor(tuple(cfg.env.actor_hidden))
+    from torchrl_crit.config.actors import load_actor
+
     try:
-        actor.load_state_dict(state)
-    except (RuntimeError, TypeError, AttributeError) as err:
-        raise SystemExit(f"crit-eval: {path} is not an actor of this recipe (env.actor_hidden="
-                         f"{list(cfg.env.actor_hidden)}, env.task_heads={bool(cfg.env.get('task_heads', False))}): "
-                         f"{err}") from err
-    return actor
+        return load_actor(domain, cfg.env, path or recipe_dir / cfg.env.baseline)
+    except ValueError as err:
+        raise SystemExit(f"crit-eval: {err}") from None
 
 
 def _checkpoint(path: Path, what: str) -> dict[str, Any]:
-    """The dict a checkpoint file holds, loaded with ``weights_only=True`` (safe for a file from elsewhere).
+    """The dict a checkpoint file holds (:func:`~torchrl_crit.config.actors.read_checkpoint`).
 
     Raises:
         SystemExit: the file is missing, is not a torch checkpoint, or holds no dict (saying what it holds).
     """
-    import torch
+    from torchrl_crit.config.actors import read_checkpoint
 
-    if not path.is_file():
-        raise SystemExit(f"crit-eval: no {what} checkpoint at {path}")
     try:
-        state = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as err:  # noqa: BLE001 - any unreadable file: what it is, never "try weights_only=False"
-        raise SystemExit(f"crit-eval: {path} is not a torch checkpoint a {what} can be read from "
-                         f"({type(err).__name__}: {str(err).splitlines()[0][:200] if str(err) else 'no detail'})"
-                         ) from None
-    if not isinstance(state, dict):
-        raise SystemExit(f"crit-eval: {path} holds a {type(state).__name__}, not a {what} checkpoint (a dict of "
-                         "tensors, as torch.save(module.state_dict()) or the loop's checkpoints write)")
-    return state
+        return read_checkpoint(path, what)
+    except ValueError as err:
+        raise SystemExit(f"crit-eval: {err}") from None
 
 
 def _shown(path: Path) -> str:

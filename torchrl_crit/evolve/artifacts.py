@@ -4,10 +4,10 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import torch
 from omegaconf import DictConfig
 from torch import nn
 
+from torchrl_crit.config.actors import load_actor
 from torchrl_crit.core.fit import load_criticality
 from torchrl_crit.domains.base import PerturbationDomain
 from torchrl_crit.evolve.rundir import RunDir
@@ -29,30 +29,20 @@ class Artifacts:
         self.run, self.domain, self.env, self.recipe_dir = run, domain, env, recipe_dir
 
     def baseline(self) -> nn.Module:
-        """The recipe's baseline actor (``env.baseline``), refusing a checkpoint of the other network layout."""
-        actor = self.domain.make_actor(tuple(self.env.actor_hidden))
+        """The recipe's baseline actor (``env.baseline``), refusing a checkpoint of another network layout."""
         path = self.recipe_dir / self.env.baseline
         if not path.exists():
             raise FileNotFoundError(
                 f"the recipe's baseline checkpoint {path} does not exist: train it with "
                 f"python {self.recipe_dir / 'train_baseline.py'} (or point env.baseline at one)"
             )
-        state = torch.load(path, weights_only=True)
-        heads = bool(state.get("config", {}).get("task_heads", False))  # the checkpoint's own record
-        if heads != self.domain.task_heads:
-            raise ValueError(f"the baseline {path} has {'one network per task' if heads else 'one shared network'} "
-                             f"but env.task_heads={self.domain.task_heads}: "
-                             f"set env.task_heads={str(heads).lower()} (or point env.baseline at another checkpoint)")
-        actor.load_state_dict(state["actor"])
-        return actor
+        return load_actor(self.domain, self.env, path)
 
     def policy(self, name: str) -> nn.Module:
         """The policy ``name``: ``"baseline"`` or a round's (``guided_r1``, ...) from ``policy_<name>.pt``."""
         if name == "baseline":
             return self.baseline()
-        actor = self.domain.make_actor(tuple(self.env.actor_hidden))
-        actor.load_state_dict(torch.load(self.run.checkpoint(f"policy_{name}.pt"), weights_only=True))
-        return actor
+        return load_actor(self.domain, self.env, self.run.checkpoint(f"policy_{name}.pt"))
 
     def criticality(self, name: str) -> nn.Module:
         """The criticality model ``criticality_<name>.pt`` (``r0``, ``r1``, ...)."""

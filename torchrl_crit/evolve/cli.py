@@ -48,8 +48,11 @@ def _main(argv: list[str] | None) -> None:
         for name in shipped_recipes():
             print(f"{name}\t{recipes_root() / name}")
         return
+    import yaml
     from hydra import compose, initialize_config_dir
-    from omegaconf import OmegaConf
+    from hydra.errors import HydraException
+    from omegaconf import DictConfig, OmegaConf
+    from omegaconf.errors import OmegaConfBaseException
 
     from torchrl_crit.evolve.loop import Evolve
 
@@ -66,6 +69,8 @@ def _main(argv: list[str] | None) -> None:
             if args.recipe is None:
                 parser.error(str(err))
             recipe_dir = recipe_path(args.recipe)
+        except RuntimeError as err:  # CorruptRunState: a damaged recipe.json, with the ways on
+            parser.exit(2, f"crit-evolve: {err}\n")
         if args.recipe is not None and recipe_path(args.recipe).resolve() != recipe_dir.resolve():
             parser.error(f"--resume: {args.run_dir} was started from recipe {recipe_dir}, not {args.recipe}: "
                          "drop --recipe (a run continues with its own recipe)")
@@ -74,15 +79,19 @@ def _main(argv: list[str] | None) -> None:
     run_dir = args.run_dir or Path("runs") / recipe_dir.name
     saved = run_dir / "config.yaml"
     if args.resume:
-        cfg = OmegaConf.load(saved)
+        try:
+            cfg = OmegaConf.load(saved)
+            if not isinstance(cfg, DictConfig):
+                raise TypeError(f"it holds a {type(cfg).__name__}, not a mapping of groups")
+        except (OSError, ValueError, TypeError, yaml.YAMLError, OmegaConfBaseException) as err:
+            parser.exit(2, f"crit-evolve: --resume: {saved} is not the run's config ({type(err).__name__}: "
+                           f"{str(err).splitlines()[0] if str(err) else 'no detail'}); crit-evolve writes it whole "
+                           "when the run starts. Restore it, or start a fresh --run-dir\n")
         if args.overrides:
             cfg = _resume_overrides(parser, cfg, args.overrides, run_dir)
     else:
         if (run_dir / "state.json").exists():
             parser.error(f"{run_dir} already holds a run: pass --resume to continue it, or a new --run-dir")
-        from hydra.errors import HydraException
-        from omegaconf.errors import OmegaConfBaseException
-
         try:
             with initialize_config_dir(config_dir=str(recipe_dir), version_base=None):
                 cfg = compose(config_name="config", overrides=args.overrides)

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import math
 import time
+import warnings
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -134,18 +135,45 @@ class RunContext:
         # score in uniform mode only for a policy that reads the scores (a routed one)
         reads_scores = any(key in getattr(policy, "in_keys", ()) for key in (keys.MAX_CRITICALITY, keys.CRITICALITY))
 
+        remote = self.collector.backend == "ray"
+
         def make_env(worker: int) -> Any:
+            if remote:  # in the Ray worker: its own torch RNG samples the actions, seeded here as its env is
+                torch.manual_seed(seed + WORKER_SEED_STRIDE * worker)
             return domain.make_env(criticality, mode=mode, proposal=proposal, seed=seed + WORKER_SEED_STRIDE * worker,
                                    num_envs=self.collector.num_envs, score_uniform=reads_scores)
 
         exploration = ExplorationType.RANDOM if explore else ExplorationType.DETERMINISTIC
         if explore:  # collection: the actor's own sampling, plus the collector group's action noise
             policy = make_exploration_policy(self.collector, policy, domain)
-        torch.manual_seed(seed)
-        return collect_episodes(
-            lambda total: make_collector(self.collector, make_env, policy, total_frames=total,
-                                         exploration_type=exploration),
-            n, self.domain.failed, keep_steps=keep_steps, progress=self.progress, desc=desc)
+        attempts = 1 + (RAY_WORKER_RETRIES if self.collector.backend == "ray" else 0)
+        for attempt in range(attempts):
+            torch.manual_seed(seed)  # a retry starts where the first attempt did: the same episodes
+            try:
+                return collect_episodes(
+                    lambda total: make_collector(self.collector, make_env, policy, total_frames=total,
+                                                 exploration_type=exploration),
+                    n, self.domain.failed, keep_steps=keep_steps, progress=self.progress, desc=desc)
+            except Exception as err:
+                if attempt == attempts - 1 or not _dead_ray_worker(err):
+                    raise
+                warnings.warn(f"{desc}: a Ray collector worker died mid-collection ({type(err).__name__}); "
+                              "collecting again from the same seeds: the failed attempt's episodes are dropped, "
+                              "none is lost or kept twice", RuntimeWarning, stacklevel=2)
+        raise AssertionError("unreachable")
+
+
+#: Times a Ray collection that lost a worker (a killed or crashed process) runs again from its seeds.
+RAY_WORKER_RETRIES = 1
+
+
+def _dead_ray_worker(err: BaseException) -> bool:
+    """Whether ``err`` is Ray's report of a collector worker that died (``RayActorError`` and its kin)."""
+    try:
+        from ray.exceptions import RayActorError, WorkerCrashedError
+    except ImportError:
+        return False
+    return isinstance(err, RayActorError | WorkerCrashedError)
 
 
 def _flatten(d: dict, prefix: str = "") -> dict[str, Any]:

@@ -73,7 +73,17 @@ class Evolve:
         recipe_file = Path(run_dir) / "recipe.json"
         if not recipe_file.exists():
             raise FileNotFoundError(f"{run_dir} has no recipe.json: pass --recipe with the run's recipe")
-        return Path(json.loads(recipe_file.read_text())["recipe_dir"])
+        try:
+            recipe_dir = json.loads(recipe_file.read_text())["recipe_dir"]
+            if not isinstance(recipe_dir, str):
+                raise TypeError("'recipe_dir' is not a path")
+        except (ValueError, KeyError, TypeError) as err:
+            from torchrl_crit.evolve.rundir import CorruptRunState
+
+            raise CorruptRunState(f"{recipe_file} is damaged ({type(err).__name__}: {err}); crit-evolve writes it "
+                                  'whole when a run starts. Ways on: write {"recipe_dir": "<the recipe folder>"} '
+                                  "into it, or start a fresh --run-dir") from None
+        return Path(recipe_dir)
 
     # -- what scripts read of a run ----------------------------------------------------------
     def baseline(self) -> nn.Module:

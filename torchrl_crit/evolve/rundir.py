@@ -136,7 +136,23 @@ class RunDir:
         path = self.path / "metrics.jsonl"
         if not path.exists():
             return []
-        return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+        records = []
+        for number, line in enumerate(path.read_text().splitlines(), start=1):
+            if not line.strip():
+                continue
+            try:
+                record = json.loads(line)
+                if not isinstance(record, dict):
+                    raise TypeError("a record is a JSON object")
+            except (ValueError, TypeError) as err:  # written whole and atomically: damaged from outside
+                raise CorruptRunState(
+                    f"{path} line {number} is not a unit's record ({type(err).__name__}: {err}); crit-evolve writes "
+                    f"the file whole, so it was damaged from outside. Ways on: restore it, or delete that line and "
+                    f"remove its unit from {self.state_file}'s \"completed\" list so that the unit runs again on "
+                    "--resume, or start a fresh --run-dir"
+                ) from None
+            records.append(record)
+        return records
 
     def metric(self, unit: str) -> dict[str, Any]:
         """The record of ``unit``."""

@@ -139,8 +139,8 @@ class CriticalityMLP(_CriticalityNet):
     ) -> None:
         super().__init__()
         hidden = tuple(int(h) for h in hidden)
-        if not hidden:
-            raise ValueError("hidden must list at least one layer width")
+        if not hidden or min(hidden) < 1:
+            raise ValueError(f"hidden must list at least one layer width, each >= 1, got {list(hidden)}")
         self.config = dict(
             architecture="mlp", in_features=int(in_features), hidden=list(hidden), head=head,
             activation=activation, dropout=float(dropout), input_layernorm=bool(input_layernorm),
@@ -232,8 +232,9 @@ class ResidualCriticalityMLP(_CriticalityNet):
         dropout: float = 0.0,
     ) -> None:
         super().__init__()
-        if num_blocks < 1 or block_depth not in (1, 2):
-            raise ValueError("num_blocks must be >= 1 and block_depth 1 or 2")
+        if width < 1 or num_blocks < 1 or block_depth not in (1, 2):
+            raise ValueError(f"width and num_blocks must be >= 1 and block_depth 1 or 2, got {width}, {num_blocks} "
+                             f"and {block_depth}")
         self.config = dict(
             architecture="residual_mlp", in_features=int(in_features), width=int(width),
             num_blocks=int(num_blocks), block_depth=int(block_depth), head=head,

@@ -278,9 +278,11 @@ class ManiSkillDomain(PerturbationDomain):
                            for _ in range(self.num_tasks)])]
 
     def make_criticality_model(self, hidden: tuple[int, ...] | None = None) -> nn.Module:
-        """The ``maniskill`` preset (5-layer residual MLP, 512 wide, 51-D, 2-class)."""
+        """The ``maniskill`` preset (5-layer residual MLP, 512 wide, 51-D, 2-class); ``hidden``: ``[width]``."""
         from torchrl_crit.core.criticality.presets import make_criticality_model
 
+        if hidden is not None and len(hidden) > 1:
+            raise ValueError(f"criticality.hidden={list(hidden)}: the residual MLP has one width; give [width] (or null)")
         return make_criticality_model("maniskill", **({"width": int(hidden[0])} if hidden else {}))
 
     def horizon(self, task: str) -> int:
