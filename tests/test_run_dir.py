@@ -229,3 +229,14 @@ def test_crit_eval_says_what_a_wrong_checkpoint_holds(tmp_path, capsys):
         assert main(["--recipe", "pendulum", "--no-progress", flag, str(tmp_path / name)]) == 2, (flag, name)
         err = capsys.readouterr().err
         assert says in err and "weights_only=False" not in err and "Traceback" not in err, (flag, name, err)
+
+
+@pytest.mark.parametrize("override, says", [("env=nosuch", "Could not find 'env/nosuch'"),
+                                            ("evaluation.no_such_key=1", "Could not override 'evaluation.no_such_key'")])
+def test_crit_eval_overrides_that_do_not_compose_exit_2_without_a_traceback(tmp_path, capsys, override, says):
+    from torchrl_crit.evaluate.cli import main
+
+    status = main(["--recipe", "pendulum", "--mc", "--no-progress", "--out", str(tmp_path / "r.json"), override])
+    err = capsys.readouterr().err
+    assert status == 2 and "do not compose with recipe pendulum" in err and says in err, err
+    assert "Traceback" not in err and not list(tmp_path.iterdir())

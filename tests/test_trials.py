@@ -352,7 +352,7 @@ def test_crit_trials_cycle_features_fit_plan_record_estimate(tmp_path, monkeypat
     failed[:3] = True  # both outcomes among the labels
     pd.DataFrame({"episode_index": range(40), "outcome": np.where(failed, "failure", "success")}).to_csv(
         tmp_path / "labels.csv", index=False)
-    assert crit_trials(["fit", "--features", str(tmp_path / "f.csv"), "--labels", str(tmp_path / "labels.csv"),
+    assert crit_trials(["fit", "--features", str(tmp_path / "feat.csv"), "--labels", str(tmp_path / "labels.csv"),
                         "--out", str(tmp_path / "crit.pt"), "--no-progress"]) == 0
     (tmp_path / "ws.yaml").write_text(yaml.safe_dump({"plate_x": [40, 280], "plate_y": [40, 200],
                                                       "banana_x": [40, 280], "banana_y": [40, 200],
@@ -469,7 +469,22 @@ def test_crit_trials_user_errors_exit_2_with_the_message_and_write_nothing(tmp_p
     fields: status 2, the message, no traceback, nothing written."""
     (tmp_path / "empty").mkdir()
     (tmp_path / "ws.yaml").write_text("no_such_field: 1\n")
+    (tmp_path / "bad").mkdir()
+    (tmp_path / "bad" / "a.png").write_text("not an image")
+    (tmp_path / "broken.yaml").write_text("plate_x: [40, 280\n")
+    (tmp_path / "feat.csv").write_text("file,found\na.png,true\n")
+    (tmp_path / "empty.csv").write_text("")
+    (tmp_path / "binary.csv").write_bytes(bytes(range(128, 256)))
     cases = [
+        (["features", "--images", str(tmp_path / "bad"), "--out", str(tmp_path / "g.csv")],
+         "none of the 1 image files"),
+        (["plan", "--uniform", "--workspace", str(tmp_path / "broken.yaml"), "--out", str(tmp_path / "p")],
+         "broken.yaml: while parsing a flow sequence"),
+        (["fit", "--features", str(tmp_path / "feat.csv"), "--labels", str(tmp_path / "empty.csv"), "--out",
+          str(tmp_path / "m.pt")], "empty.csv is not a labels CSV (EmptyDataError"),
+        (["fit", "--features", str(tmp_path / "feat.csv"), "--labels", str(tmp_path / "binary.csv"), "--out",
+          str(tmp_path / "m.pt")], "binary.csv is not a labels CSV (UnicodeDecodeError"),
+    ] + [
         (["features", "--images", str(tmp_path / "empty"), "--out", str(tmp_path / "f.csv")], "holds no .png"),
         (["features", "--images", str(tmp_path / "missing"), "--out", str(tmp_path / "f.csv")], "is not a folder"),
         (["plan", "--uniform", "--workspace", str(tmp_path / "ws.yaml"), "--out", str(tmp_path / "p"), "--trials",
@@ -484,7 +499,8 @@ def test_crit_trials_user_errors_exit_2_with_the_message_and_write_nothing(tmp_p
             status = stop.code
         err = capsys.readouterr().err
         assert status == 2 and says in err and "Traceback" not in err, (argv, err)
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["empty", "ws.yaml"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["bad", "binary.csv", "broken.yaml", "empty", "empty.csv",
+                                                          "feat.csv", "ws.yaml"]
 
 
 def test_labels_naming_a_frame_twice_are_refused_and_a_damaged_plan_json_names_its_path(tmp_path, capsys):

@@ -60,7 +60,10 @@ def _features(args: argparse.Namespace) -> int:
     except ValueError as err:
         raise SystemExit(f"crit-trials features: {err}") from None
     if args.images is not None:
-        frames = folder_frames(args.images)
+        frames = list(folder_frames(args.images))
+        if all(isinstance(image, Exception) for _, image in frames):  # a user's folder, not a scene without objects
+            raise SystemExit(f"crit-trials features: none of the {len(frames)} image files in {args.images} is a "
+                             f"readable image (first: {frames[0][1]}); nothing written")
     else:
         from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
@@ -89,7 +92,11 @@ def _read_csv(path: Path, what: str):
 
     if not path.exists():
         raise SystemExit(f"crit-trials: no {what} file {path}")
-    return pd.read_csv(path)  # a features table's missing values (objects not found) read back as NaN
+    try:
+        return pd.read_csv(path)  # a features table's missing values (objects not found) read back as NaN
+    except (pd.errors.ParserError, pd.errors.EmptyDataError, UnicodeDecodeError) as err:
+        raise SystemExit(f"crit-trials: {path} is not a {what} CSV ({type(err).__name__}: "
+                         f"{str(err).splitlines()[0][:160]})") from None
 
 
 def _fit(args: argparse.Namespace) -> int:
@@ -122,9 +129,13 @@ def _plan(args: argparse.Namespace) -> int:
     if not args.workspace.exists():
         raise SystemExit(f"crit-trials plan: no workspace file {args.workspace}")
     try:
-        workspace = Workspace(**(yaml.safe_load(args.workspace.read_text()) or {}))
-    except (TypeError, ValueError) as err:
-        raise SystemExit(f"crit-trials plan: {args.workspace}: {err}") from err
+        fields = yaml.safe_load(args.workspace.read_text()) or {}
+        if not isinstance(fields, dict):
+            raise TypeError(f"it holds a {type(fields).__name__}, not the fields of Workspace")
+        workspace = Workspace(**fields)
+    except (TypeError, ValueError, yaml.YAMLError) as err:
+        raise SystemExit(f"crit-trials plan: {args.workspace}: {str(err).splitlines()[0]} (a YAML mapping of the "
+                         "fields of Workspace, e.g. plate_x: [40, 280])") from None
     model, fit_failures = None, None
     if not args.uniform:
         if args.model is None:

@@ -106,8 +106,16 @@ def run(argv: list[str] | None = None) -> dict[str, Any]:
     from torchrl_crit.evaluate.value_fit import fit_value_criticality
 
     recipe_dir = recipe_path(args.recipe, prog="crit-eval")
-    with initialize_config_dir(config_dir=str(recipe_dir), version_base=None):
-        cfg = compose(config_name="config", overrides=args.overrides)
+    from hydra.errors import HydraException
+    from omegaconf.errors import OmegaConfBaseException
+
+    try:
+        with initialize_config_dir(config_dir=str(recipe_dir), version_base=None):
+            cfg = compose(config_name="config", overrides=args.overrides)
+    except (HydraException, OmegaConfBaseException) as err:
+        raise SystemExit(f"crit-eval: the overrides {args.overrides} do not compose with recipe {recipe_dir.name}: "
+                         f"{str(err).splitlines()[0]} (a group is chosen with group=option, a new key added with "
+                         "+group.key=value)") from None
     if "evaluation" not in cfg:
         raise SystemExit(f"crit-eval: recipe {recipe_dir.name} has no evaluation group (see recipes/pendulum)")
     try:  # every group's schema (evaluation's included) before an env is made
