@@ -29,10 +29,15 @@ venv: $(VENV)/.installed
 vulkan:
 	@bash scripts/install_vulkan.sh || echo "make: no Vulkan driver installed (see above): the ManiSkill tests will skip" >&2
 
-# The test command of the README. Fails on pytest exit 5 (no tests collected).
+# The test command of the README: every test but ManiSkill's over TEST_WORKERS processes (pytest-xdist,
+# work stealing: the long end-to-end runs spread over both cores), then the ManiSkill tests in one process
+# (SAPIEN's Vulkan device breaks ParallelEnv workers forked after it). Fails on pytest exit 5 (no tests).
+TEST_WORKERS ?= 2
 test: venv vulkan
-	@set -o pipefail; $(PY) -m pytest $(PYTEST_ARGS); rc=$$?; \
-	if [ $$rc -eq 5 ]; then echo "error: pytest collected no tests" >&2; fi; exit $$rc
+	@set -o pipefail; $(PY) -m pytest -m "not maniskill" -n $(TEST_WORKERS) --dist worksteal $(PYTEST_ARGS); rc=$$?; \
+	if [ $$rc -eq 5 ]; then echo "error: pytest collected no tests" >&2; fi; \
+	$(PY) -m pytest -m maniskill $(PYTEST_ARGS); rc2=$$?; \
+	if [ $$rc -ne 0 ]; then exit $$rc; fi; if [ $$rc2 -eq 5 ]; then echo "error: no ManiSkill test collected" >&2; fi; exit $$rc2
 
 test-fast: venv
 	$(PY) -m pytest -m "not slow" $(PYTEST_ARGS)

@@ -6,6 +6,10 @@ os.environ.setdefault("MUJOCO_GL", "egl")  # LIBERO renders offscreen (software 
 import pytest
 import torch
 
+if os.environ.get("PYTEST_XDIST_WORKER"):  # `make test` runs TEST_WORKERS processes: one thread each, as many as cores
+    os.environ.setdefault("OMP_NUM_THREADS", "1")  # the subprocesses a test starts, too
+    torch.set_num_threads(1)
+
 if os.environ.get("CRIT_REQUIRE_EXTRAS") == "1":  # CI installs every extra: a module that cannot import is a failure
     _importorskip = pytest.importorskip
 
@@ -52,6 +56,11 @@ def _vulkan_problem() -> str | None:
     return lines[-1].strip() if lines else f"exit code {result.returncode}"
 
 
+def _needs_vulkan(item) -> bool:
+    return any(item.get_closest_marker(name) is not None for name in ("maniskill", "vulkan"))
+
+
+@pytest.hookimpl(trylast=True)  # after -m has deselected: no probe for a run without ManiSkill tests
 def pytest_collection_modifyitems(config, items):
     """Run the ``maniskill`` tests last (stable order otherwise); skip them, once, without a Vulkan driver.
 
@@ -62,7 +71,7 @@ def pytest_collection_modifyitems(config, items):
     runs as root) they are skipped with the reason instead of failing.
     """
     items.sort(key=lambda item: item.get_closest_marker("maniskill") is not None)
-    needing = [item for item in items if item.get_closest_marker("maniskill") is not None]
+    needing = [item for item in items if _needs_vulkan(item)]
     if not needing:
         return
     problem = _vulkan_problem()

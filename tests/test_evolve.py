@@ -364,7 +364,7 @@ MANISKILL_TINY = [
 
 
 @pytest.mark.slow
-@pytest.mark.maniskill
+@pytest.mark.vulkan  # SAPIEN in crit-evolve's process, not this one: runs beside the other tests
 def test_maniskill_recipe_end_to_end_at_tiny_scale(tmp_path):
     """The ManiSkill recipe (both tasks, shipped baseline, offline PPO) runs every unit and writes the report."""
     pytest.importorskip("mani_skill")

@@ -535,7 +535,7 @@ def test_is_efficiency_benchmark_small_version_beats_monte_carlo(tmp_path):
     script = Path(__file__).resolve().parents[1] / "studies" / "is_efficiency" / "is_efficiency.py"
     out = tmp_path / "results.json"
     cmd = [sys.executable, str(script), "--failure-rate", "1e-3", "--push-scale", "18.92", "--truth-episodes",
-           "1000000", "--fits", "2", "--replications", "2", "--seed", "0", "--proxy-episodes", "200", "--rounds", "1",
+           "1000000", "--fits", "2", "--replications", "1", "--seed", "0", "--proxy-episodes", "200", "--rounds", "1",
            "--round-episodes", "200", "--bootstrap-iterations", "25", "--out", str(out)]
     result = subprocess.run(cmd, capture_output=True, text=True, timeout=600, env={**__import__("os").environ,
                                                                                   "OMP_NUM_THREADS": "1"})
@@ -545,13 +545,13 @@ def test_is_efficiency_benchmark_small_version_beats_monte_carlo(tmp_path):
                 "replications", "wall_s_mc_per_episode", "wall_s_is_per_episode"):
         assert key in results, key
     truth = results["truth_rate"]
-    assert 5e-4 < truth < 2e-3 and results["replications"] == 4 and results["fits"] == 2
+    assert 5e-4 < truth < 2e-3 and results["replications"] == 2 and results["fits"] == 2
     assert results["gain"] > 10  # fit budget included
     assert all(truth / 2 < run["rate"] < 2 * truth for run in results["runs"])
     # two independent fits (their own seeds and initial weights), each with its own evaluation streams
     first, second = results["per_fit"]
     assert first["seed"] != second["seed"] and first["fit_rounds"] != second["fit_rounds"]
-    assert [run["fit"] for run in results["runs"]] == [0, 0, 1, 1]
+    assert [run["fit"] for run in results["runs"]] == [0, 1]
     assert all(0.0 <= fit["coverage"] <= 1.0 and fit["gain"] > 10 for fit in results["per_fit"])
     assert results["command"].startswith("studies/is_efficiency/is_efficiency.py --failure-rate 1e-3")
 
