@@ -352,7 +352,7 @@ def test_crit_trials_cycle_features_fit_plan_record_estimate(tmp_path, monkeypat
     failed[:3] = True  # both outcomes among the labels
     pd.DataFrame({"episode_index": range(40), "outcome": np.where(failed, "failure", "success")}).to_csv(
         tmp_path / "labels.csv", index=False)
-    assert crit_trials(["fit", "--features", str(tmp_path / "feat.csv"), "--labels", str(tmp_path / "labels.csv"),
+    assert crit_trials(["fit", "--features", str(tmp_path / "f.csv"), "--labels", str(tmp_path / "labels.csv"),
                         "--out", str(tmp_path / "crit.pt"), "--no-progress"]) == 0
     (tmp_path / "ws.yaml").write_text(yaml.safe_dump({"plate_x": [40, 280], "plate_y": [40, 200],
                                                       "banana_x": [40, 280], "banana_y": [40, 200],

@@ -57,12 +57,13 @@ def fit_trial_criticality(features: pd.DataFrame, labels: pd.DataFrame, *, key: 
     bad = labels.loc[~outcome.isin(list(OUTCOMES)), key].tolist()
     if bad:
         raise ValueError(f"labels with an outcome other than {sorted(OUTCOMES)}: {key} {bad[:10]}")
-    twice = labels.loc[labels[key].duplicated(keep=False)].assign(outcome=outcome)
-    if len(twice):  # one frame, one outcome: a second label would count it twice, or as both
-        both = sorted(str(k) for k, group in twice.groupby(key) if group["outcome"].map(OUTCOMES).nunique() > 1)
+    twice = labels[key].duplicated(keep=False)
+    if twice.any():  # one frame, one outcome: a second label would count it twice, or as both
+        failed_by_key = outcome[twice].map(OUTCOMES).groupby(labels.loc[twice, key])
+        both = sorted(str(k) for k, failed in failed_by_key if failed.nunique() > 1)
         raise ValueError(f"labels that name a {key} more than once: "
                          + (f"{both[:10]} labelled both success and failure" if both
-                            else f"{sorted(map(str, twice[key].unique()))[:10]} repeated")
+                            else f"{sorted(map(str, labels.loc[twice, key].unique()))[:10]} repeated")
                          + "; keep one row per frame")
     joined = features.merge(labels.assign(failed=outcome.map(OUTCOMES))[[key, "failed"]], on=key, how="inner")
     unusable = joined.loc[~joined["found"].astype(bool), key].tolist()
