@@ -75,8 +75,7 @@ def test_a_stop_keeps_the_finished_blocks_stops_the_workers_and_says_how_to_resu
             child.kill()
     assert child.returncode == status, err
     assert f"{says}: 2 of 6 blocks done and saved; rerun it" in err and "Traceback" not in err, err
-    assert json.loads((tmp_path / "blocks.json").read_text())["blocks"] == [{"block": 0}, {"block": 1}] or sorted(
-        b["block"] for b in json.loads((tmp_path / "blocks.json").read_text())["blocks"]) == [0, 1]
+    assert sorted(b["block"] for b in json.loads((tmp_path / "blocks.json").read_text())["blocks"]) == [0, 1]
     assert not list(tmp_path.glob("*.tmp*")) and not list(tmp_path.glob(".*"))  # no half-written file
     workers = {int(p.read_text()) for p in tmp_path.glob("pid_*")}
     time.sleep(0.5)

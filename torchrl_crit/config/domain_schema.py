@@ -26,7 +26,7 @@ from typing import Any
 
 __all__ = ["CriticalitySchema", "EnvSchema", "GymForceEnvSchema", "GymForcePerturbationSchema", "Go2EnvSchema",
            "Go2PerturbationSchema", "ManiSkillEnvSchema", "ManiSkillPerturbationSchema", "PendulumEnvSchema",
-           "PerturbationSchema", "domain_group"]
+           "PerturbationSchema", "domain_group", "merge_error_message"]
 
 
 def _widths(name: str, widths: Any, *, empty_ok: bool) -> None:
@@ -171,6 +171,14 @@ def _pendulum_env_schema() -> type:
 PendulumEnvSchema = _pendulum_env_schema()
 
 
+def merge_error_message(group: str, schema: type, err: Exception) -> str:
+    """What OmegaConf refused when ``group`` was merged onto ``schema``: the key, the detail, the keys it takes."""
+    key = getattr(err, "full_key", None) or getattr(err, "key", None)
+    fields = [f.name for f in dataclasses.fields(schema)]
+    detail = str(err).splitlines()[0]
+    return f"{group}.{key}: {detail} ({group} takes {fields})" if key else f"{group}: {detail} ({group} takes {fields})"
+
+
 def domain_group(group: str, schema: type, node: Any) -> Any:
     """The typed ``group`` (``env``, ``perturbation``, ``criticality``): ``node`` merged onto ``schema``.
 
@@ -194,10 +202,6 @@ def domain_group(group: str, schema: type, node: Any) -> Any:
     try:
         return OmegaConf.to_object(OmegaConf.merge(OmegaConf.structured(schema), node))  # __post_init__ runs
     except OmegaConfBaseException as err:
-        key = getattr(err, "full_key", None) or getattr(err, "key", None)
-        fields = [f.name for f in dataclasses.fields(schema)]
-        detail = str(err).splitlines()[0]
-        raise ValueError(f"{group}.{key}: {detail} ({group} takes {fields})" if key
-                         else f"{group}: {detail} ({group} takes {fields})") from None
+        raise ValueError(merge_error_message(group, schema, err)) from None
     except ValueError as err:  # a consumer's range check: named after the group
         raise ValueError(str(err) if str(err).startswith(group) else f"{group}: {err}") from None

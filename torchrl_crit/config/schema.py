@@ -10,7 +10,6 @@ the recipe (``+no_such_group=x``), and builds the domain from the domain groups 
 
 from __future__ import annotations
 
-import dataclasses
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -310,6 +309,8 @@ def group_config(group: str, node: Any) -> Any:
     from omegaconf import OmegaConf
     from omegaconf.errors import OmegaConfBaseException
 
+    from torchrl_crit.config.domain_schema import merge_error_message
+
     schema = _schema(group, node)
     if isinstance(node, schema):
         return node
@@ -318,11 +319,7 @@ def group_config(group: str, node: Any) -> Any:
     except RecipeConfigError:
         raise
     except OmegaConfBaseException as err:
-        key = getattr(err, "full_key", None) or getattr(err, "key", None)
-        fields = [f.name for f in dataclasses.fields(schema)]
-        detail = str(err).splitlines()[0]
-        raise RecipeConfigError(f"{group}.{key}: {detail} ({group} takes {fields})"
-                                if key else f"{group}: {detail} ({group} takes {fields})") from None
+        raise RecipeConfigError(merge_error_message(group, schema, err)) from None
 
 
 def _recipe_keys(recipe_dir: Path) -> set[str]:
@@ -374,11 +371,12 @@ def validate_recipe_config(cfg: Any, recipe_dir: str | Path, *, build_domain: bo
         make_proposal,
         make_value_fit_config,
     )
-    from torchrl_crit.config.registry import make_domain
+    from torchrl_crit.config.registry import domain_groups, make_domain
 
     if build_domain and all(group in cfg for group in ("env", "perturbation", "criticality")):
         try:
-            domain = make_domain(cfg.env, cfg.perturbation, cfg.criticality)
+            env, perturbation, criticality = domain_groups(cfg.env, cfg.perturbation, cfg.criticality)  # typed once
+            domain = make_domain(env, perturbation, criticality)
             if "proposal" in cfg.perturbation:
                 proposals = [make_proposal(cfg.perturbation)]
                 if "eval" in cfg and cfg.eval.get("is_proposal"):
@@ -388,18 +386,16 @@ def validate_recipe_config(cfg: Any, recipe_dir: str | Path, *, build_domain: bo
 
                     for proposal in proposals:
                         check_two_stage_config(proposal)
-            make_fit_config(cfg.criticality, 0)
-            domain.make_criticality_model(hidden_widths(cfg.criticality))  # the network's own width rule
+            make_fit_config(criticality, 0)
+            domain.make_criticality_model(hidden_widths(criticality))  # the network's own width rule
         except (ValueError, TypeError, KeyError, AttributeError, OmegaConfBaseException) as err:
             raise RecipeConfigError(f"the env / perturbation / criticality groups do not make a "
                                     f"{cfg.env.get('domain', 'gym_force')} domain: {str(err).splitlines()[0]}") from None
         if "baseline" in cfg.env:  # the actor every unit starts from: read now, not after the baseline's MC
             from torchrl_crit.config.actors import load_actor
-            from torchrl_crit.config.registry import domain_groups
 
             try:
-                load_actor(domain, domain_groups(cfg.env, cfg.perturbation, cfg.criticality)[0],
-                           Path(recipe_dir) / str(cfg.env.baseline))
+                load_actor(domain, env, Path(recipe_dir) / str(cfg.env.baseline))
             except ValueError as err:
                 raise RecipeConfigError(f"env.baseline={cfg.env.baseline}: {err} (the path is relative to "
                                         f"{recipe_dir}; train one with its train_baseline.py)") from None

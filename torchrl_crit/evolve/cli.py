@@ -55,6 +55,7 @@ def _main(argv: list[str] | None) -> None:
     from omegaconf.errors import OmegaConfBaseException
 
     from torchrl_crit.evolve.loop import Evolve
+    from torchrl_crit.evolve.rundir import CorruptRunState, RunDir, RunDirInUse
 
     if args.resume and args.run_dir is None:
         parser.error("--resume needs the --run-dir of the run to continue")
@@ -69,7 +70,7 @@ def _main(argv: list[str] | None) -> None:
             if args.recipe is None:
                 parser.error(str(err))
             recipe_dir = recipe_path(args.recipe)
-        except RuntimeError as err:  # CorruptRunState: a damaged recipe.json, with the ways on
+        except CorruptRunState as err:  # a damaged recipe.json, with the ways on
             parser.exit(2, f"crit-evolve: {err}\n")
         if args.recipe is not None and recipe_path(args.recipe).resolve() != recipe_dir.resolve():
             parser.error(f"--resume: {args.run_dir} was started from recipe {recipe_dir}, not {args.recipe}: "
@@ -105,8 +106,6 @@ def _main(argv: list[str] | None) -> None:
     except RecipeConfigError as err:  # before anything runs or is written
         parser.exit(2, f"crit-evolve: {err}\n")
     from torchrl_crit.evolve.round0 import OneClassRollouts
-    from torchrl_crit.evolve.rundir import CorruptRunState, RunDir, RunDirInUse
-
     try:
         with RunDir(run_dir).lock():  # one process per run dir: a second one stops here, naming the first
             if not args.resume and (run_dir / "state.json").exists():  # started meanwhile by another process

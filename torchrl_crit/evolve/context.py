@@ -146,8 +146,8 @@ class RunContext:
         exploration = ExplorationType.RANDOM if explore else ExplorationType.DETERMINISTIC
         if explore:  # collection: the actor's own sampling, plus the collector group's action noise
             policy = make_exploration_policy(self.collector, policy, domain)
-        attempts = 1 + (RAY_WORKER_RETRIES if self.collector.backend == "ray" else 0)
-        for attempt in range(attempts):
+        retries = RAY_WORKER_RETRIES if remote else 0
+        while True:
             torch.manual_seed(seed)  # a retry starts where the first attempt did: the same episodes
             try:
                 return collect_episodes(
@@ -155,12 +155,12 @@ class RunContext:
                                                  exploration_type=exploration),
                     n, self.domain.failed, keep_steps=keep_steps, progress=self.progress, desc=desc)
             except Exception as err:
-                if attempt == attempts - 1 or not _dead_ray_worker(err):
+                if retries == 0 or not _dead_ray_worker(err):
                     raise
+                retries -= 1
                 warnings.warn(f"{desc}: a Ray collector worker died mid-collection ({type(err).__name__}); "
                               "collecting again from the same seeds: the failed attempt's episodes are dropped, "
                               "none is lost or kept twice", RuntimeWarning, stacklevel=2)
-        raise AssertionError("unreachable")
 
 
 #: Times a Ray collection that lost a worker (a killed or crashed process) runs again from its seeds.
